@@ -1,0 +1,206 @@
+"""Scenes as TOML: read (with validation of every key), write, and ``--set`` overrides.
+
+Layout of a scene file (all SI)::
+
+    name = "demo"
+    [run]                      # jaxdem.scene.Run fields
+    [materials.<name>]         # jaxdem.scene.Material fields
+    [[bodies]]                 # jaxdem.scene.Body fields
+    [[boundaries]]             # type = "plane" | "box", then Plane / Box fields
+    [[loads]]                  # jaxdem.scene.Load fields
+
+``run.dt = "auto"`` (or no dt) asks for dt_safety x the estimated stability limit.
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import tomli_w
+
+from .errors import SceneError
+from .scene import Body, Box, Load, Material, Plane, Run, Scene
+
+_TOP = ("name", "run", "materials", "bodies", "boundaries", "loads")
+_BOUNDARY = {"plane": Plane, "box": Box}
+
+
+def builtin_scenes() -> list[str]:
+    """Names of the scenes shipped inside the package."""
+    return sorted(p.name[:-5] for p in resources.files("jaxdem.scenes").iterdir()
+                  if p.name.endswith(".toml"))
+
+
+def _fields(cls):
+    return [f.name for f in dataclasses.fields(cls)]
+
+
+def _make(cls, table, path, skip=()):
+    if not isinstance(table, dict):
+        raise SceneError(path, table, "a table")
+    known = [f for f in _fields(cls) if f not in skip]
+    for k in table:
+        if k not in known:
+            raise SceneError(f"{path}.{k}", table[k], "a known key: " + ", ".join(known))
+    required = [f.name for f in dataclasses.fields(cls)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+                and f.name not in skip]
+    for k in required:
+        if k not in table:
+            raise SceneError(f"{path}.{k}", None, f"a value (the key {k!r} is required)")
+    return table
+
+
+def scene_from_dict(d: dict) -> Scene:
+    """Build a :class:`Scene` from a parsed TOML document, checking every key."""
+    if not isinstance(d, dict):
+        raise SceneError("scene", d, "a TOML table")
+    for k in d:
+        if k not in _TOP:
+            raise SceneError(k, d[k], "a known top-level key: " + ", ".join(_TOP))
+    run_t = dict(_make(Run, d.get("run", {}), "run"))
+    if run_t.get("dt") == "auto":
+        run_t["dt"] = None
+    run = Run(**run_t)
+    mats_t = d.get("materials", {})
+    if not isinstance(mats_t, dict):
+        raise SceneError("materials", mats_t, "a table of [materials.<name>] tables")
+    materials = [Material(name=name, **_make(Material, t, f"materials.{name}", skip=("name",)))
+                 for name, t in mats_t.items()]
+    bodies = []
+    for k, t in enumerate(_list(d, "bodies")):
+        bodies.append(Body(**_make(Body, t, f"bodies[{k}]")))
+    boundaries = []
+    for k, t in enumerate(_list(d, "boundaries")):
+        path = f"boundaries[{k}]"
+        if not isinstance(t, dict):
+            raise SceneError(path, t, "a table")
+        t = dict(t)
+        kind = t.pop("type", None)
+        if kind not in _BOUNDARY:
+            raise SceneError(f"{path}.type", kind, "'plane' or 'box'")
+        boundaries.append(_BOUNDARY[kind](**_make(_BOUNDARY[kind], t, path)))
+    loads = [Load(**_make(Load, t, f"loads[{k}]")) for k, t in enumerate(_list(d, "loads"))]
+    name = d.get("name", "scene")
+    if not isinstance(name, str):
+        raise SceneError("name", name, "a string")
+    scene = Scene(materials=materials, bodies=bodies, boundaries=boundaries, loads=loads,
+                  run=run, name=name)
+    scene.validate()
+    return scene
+
+
+def _list(d, key):
+    v = d.get(key, [])
+    if not isinstance(v, list):
+        raise SceneError(key, v, f"an array of tables ([[{key}]])")
+    return v
+
+
+def read_scene_dict(source: str | Path) -> dict:
+    """Parse a scene file, or a built-in scene by name, to a dict."""
+    text = None
+    p = Path(source)
+    if p.suffix == ".toml" and p.exists():
+        text = p.read_text()
+    elif str(source) in builtin_scenes():
+        text = resources.files("jaxdem.scenes").joinpath(f"{source}.toml").read_text()
+    else:
+        raise SceneError("scene", str(source), "a .toml file that exists or a built-in scene: "
+                         + ", ".join(builtin_scenes()))
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError("scene", str(source), f"valid TOML ({e})") from None
+
+
+def load_scene(source: str | Path, overrides: list[str] | tuple = ()) -> Scene:
+    """Read a scene (file or built-in name) and apply ``key=value`` overrides."""
+    d = read_scene_dict(source)
+    for item in overrides:
+        apply_override(d, item)
+    return scene_from_dict(d)
+
+
+def apply_override(d: dict, item: str) -> None:
+    """Apply one ``--set key=value`` to a scene dict in place.
+
+    Keys: ``run.t_end``, ``materials.<m>.<field>``, ``bodies.<name>.<field>``,
+    ``boundaries.<name>.<field>``, or ``<body or boundary name>.<field>``. The value
+    is read as TOML (``4``, ``[0, 0, -9.81]``, ``"fcc"``, ``true``). A number given for
+    a vector field (e.g. ``hammer.velocity=4``) keeps the vector's direction and sets
+    its magnitude.
+    """
+    if "=" not in item:
+        raise SceneError("--set", item, "key=value")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    parts = key.split(".")
+    if len(parts) < 2:
+        raise SceneError("--set", item, "a dotted key such as run.t_end=0.1")
+    head = parts[0]
+    if head == "run" and len(parts) == 2:
+        table = d.setdefault("run", {})
+    elif head == "materials" and len(parts) == 3:
+        table = d.get("materials", {}).get(parts[1])
+        if table is None:
+            raise SceneError("--set", key, "a material of the scene: " + ", ".join(d.get("materials", {})))
+        parts = parts[1:]
+    else:
+        if head in ("bodies", "boundaries") and len(parts) == 3:
+            groups, parts = [head], parts[1:]
+        elif len(parts) == 2:
+            groups = ["bodies", "boundaries"]
+        else:
+            raise SceneError("--set", key, "run.<field>, materials.<m>.<field>, or <name>.<field>")
+        hits = [t for g in groups for t in d.get(g, []) if isinstance(t, dict) and t.get("name") == parts[0]]
+        if not hits:
+            names = [t.get("name") for g in groups for t in d.get(g, []) if isinstance(t, dict)]
+            raise SceneError("--set", key, "a body or boundary name: " + ", ".join(map(str, names)))
+        table = hits[0]
+    field = parts[-1]
+    old = table.get(field)
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and isinstance(old, list) and len(old) == 3:
+        v = np.asarray(old, float)
+        nrm = np.linalg.norm(v)
+        if nrm == 0:
+            raise SceneError(key, value, "a vector [x, y, z]: the current value has no direction")
+        value = (v / nrm * float(value)).tolist()
+    table[field] = value
+
+
+def scene_to_dict(scene: Scene) -> dict:
+    """The scene as a TOML-ready dict (None fields are left out)."""
+    def clean(obj, skip=()):
+        out = {}
+        for f in dataclasses.fields(obj):
+            v = getattr(obj, f.name)
+            if f.name in skip or v is None:
+                continue
+            if isinstance(v, np.ndarray):
+                v = v.tolist()
+            elif isinstance(v, tuple):
+                v = list(v)
+            elif isinstance(v, (np.floating, np.integer)):
+                v = v.item()
+            out[f.name] = v
+        return out
+    d = {"name": scene.name, "run": clean(scene.run),
+         "materials": {m.name: clean(m, ("name",)) for m in scene.materials},
+         "bodies": [clean(b) for b in scene.bodies]}
+    if scene.boundaries:
+        d["boundaries"] = [{"type": b.kind, **clean(b)} for b in scene.boundaries]
+    if scene.loads:
+        d["loads"] = [clean(ld) for ld in scene.loads]
+    return d
+
+
+def scene_to_toml(scene: Scene) -> str:
+    return tomli_w.dumps(scene_to_dict(scene))

@@ -1,0 +1,96 @@
+"""Pair forces: bonds, granular contacts with the tangential force of Eq. 5, and the
+pair dashpot of Eq. 10.
+
+Every function here is vectorised over pairs. Conventions: ``dx = x_i - x_j``,
+``dv = v_i - v_j``, ``n = dx / |dx|``; the returned force acts on particle i and its
+opposite on j.
+
+Normal force of a contact: P = -dPhi/dr - c (dv . n), with Phi the contact potential
+of :mod:`jaxdem.potential` and c = 2 lambda_d sqrt(m_eff k) the dashpot of Eq. 10,
+k = A E' / r_e, m_eff = m_i m_j / (m_i + m_j). P is clipped at zero: a contact never
+pulls (MODEL.md, "Damping, loads, boundaries").
+
+Tangential force, Eq. 5: T = -t * min(eta |u_t|, mu_d |P|), t = u_t / |u_t|, u_t the
+relative tangential velocity, eta = 2 zeta_t sqrt(m_eff k) (zeta_t the material's
+friction_viscosity_ratio). The viscous branch holds at small slip speed, the Coulomb
+branch above |u_t| = mu_d |P| / eta.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from . import potential
+
+
+def safe_norm(dx, mask=None):
+    """|dx| along the last axis, with a finite gradient where dx = 0."""
+    r2 = jnp.sum(dx * dx, axis=-1)
+    ok = r2 > 0 if mask is None else (r2 > 0) & mask
+    r = jnp.sqrt(jnp.where(ok, r2, 1.0))
+    return jnp.where(ok, r, 0.0), ok
+
+
+def normal_and_friction(p_el, active, k, dv, n, c_coef, eta_coef, mu, *, damping, friction):
+    """Total contact force on i from the repulsive elastic magnitude ``p_el``.
+
+    Returns (force (.., 3), dissipative power (..)). ``c_coef`` and ``eta_coef`` are
+    2 lambda_d sqrt(m_eff) and 2 zeta_t sqrt(m_eff); multiplied by sqrt(k) they give
+    the dashpot and the Eq. 5 viscosity. Only the terms switched on are traced.
+    """
+    p = p_el
+    vn = jnp.sum(dv * n, axis=-1)
+    if damping:
+        with jax.named_scope("pair_damping"):
+            p = p - c_coef * jnp.sqrt(k) * vn
+    p = jnp.where(active, jnp.maximum(p, 0.0), 0.0)
+    f = p[..., None] * n
+    if friction:
+        with jax.named_scope("friction_eq5"):
+            ut = dv - vn[..., None] * n
+            ut_abs, moving = safe_norm(ut)
+            eta = eta_coef * jnp.sqrt(k)
+            coulomb = mu * p / jnp.where(moving, ut_abs, 1.0)
+            gain = jnp.where(moving, jnp.minimum(eta, coulomb), 0.0)
+            f = f - jnp.where(active, gain, 0.0)[..., None] * ut
+    # dissipative power: work rate of the non-conservative part of the force
+    f_diss = f - jnp.where(active, p_el, 0.0)[..., None] * n
+    return f, -jnp.sum(f_diss * dv, axis=-1)
+
+
+def contact_pairs(dx, dv, rbar, ae, alpha, c_coef, eta_coef, mu, mask, *, damping, friction):
+    """Granular contact (compression only) between unbonded particles.
+
+    Returns (force on i, energy, dissipative power), each zero where ``mask`` is False.
+    """
+    r, ok = safe_norm(dx, mask)
+    n = dx / jnp.where(ok, r, 1.0)[..., None]
+    r_use = jnp.where(ok, r, 2.0 * rbar)
+    p_el = -potential.contact_force(r_use, rbar, alpha, ae)
+    energy = jnp.where(ok, potential.contact_energy(r_use, rbar, alpha, ae), 0.0)
+    active = ok & (r_use < 2.0 * rbar)
+    k = ae / (2.0 * rbar)
+    f, p_diss = normal_and_friction(p_el, active, k, dv, n, c_coef, eta_coef, mu,
+                                    damping=damping, friction=friction)
+    return f, energy, p_diss
+
+
+def bond_pairs(dx, dv, r_e, rbar, ae, alpha, c_coef, mask, *, damping):
+    """Bonded pair: the potential of Eqs. 3-4 in tension and compression, plus the
+    dashpot of Eq. 10 on the normal relative velocity. Returns (force on i, energy,
+    dissipative power)."""
+    r, ok = safe_norm(dx, mask)
+    n = dx / jnp.where(ok, r, 1.0)[..., None]
+    r_use = jnp.where(ok, r, r_e)
+    dphi = potential.bond_force(r_use, r_e, rbar, alpha, ae)
+    energy = jnp.where(ok, potential.bond_energy(r_use, r_e, rbar, alpha, ae), 0.0)
+    fmag = -dphi
+    p_diss = jnp.zeros_like(fmag)
+    if damping:
+        with jax.named_scope("pair_damping"):
+            vn = jnp.sum(dv * n, axis=-1)
+            fd = -c_coef * jnp.sqrt(ae / r_e) * vn
+            fmag = fmag + fd
+            p_diss = -jnp.where(ok, fd * vn, 0.0)
+    fmag = jnp.where(ok, fmag, 0.0)
+    return fmag[..., None] * n, energy, p_diss

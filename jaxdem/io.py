@@ -1,0 +1,75 @@
+"""HDF5 results, written as they are produced.
+
+Layout: root attributes ``jaxdem_version``, ``format_version``, ``scene`` (TOML),
+``dt``, ``precision``, ``units`` = "SI", ``dt_limit``; datasets
+``/particles/{radius,mass,material,body}``, ``/bonds/{pairs,r_e}``,
+``/frames/{time,position,velocity,bond_intact}``, ``/boundaries/<name>/{time,force}``
+(the reaction the boundary takes, averaged over each reaction interval),
+``/energy/{time,kinetic,elastic,gravity,dissipated,boundary_work,external_work,fracture}``.
+Frame datasets grow along their first axis and the file is flushed after every
+chunk, so a run that stops keeps every frame it had written.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+FORMAT_VERSION = 1
+ENERGY_KEYS = ("kinetic", "elastic", "gravity", "dissipated", "boundary_work",
+               "external_work", "fracture")
+
+
+class ResultWriter:
+    """Append-only writer of one run's HDF5 file."""
+
+    def __init__(self, path, *, attrs: dict, particles: dict, bonds: dict, boundary_names):
+        self.path = Path(path)
+        self.f = h5py.File(self.path, "w")
+        for k, v in attrs.items():
+            self.f.attrs[k] = v
+        self.f.attrs["format_version"] = FORMAT_VERSION
+        g = self.f.create_group("particles")
+        for k, v in particles.items():
+            g.create_dataset(k, data=v)
+        g = self.f.create_group("bonds")
+        for k, v in bonds.items():
+            g.create_dataset(k, data=v)
+        self.boundary_names = list(boundary_names)
+        self.f.create_group("frames")
+        self.f.create_group("energy")
+        self.f.create_group("boundaries")
+        for name in self.boundary_names:
+            self.f["boundaries"].create_group(name)
+        self.f.flush()
+
+    def _append(self, group, name, data):
+        data = np.asarray(data)
+        g = self.f[group]
+        if name not in g:
+            g.create_dataset(name, data=data, maxshape=(None,) + data.shape[1:],
+                             chunks=(max(1, min(len(data), 64)),) + data.shape[1:] if data.ndim else None)
+        else:
+            ds = g[name]
+            n = ds.shape[0]
+            ds.resize(n + len(data), axis=0)
+            ds[n:] = data
+
+    def append(self, frames: dict, reaction_time, reactions):
+        """Append frames (dict of arrays with a leading frame axis) and boundary
+        reaction samples ([k, B, 3]) and flush to disk."""
+        for k in ("time", "position", "velocity", "bond_intact"):
+            self._append("frames", k, frames[k])
+        self._append("energy", "time", frames["time"])
+        for k in ENERGY_KEYS:
+            self._append("energy", k, frames[k])
+        for b, name in enumerate(self.boundary_names):
+            self._append(f"boundaries/{name}", "time", reaction_time)
+            self._append(f"boundaries/{name}", "force", reactions[:, b, :])
+        self.f.flush()
+
+    def close(self, **attrs):
+        for k, v in attrs.items():
+            self.f.attrs[k] = v
+        self.f.close()

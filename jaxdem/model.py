@@ -1,0 +1,462 @@
+"""The compiled model of a scene: parameters, state, forces and the leapfrog step.
+
+:func:`build` turns a validated :class:`~jaxdem.scene.Scene` into a :class:`Model`:
+the static structure (particles, the bond list, which boundaries exist and which
+force terms the scene uses) plus the functions
+
+    params = model.params()                 # pytree of arrays (differentiable)
+    state = model.init_state(params)        # pytree: positions, velocities, bonds...
+    state = model.run(params, state, n)     # n leapfrog steps, pure (jit/vmap/grad)
+
+The step contains only the terms the scene uses: a scene without friction traces no
+friction code, one without boundaries no boundary code, and so on.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from functools import partial
+from typing import Any
+
+import numpy as np
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from . import contacts as C
+from . import potential
+from .boundaries import box_distance, plane_distance, wall_forces
+from .bonds import bond_strain, break_bonds, find_bonds
+from .errors import SceneError
+from .neighbors import ContactList
+from .scene import Box, Plane, Scene
+from .timestep import stable_dt
+
+_MAT_FIELDS = ("density", "young", "e_prime", "area_factor", "contact_area_factor",
+               "tensile_strength", "damping_ratio", "friction", "viscosity_ratio", "alpha")
+
+
+def _dataclass_pytree(cls):
+    return jax.tree_util.register_dataclass(dataclass(cls))
+
+
+@_dataclass_pytree
+class Params:
+    """Every continuous parameter of a run, as arrays: gradients and vmap reach them.
+
+    Per material [M]: density, young (E), e_prime (E'), area_factor (a of bonds),
+    contact_area_factor, tensile_strength (f_t), damping_ratio (lambda_d), friction
+    (mu_d), viscosity_ratio (eta / critical), alpha (co-penetration fraction).
+    Per boundary [B]: wall_young, wall_friction, wall_damping and wall_viscosity
+    (negative: the particle material's value), wall_velocity [B, 3], wall_origin
+    [B, 3] (plane point or box centre at t = 0), wall_shape [B, 3] (plane normal or box
+    half size). Global: gravity [3], global_damping, load_force [L, 3], dt.
+    """
+
+    density: Any
+    young: Any
+    e_prime: Any
+    area_factor: Any
+    contact_area_factor: Any
+    tensile_strength: Any
+    damping_ratio: Any
+    friction: Any
+    viscosity_ratio: Any
+    alpha: Any
+    wall_young: Any
+    wall_friction: Any
+    wall_damping: Any
+    wall_viscosity: Any
+    wall_velocity: Any
+    wall_origin: Any
+    wall_shape: Any
+    gravity: Any
+    global_damping: Any
+    load_force: Any
+    dt: Any
+
+
+@_dataclass_pytree
+class State:
+    """Dynamic state at step n: x_n, v = v_{n-1/2} (leapfrog, Eq. 11), time, bond
+    status, cumulative energies [J] and the contact neighbour list."""
+
+    x: Any
+    v: Any
+    t: Any
+    step: Any
+    intact: Any
+    dissipated: Any
+    boundary_work: Any
+    external_work: Any
+    fracture: Any
+    nbrs: Any
+
+
+@dataclass(frozen=True)
+class Features:
+    """Which force terms the compiled step contains."""
+
+    bonds: bool
+    contacts: bool
+    pair_damping: bool
+    pair_friction: bool
+    wall_damping: tuple
+    wall_friction: tuple
+    gravity: bool
+    loads: bool
+    global_damping: bool
+
+
+class Model:
+    """A scene compiled to arrays and pure functions. Build with :func:`build`."""
+
+    def __init__(self, scene: Scene, arrays: dict, features: Features, contact_list, dt_info, dt):
+        self.scene = scene
+        self.a = arrays
+        self.features = features
+        self.contact_list = contact_list
+        self.dt_info = dt_info
+        self.dt = float(dt)
+        self.n = len(arrays["radius"])
+        self.n_bonds = len(arrays["pairs"])
+        self.boundary_kinds = tuple(b.kind for b in scene.boundaries)
+        self.boundary_names = tuple(b.name for b in scene.boundaries)
+        self.precision = scene.run.precision
+
+    # ---------------------------------------------------------------- set-up
+    @property
+    def dtype(self):
+        return jnp.float64 if self.precision == "float64" else jnp.float32
+
+    def _check_precision(self):
+        if self.precision == "float64" and not jax.config.jax_enable_x64:
+            raise SceneError("run.precision", "float64",
+                             "to run inside `with jax.enable_x64(True):` (jaxdem.simulate does this)")
+
+    def params(self) -> Params:
+        """The scene's parameters as a pytree of arrays."""
+        self._check_precision()
+        f = lambda v: jnp.asarray(np.asarray(v, np.float64), self.dtype)
+        return Params(**{k: f(v) for k, v in self.a["params"].items()})
+
+    def init_state(self, params: Params, nbrs=None) -> State:
+        """State at step 0: x_0 and v_{-1/2} = v_0 - dt/2 F_0 / m (leapfrog start)."""
+        self._check_precision()
+        x = jnp.asarray(self.a["position"], self.dtype)
+        v0 = jnp.asarray(self.a["velocity"], self.dtype)
+        if nbrs is None:
+            nbrs = self.contact_list.allocate(x) if self.features.contacts else None
+        zero = jnp.zeros((), self.dtype)
+        st = State(x=x, v=v0, t=zero, step=jnp.zeros((), jnp.int32),
+                   intact=jnp.ones(self.n_bonds, bool), dissipated=zero, boundary_work=zero,
+                   external_work=zero, fracture=zero, nbrs=nbrs)
+        return _start(self, params, st)
+
+    # ---------------------------------------------------------------- physics
+    def derived(self, params: Params) -> dict:
+        """Per-particle and per-bond quantities that follow from the parameters."""
+        a, dt_ = self.a, self.dtype
+        mat = jnp.asarray(a["material"])
+        R = jnp.asarray(a["radius"], dt_)
+        mass = params.density[mat] * jnp.asarray(a["volume"], dt_)
+        d = {"mass": mass, "inv_mass": 1.0 / mass, "radius": R, "material": mat}
+        ep = params.e_prime
+        d["mix"] = {
+            "e": potential.series_modulus(ep[:, None], ep[None, :]),
+            "ac": 0.5 * (params.contact_area_factor[:, None] + params.contact_area_factor[None, :]),
+            "alpha": 0.5 * (params.alpha[:, None] + params.alpha[None, :]),
+            "lam": 0.5 * (params.damping_ratio[:, None] + params.damping_ratio[None, :]),
+            "mu": jnp.minimum(params.friction[:, None], params.friction[None, :]),
+            "zt": 0.5 * (params.viscosity_ratio[:, None] + params.viscosity_ratio[None, :]),
+        }
+        f_load = jnp.zeros((self.n, 3), dt_)
+        if self.features.loads:
+            lb = jnp.asarray(a["load_body"])
+            body = jnp.asarray(a["body"])
+            member = body[None, :] == lb[:, None]  # [L, N]
+            share = jnp.where(member, mass[None, :], 0.0)
+            share = share / jnp.sum(share, axis=1, keepdims=True)
+            f_load = jnp.einsum("ln,lk->nk", share, params.load_force)
+        d["f_load"] = f_load
+        d["f_ext"] = f_load + mass[:, None] * params.gravity if self.features.gravity else f_load
+        if self.features.bonds:
+            p = jnp.asarray(a["pairs"])
+            i, j = p[:, 0], p[:, 1]
+            mi, mj = mat[i], mat[j]
+            a0 = potential.reference_area(2 * R[i], 2 * R[j])
+            af = jnp.minimum(params.area_factor[mi], params.area_factor[mj])
+            m_eff = mass[i] * mass[j] / (mass[i] + mass[j])
+            eps_c = jnp.minimum(params.tensile_strength[mi] / params.young[mi],
+                                params.tensile_strength[mj] / params.young[mj])
+            d["bond"] = {"i": i, "j": j, "r_e": jnp.asarray(a["r_e"], dt_),
+                         "rbar": 0.5 * (R[i] + R[j]),
+                         "ae": af * a0 * d["mix"]["e"][mi, mj],
+                         "ae_c": d["mix"]["ac"][mi, mj] * a0 * d["mix"]["e"][mi, mj],
+                         "alpha": d["mix"]["alpha"][mi, mj],
+                         "c": 2 * d["mix"]["lam"][mi, mj] * jnp.sqrt(m_eff),
+                         "eta": 2 * d["mix"]["zt"][mi, mj] * jnp.sqrt(m_eff),
+                         "mu": d["mix"]["mu"][mi, mj],
+                         "eps_c": eps_c}
+        return d
+
+    def _contact_terms(self, d, x, v, i, j, mask, mat_i=None):
+        """Contact force, energy and dissipation for pair lists (i, j)."""
+        mix, R, mass, mat = d["mix"], d["radius"], d["mass"], d["material"]
+        mi, mj = mat[i], mat[j]
+        rbar = 0.5 * (R[i] + R[j])
+        a0 = potential.reference_area(2 * R[i], 2 * R[j])
+        m_eff = mass[i] * mass[j] / (mass[i] + mass[j])
+        ft = self.features
+        return C.contact_pairs(x[i] - x[j], v[i] - v[j], rbar, mix["ac"][mi, mj] * a0 * mix["e"][mi, mj],
+                               mix["alpha"][mi, mj], 2 * mix["lam"][mi, mj] * jnp.sqrt(m_eff),
+                               2 * mix["zt"][mi, mj] * jnp.sqrt(m_eff), mix["mu"][mi, mj], mask,
+                               damping=ft.pair_damping, friction=ft.pair_friction)
+
+    def forces(self, params: Params, d: dict, x, v, t, intact, nbrs):
+        """Total force on every particle (Eq. 10: F_i + F_d + F_e + F_b) and the
+        energies and powers the runner records. ``v`` is v_{n-1/2}."""
+        n, ft = self.n, self.features
+        F = d["f_ext"]
+        elastic = jnp.zeros((), x.dtype)
+        p_diss = jnp.zeros((), x.dtype)
+        aux = {}
+        scatter = lambda F, i, j, f: F.at[i].add(f, mode="drop").at[j].add(-f, mode="drop")
+        if ft.contacts:
+            with jax.named_scope("contacts"):
+                i, j = nbrs.idx[0], nbrs.idx[1]
+                mask = i < n
+                ic, jc = jnp.where(mask, i, 0), jnp.where(mask, j, 0)
+                f, e, pd = self._contact_terms(d, x, v, ic, jc, mask)
+                F = scatter(F, jnp.where(mask, i, n), jnp.where(mask, j, n), f)
+                elastic += jnp.sum(e)
+                p_diss += jnp.sum(pd)
+        if ft.bonds:
+            with jax.named_scope("bonds"):
+                b = d["bond"]
+                i, j = b["i"], b["j"]
+                on = jnp.ones(i.shape, bool)
+                f, e, pd = C.bond_pairs(x[i] - x[j], v[i] - v[j], b["r_e"], b["rbar"], b["ae"],
+                                        b["alpha"], b["c"], on, damping=ft.pair_damping)
+                w = intact.astype(x.dtype)
+                aux["bond_energy"] = e
+                if ft.contacts:  # an intact bond replaces the contact of its pair
+                    fc, ec, pdc = self._contact_terms(d, x, v, i, j, on)
+                    f, e, pd = f - fc, e - ec, pd - pdc
+                F = scatter(F, i, j, f * w[:, None])
+                elastic += jnp.sum(e * w)
+                p_diss += jnp.sum(pd * w)
+                aux["bond_minus_contact_energy"] = e
+        reactions, p_bound = [], jnp.zeros((), x.dtype)
+        for b, kind in enumerate(self.boundary_kinds):
+            with jax.named_scope(f"boundary_{self.boundary_names[b]}"):
+                fw, ew, pw = self._wall(params, d, x, v, t, b, kind)
+                F = F + fw
+                reactions.append(-jnp.sum(fw, axis=0))
+                elastic += jnp.sum(ew)
+                p_diss += jnp.sum(pw)
+                p_bound += jnp.sum(fw * params.wall_velocity[b])
+        if ft.global_damping:
+            with jax.named_scope("global_damping"):
+                fg = -params.global_damping * d["mass"][:, None] * v
+                F = F + fg
+                p_diss += -jnp.sum(fg * v)
+        aux["elastic"] = elastic
+        aux["p_diss"] = p_diss
+        aux["p_boundary"] = p_bound
+        aux["reaction"] = jnp.stack(reactions) if reactions else jnp.zeros((0, 3), x.dtype)
+        return F, aux
+
+    def _wall(self, params, d, x, v, t, b, kind):
+        mat, R, mass = d["material"], d["radius"], d["mass"]
+        vel = params.wall_velocity[b]
+        origin = params.wall_origin[b] + vel * t
+        if kind == "plane":
+            h, nrm = plane_distance(x, origin, params.wall_shape[b] / jnp.linalg.norm(params.wall_shape[b]))
+        else:
+            h, nrm = box_distance(x, origin, params.wall_shape[b])
+        e = potential.series_modulus(params.e_prime[mat], params.wall_young[b])
+        ae = params.contact_area_factor[mat] * potential.reference_area(2 * R, 2 * R) * e
+        lam = jnp.where(params.wall_damping[b] < 0, params.damping_ratio[mat], params.wall_damping[b])
+        zt = jnp.where(params.wall_viscosity[b] < 0, params.viscosity_ratio[mat], params.wall_viscosity[b])
+        sm = jnp.sqrt(mass)
+        return wall_forces(h, nrm, v - vel, R, ae, params.alpha[mat], 2 * lam * sm, 2 * zt * sm,
+                           params.wall_friction[b], damping=self.features.wall_damping[b],
+                           friction=self.features.wall_friction[b])
+
+    # ---------------------------------------------------------------- stepping
+    def step(self, params: Params, d: dict, st: State):
+        """One leapfrog step (Eq. 11) from x_n, v_{n-1/2}:
+        F_n = F(x_n, v_{n-1/2}); v_{n+1/2} = v_{n-1/2} + dt F_n / m; x_{n+1} = x_n + dt v_{n+1/2}.
+        Bonds whose strain reached eps_c at x_n break before F_n is computed.
+        Returns the new state and the boundary reactions at step n."""
+        dt = params.dt
+        nbrs = self.contact_list.update(st.x, st.nbrs) if self.features.contacts else None
+        intact = st.intact
+        fracture = st.fracture
+        if self.features.bonds:
+            b = d["bond"]
+            new = break_bonds(intact, bond_strain(st.x, jnp.stack([b["i"], b["j"]], 1), b["r_e"]), b["eps_c"])
+            intact_old, intact = intact, new
+        F, aux = self.forces(params, d, st.x, st.v, st.t, intact, nbrs)
+        if self.features.bonds:
+            released = (intact_old & ~intact).astype(st.x.dtype)
+            fracture = fracture + jnp.sum(released * aux["bond_minus_contact_energy"])
+        v_half = st.v + dt * F * d["inv_mass"][:, None]
+        x_new = st.x + dt * v_half
+        v_sync = 0.5 * (st.v + v_half)
+        p_ext = jnp.sum(d["f_load"] * v_sync) if self.features.loads else 0.0
+        new = State(x=x_new, v=v_half, t=st.t + dt, step=st.step + 1, intact=intact,
+                    dissipated=st.dissipated + dt * aux["p_diss"],
+                    boundary_work=st.boundary_work + dt * aux["p_boundary"],
+                    external_work=st.external_work + dt * p_ext, fracture=fracture, nbrs=nbrs)
+        return new, aux, v_half
+
+    def observe(self, params: Params, d: dict, st: State) -> dict:
+        """Frame data at step n: x_n, v_n = (v_{n-1/2} + v_{n+1/2}) / 2, bond status and
+        energies. The kinetic energy is the leapfrog's own, sum m v_{n-1/2}.v_{n+1/2} / 2,
+        with which the total energy of a linear system is conserved exactly."""
+        _, aux, v_half = self.step(params, d, st)
+        m = d["mass"][:, None]
+        ke = 0.5 * jnp.sum(m * st.v * v_half)
+        grav = -jnp.sum(m * st.x * params.gravity) if self.features.gravity else jnp.zeros((), st.x.dtype)
+        intact = st.intact
+        return {"time": st.t, "position": st.x, "velocity": 0.5 * (st.v + v_half), "bond_intact": intact,
+                "kinetic": ke, "elastic": aux["elastic"], "gravity": grav, "dissipated": st.dissipated,
+                "boundary_work": st.boundary_work, "external_work": st.external_work,
+                "fracture": st.fracture}
+
+    def run(self, params: Params, state: State, n_steps: int) -> State:
+        """``n_steps`` leapfrog steps in one ``lax.scan``: a pure function of
+        (params, state), to jit, vmap or differentiate. Check
+        ``state.nbrs.did_buffer_overflow`` afterwards (the runner does)."""
+        d = self.derived(params)
+        body = lambda s, _: (self.step(params, d, s)[0], None)
+        return lax.scan(body, state, None, length=n_steps)[0]
+
+    def chunk(self, params: Params, state: State, n_frames: int, steps_per_frame: int,
+              steps_per_reaction: int):
+        """``n_frames`` blocks of ``steps_per_frame`` steps; a frame is observed at the
+        start of every block and the boundary reactions are averaged over every
+        ``steps_per_reaction`` steps. Returns (state, frames, reactions [k, B, 3])."""
+        d = self.derived(params)
+        n_sub = steps_per_frame // steps_per_reaction
+
+        def sample(s, _):
+            def one(carry, _):
+                s2, aux, _ = self.step(params, d, carry)
+                return s2, aux["reaction"]
+            s, r = lax.scan(one, s, None, length=steps_per_reaction)
+            return s, jnp.mean(r, axis=0)
+
+        def block(s, _):
+            frame = self.observe(params, d, s)
+            s, r = lax.scan(sample, s, None, length=n_sub)
+            return s, (frame, r)
+
+        state, (frames, reac) = lax.scan(block, state, None, length=n_frames)
+        return state, frames, reac.reshape((n_frames * n_sub,) + reac.shape[2:])
+
+
+def _start(model: Model, params: Params, st: State) -> State:
+    """v_{-1/2} = v_0 - dt/2 F(x_0, v_0) / m."""
+    d = model.derived(params)
+    _, aux, v_half = model.step(params, d, st)
+    # step() gave v_{+1/2} from v passed as v_{-1/2}; F_0 dt / m = v_half - v0
+    v_minus = st.v - 0.5 * (v_half - st.v)
+    return dataclasses.replace(st, v=v_minus)
+
+
+def _stack(items, fill):
+    return np.array(items, np.float64) if items else np.zeros(fill)
+
+
+def build(scene: Scene) -> Model:
+    """Validate ``scene`` and compile it to a :class:`Model` (host side, no tracing)."""
+    scene.validate()
+    run = scene.run
+    mats = scene.material_map()
+    mat_names = [m.name for m in scene.materials]
+    parts = {"position": [], "radius": [], "volume": [], "material": [], "body": [], "velocity": []}
+    for b_id, body in enumerate(scene.bodies):
+        p = body.particles(mats[body.material])
+        k = len(p["radius"])
+        for key in ("position", "radius", "volume"):
+            parts[key].append(p[key])
+        parts["material"].append(np.full(k, mat_names.index(body.material)))
+        parts["body"].append(np.full(k, b_id))
+        parts["velocity"].append(np.tile(np.asarray(body.velocity, np.float64), (k, 1)))
+    a = {k: np.concatenate(v) for k, v in parts.items()}
+    n = len(a["radius"])
+    mt = {
+        "density": [m.density for m in scene.materials],
+        "young": [m.young for m in scene.materials],
+        "e_prime": [m.e_prime for m in scene.materials],
+        "area_factor": [m.area_factor for m in scene.materials],
+        "contact_area_factor": [m.contact_area_factor for m in scene.materials],
+        "tensile_strength": [m.tensile_strength for m in scene.materials],
+        "damping_ratio": [m.damping_ratio for m in scene.materials],
+        "friction": [m.friction for m in scene.materials],
+        "viscosity_ratio": [m.friction_viscosity_ratio for m in scene.materials],
+        "alpha": [m.penetration_fraction for m in scene.materials],
+    }
+    mt = {k: np.asarray(v, np.float64) for k, v in mt.items()}
+    r_infl = np.array([m.r_infl for m in scene.materials])
+    bondable = np.array([0 < m.tensile_strength for m in scene.materials])
+    pairs, r_e = find_bonds(a["position"], a["radius"], a["body"], a["material"], r_infl,
+                            bondable, tol=run.bond_tolerance)
+    a["pairs"], a["r_e"] = pairs, r_e
+    B = scene.boundaries
+    neg = lambda v: -1.0 if v is None else float(v)
+    a["params"] = dict(
+        mt,
+        wall_young=_stack([b.young for b in B], (0,)),
+        wall_friction=_stack([b.friction for b in B], (0,)),
+        wall_damping=_stack([neg(b.damping_ratio) for b in B], (0,)),
+        wall_viscosity=_stack([neg(b.friction_viscosity_ratio) for b in B], (0,)),
+        wall_velocity=_stack([np.asarray(b.velocity, float) for b in B], (0, 3)),
+        wall_origin=_stack([np.asarray(b.point if isinstance(b, Plane) else b.center, float) for b in B], (0, 3)),
+        wall_shape=_stack([np.asarray(b.normal if isinstance(b, Plane) else b.half_size, float) for b in B], (0, 3)),
+        gravity=np.asarray(run.gravity, np.float64),
+        global_damping=np.float64(run.global_damping),
+        load_force=_stack([np.asarray(ld.force, float) for ld in scene.loads], (0, 3)),
+        dt=np.float64(0.0),
+    )
+    a["load_body"] = np.array([[b.name for b in scene.bodies].index(ld.body) for ld in scene.loads], int)
+    mass = mt["density"][a["material"]] * a["volume"]
+    any_damp = bool(np.any(mt["damping_ratio"] > 0))
+    feats = Features(
+        bonds=len(pairs) > 0,
+        contacts=n > 1,
+        pair_damping=any_damp,
+        pair_friction=bool(np.any(mt["friction"] > 0)),
+        wall_damping=tuple(any_damp if b.damping_ratio is None else b.damping_ratio > 0 for b in B),
+        wall_friction=tuple(b.friction > 0 for b in B),
+        gravity=bool(np.any(np.asarray(run.gravity) != 0)),
+        loads=len(scene.loads) > 0,
+        global_damping=run.global_damping > 0,
+    )
+    walls = [{"young": b.young, "damping_ratio": b.damping_ratio, "friction": b.friction,
+              "viscosity_ratio": b.friction_viscosity_ratio} for b in B]
+    info = stable_dt(mass, a["radius"], a["material"], pairs, r_e, mt, walls,
+                     contact_coordination=run.contact_coordination,
+                     global_damping=run.global_damping, contacts=feats.contacts)
+    limit = info["limit"]
+    if run.dt is None:
+        if not math.isfinite(limit):
+            raise SceneError("run.dt", None, "a time step: this scene has no stiffness to estimate one from")
+        dt = run.dt_safety * limit
+    else:
+        dt = float(run.dt)
+        if dt > limit and not run.force_dt:
+            raise SceneError("run.dt", dt, f"at most the estimated stability limit {limit:.4g} s "
+                             f"(limited by {info['limited_by']}); set run.force_dt = true to run anyway")
+    a["params"]["dt"] = np.float64(dt)
+    lo = np.min(a["position"], axis=0)
+    hi = np.max(a["position"], axis=0)
+    rmax, rmin = float(np.max(a["radius"])), float(np.min(a["radius"]))
+    skin = run.neighbor_skin if run.neighbor_skin is not None else rmin
+    cl = ContactList(2 * rmax, skin, lo, hi, run.neighbor_capacity_multiplier) if feats.contacts else None
+    return Model(scene, a, feats, cl, info, dt)

@@ -1,0 +1,116 @@
+"""The pair force potential of Brighenti, Carpinteri & Corbari (2015), Eqs. 3-4.
+
+A pair (i, j) is a bar of cross-section A and modulus E' between the two centres.
+With r the centre distance and r_e the reference (equilibrium) distance, Eq. 3 gives
+the large-displacement strain
+
+    u = (r - r_e) / r_e,        eps = u + u**2 / 2,
+
+and the force along the line of centres, positive in tension, F = A E' eps. The
+potential whose derivative is that force (Eq. 4, written on r, see MODEL.md) is
+
+    Phi_el(r) = A E' r_e (u**2 / 2 + u**3 / 6),       dPhi_el/dr = A E' eps.
+
+The no-penetration condition of Eq. 3 (E'(s) = c(s) E0, c -> inf as s -> 0) is a
+separate barrier energy on the effective distance s = r - r0, with r0 = r_ref - 2 delta
+the minimum allowed distance, delta = alpha * rbar the maximum co-penetration of each
+particle and r_ref = min(r_e, 2 rbar) the touching distance (Fig. 2). The barrier
+
+    Phi_b(s) = K_b (s_b - s)**2 / s      for s < s_b,   0 otherwise,
+
+starts at s_b = delta (half of the allowed co-penetration used up), is C1 there
+(value and slope vanish), and diverges as s -> 0. K_b = k_c s_b / 2 with
+k_c = A E' / (2 rbar) the stiffness of a touching contact, so the barrier doubles the
+pair stiffness where it starts. Below s_m = s_b / 100 the barrier continues linearly
+(constant, very large repulsion), so a particle that jumps past r0 in one time step
+is still pushed back rather than producing a NaN.
+
+All functions are elementwise on arrays and differentiable; force = -dPhi/dr holds
+exactly (tests check it by autodiff).
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+BARRIER_LINEAR_FRACTION = 1e-2  # s_m / s_b, where the barrier turns linear
+
+
+def bar_strain(r, r_e):
+    """Large-displacement bar strain of Eq. 3: eps = u + u^2/2, u = (r - r_e)/r_e."""
+    u = (r - r_e) / r_e
+    return u + 0.5 * u * u
+
+
+def bar_energy(r, r_e, ae):
+    """Elastic energy of the bar of Eq. 4, written on r: A E' r_e (u^2/2 + u^3/6).
+
+    ``ae`` is the product A_ij * E'. Its derivative in r is ``ae * bar_strain``.
+    """
+    u = (r - r_e) / r_e
+    return ae * r_e * (0.5 * u * u + u * u * u / 6.0)
+
+
+def _barrier_geometry(r, r_ref, rbar, alpha):
+    delta = alpha * rbar
+    s = r - r_ref + 2.0 * delta  # effective distance (Fig. 2c), s = 0 at r = r0
+    s_b = delta
+    return s, s_b
+
+
+def barrier_energy(r, r_ref, rbar, alpha, ae):
+    """No-penetration barrier energy (Eq. 3's c(s) -> inf as s -> 0), zero for s >= s_b."""
+    s, s_b = _barrier_geometry(r, r_ref, rbar, alpha)
+    k_b = 0.5 * s_b * ae / (2.0 * rbar)
+    s_m = BARRIER_LINEAR_FRACTION * s_b
+    s_c = jnp.maximum(s, s_m)
+    phi_c = k_b * (s_b - s_c) ** 2 / s_c
+    dphi_m = -k_b * (s_b * s_b - s_m * s_m) / (s_m * s_m)
+    phi = jnp.where(s < s_m, phi_c + dphi_m * (s - s_m), phi_c)
+    return jnp.where(s < s_b, phi, 0.0)
+
+
+def barrier_force(r, r_ref, rbar, alpha, ae):
+    """dPhi_b/dr of :func:`barrier_energy` (negative: the barrier repels)."""
+    s, s_b = _barrier_geometry(r, r_ref, rbar, alpha)
+    k_b = 0.5 * s_b * ae / (2.0 * rbar)
+    s_m = BARRIER_LINEAR_FRACTION * s_b
+    s_c = jnp.maximum(s, s_m)
+    d = -k_b * (s_b * s_b - s_c * s_c) / (s_c * s_c)
+    return jnp.where(s < s_b, d, 0.0)
+
+
+def bond_energy(r, r_e, rbar, alpha, ae):
+    """Energy of a bonded pair: the bar of Eq. 4 plus the no-penetration barrier."""
+    r_ref = jnp.minimum(r_e, 2.0 * rbar)
+    return bar_energy(r, r_e, ae) + barrier_energy(r, r_ref, rbar, alpha, ae)
+
+
+def bond_force(r, r_e, rbar, alpha, ae):
+    """dPhi/dr of :func:`bond_energy`; positive in tension (Eq. 3: F = A E' eps)."""
+    r_ref = jnp.minimum(r_e, 2.0 * rbar)
+    return ae * bar_strain(r, r_e) + barrier_force(r, r_ref, rbar, alpha, ae)
+
+
+def contact_energy(r, rbar, alpha, ae):
+    """Energy of an unbonded (granular) pair: the bar of Eq. 4 with r_e = 2 rbar,
+    active only in compression (r < 2 rbar), plus the barrier."""
+    r_e = 2.0 * rbar
+    el = jnp.where(r < r_e, bar_energy(r, r_e, ae), 0.0)
+    return el + barrier_energy(r, r_e, rbar, alpha, ae)
+
+
+def contact_force(r, rbar, alpha, ae):
+    """dPhi/dr of :func:`contact_energy`; never positive (compression only)."""
+    r_e = 2.0 * rbar
+    el = jnp.where(r < r_e, ae * bar_strain(r, r_e), 0.0)
+    return el + barrier_force(r, r_e, rbar, alpha, ae)
+
+
+def series_modulus(e1, e2):
+    """Modulus of a pair of two materials: the series value 2 E1 E2 / (E1 + E2)."""
+    return 2.0 * e1 * e2 / (e1 + e2)
+
+
+def reference_area(d_i, d_j):
+    """Reference bar cross-section A0_ij = pi (d_i + d_j)^2 / 8 (text after Eq. 4)."""
+    return jnp.pi * (d_i + d_j) ** 2 / 8.0

@@ -1,0 +1,376 @@
+"""The scene: materials, bodies of particles, rigid boundaries, loads and run settings.
+
+A scene is plain data (dataclasses of Python floats and NumPy arrays). It is validated
+before anything is compiled: every error names the field, the value and what was
+expected (:class:`jaxdem.errors.SceneError`). :mod:`jaxdem.config` reads and writes it
+as TOML. Units are SI throughout.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .errors import SceneError
+from .lattice import CELL_VOLUME, lattice_points
+
+# ---------------------------------------------------------------------------------
+# field checks shared by the dataclasses and the TOML reader
+
+def _num(path, v, *, lo=None, lo_open=False, hi=None, allow_inf=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise SceneError(path, v, "a number")
+    v = float(v)
+    if math.isnan(v) or (math.isinf(v) and not allow_inf):
+        raise SceneError(path, v, "a finite number")
+    if lo is not None and (v < lo or (lo_open and v == lo)):
+        raise SceneError(path, v, f"a number {'>' if lo_open else '>='} {lo:g}")
+    if hi is not None and v > hi:
+        raise SceneError(path, v, f"a number <= {hi:g}")
+    return v
+
+
+def _vec3(path, v, *, unit=False):
+    a = np.asarray(v, dtype=object) if not isinstance(v, np.ndarray) else v
+    if a.shape != (3,):
+        raise SceneError(path, v, "a list of 3 numbers")
+    out = np.array([_num(f"{path}[{k}]", x) for k, x in enumerate(a)], dtype=np.float64)
+    if unit:
+        n = np.linalg.norm(out)
+        if n == 0.0:
+            raise SceneError(path, v, "a non-zero vector")
+        out = out / n
+    return out
+
+
+def _choice(path, v, options):
+    if v not in options:
+        raise SceneError(path, v, "one of " + ", ".join(repr(o) for o in options))
+    return v
+
+
+def _name(path, v):
+    if not isinstance(v, str) or not v or not v.replace("_", "").replace("-", "").isalnum():
+        raise SceneError(path, v, "a non-empty name of letters, digits, '_' or '-'")
+    return v
+
+
+# ---------------------------------------------------------------------------------
+
+@dataclass
+class Material:
+    """A material of the particle model (MODEL.md, "Force potential", "Two regimes").
+
+    young: target Young's modulus E [Pa]; sets the bond critical strain f_t / E.
+    bar_modulus: E' of the bars of Eq. 3 [Pa]; defaults to ``young``.
+    area_factor: a(r_infl) of bonds, A_ij = a * pi (d_i + d_j)^2 / 8.
+    contact_area_factor: a of unbonded contacts (the paper's granular a ~ 1).
+    tensile_strength: f_t [Pa]; 0 makes no bonds (granular matter).
+    r_infl: influence radius in units of the particle radius R, the paper's
+        r_infl / (d/2); a bond joins two particles of one body whose initial distance
+        r_e <= r_infl * (R_i + R_j) / 2 * (1 + bond_tolerance) (a shell exactly at
+        r_infl is in).
+    damping_ratio: lambda_d of the pair dashpot (Eq. 10).
+    friction: mu_d of Eq. 5 (particle-particle).
+    friction_viscosity_ratio: eta of Eq. 5 as a fraction of the critical value,
+        eta = 2 * ratio * sqrt(m_eff k).
+    penetration_fraction: alpha, the maximum co-penetration delta = alpha * rbar.
+    """
+
+    name: str
+    density: float
+    young: float
+    bar_modulus: float | None = None
+    area_factor: float = 1.0
+    contact_area_factor: float = 1.0
+    tensile_strength: float = 0.0
+    r_infl: float = 2.0
+    damping_ratio: float = 0.0
+    friction: float = 0.0
+    friction_viscosity_ratio: float = 0.1
+    penetration_fraction: float = 0.25
+
+    def validate(self, path: str) -> None:
+        _name(f"{path}.name", self.name)
+        _num(f"{path}.density", self.density, lo=0, lo_open=True)
+        _num(f"{path}.young", self.young, lo=0, lo_open=True)
+        if self.bar_modulus is not None:
+            _num(f"{path}.bar_modulus", self.bar_modulus, lo=0, lo_open=True)
+        _num(f"{path}.area_factor", self.area_factor, lo=0, lo_open=True)
+        _num(f"{path}.contact_area_factor", self.contact_area_factor, lo=0, lo_open=True)
+        _num(f"{path}.tensile_strength", self.tensile_strength, lo=0, allow_inf=True)
+        _num(f"{path}.r_infl", self.r_infl, lo=2.0)
+        _num(f"{path}.damping_ratio", self.damping_ratio, lo=0, hi=0.99)
+        _num(f"{path}.friction", self.friction, lo=0)
+        _num(f"{path}.friction_viscosity_ratio", self.friction_viscosity_ratio, lo=0)
+        _num(f"{path}.penetration_fraction", self.penetration_fraction, lo=0, lo_open=True, hi=0.9)
+
+    @property
+    def e_prime(self) -> float:
+        return float(self.young if self.bar_modulus is None else self.bar_modulus)
+
+
+@dataclass
+class Body:
+    """A body made of particles of one material.
+
+    lattice: "cubic" or "fcc" fill the box [lo, hi] with spheres of ``radius``;
+        "explicit" takes ``positions`` (n, 3) and ``radii`` (n,) or one radius.
+    mass_model: "cell" gives each particle the mass of its lattice cell (compact
+        solids: the bulk density equals rho), "sphere" the mass of the sphere (grains);
+        "auto" is "cell" for a bonded lattice body and "sphere" otherwise.
+    velocity: initial velocity of every particle [m/s].
+    """
+
+    name: str
+    material: str
+    lattice: str = "cubic"
+    lo: Any = None
+    hi: Any = None
+    radius: float | None = None
+    positions: Any = None
+    radii: Any = None
+    velocity: Any = (0.0, 0.0, 0.0)
+    mass_model: str = "auto"
+
+    def validate(self, path: str, materials: dict[str, Material]) -> None:
+        _name(f"{path}.name", self.name)
+        if self.material not in materials:
+            raise SceneError(f"{path}.material", self.material,
+                             "the name of a material in the scene: " + ", ".join(sorted(materials)))
+        _choice(f"{path}.lattice", self.lattice, ("cubic", "fcc", "explicit"))
+        _choice(f"{path}.mass_model", self.mass_model, ("auto", "cell", "sphere"))
+        _vec3(f"{path}.velocity", self.velocity)
+        if self.lattice == "explicit":
+            if self.positions is None:
+                raise SceneError(f"{path}.positions", None, "an (n, 3) array of particle centres")
+            pos = np.asarray(self.positions, dtype=np.float64)
+            if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] == 0:
+                raise SceneError(f"{path}.positions", self.positions, "a non-empty (n, 3) array")
+            bad = np.argwhere(~np.isfinite(pos))
+            if len(bad):
+                i, k = bad[0]
+                raise SceneError(f"{path}.positions[{i}][{k}]", pos[i, k], "a finite number")
+            rad = self.radii if self.radii is not None else self.radius
+            if rad is None:
+                raise SceneError(f"{path}.radii", None, "a radius or an (n,) array of radii")
+            rad = np.broadcast_to(np.asarray(rad, dtype=np.float64), (pos.shape[0],)) \
+                if np.ndim(rad) == 0 else np.asarray(rad, dtype=np.float64)
+            if rad.shape != (pos.shape[0],):
+                raise SceneError(f"{path}.radii", self.radii, f"{pos.shape[0]} radii, one per particle")
+            for i, r in enumerate(rad):
+                if not (np.isfinite(r) and r > 0):
+                    raise SceneError(f"{path}.radii[{i}]", float(r), "a finite radius > 0")
+        else:
+            _num(f"{path}.radius", self.radius, lo=0, lo_open=True)
+            lo, hi = _vec3(f"{path}.lo", self.lo), _vec3(f"{path}.hi", self.hi)
+            for k in range(3):
+                if hi[k] - lo[k] < 2 * self.radius * (1 - 1e-9):
+                    raise SceneError(f"{path}.hi[{k}]", float(hi[k]),
+                                     f"at least lo[{k}] + 2*radius = {lo[k] + 2 * self.radius:g} "
+                                     "so that the region holds one particle")
+
+    def particles(self, material: Material) -> dict[str, np.ndarray]:
+        """Centres, radii and mass volumes of this body's particles."""
+        if self.lattice == "explicit":
+            pos = np.asarray(self.positions, dtype=np.float64)
+            rad = self.radii if self.radii is not None else self.radius
+            rad = np.broadcast_to(np.asarray(rad, dtype=np.float64), (len(pos),)).copy()
+        else:
+            pos = lattice_points(self.lattice, self.lo, self.hi, 2.0 * self.radius)
+            rad = np.full(len(pos), float(self.radius))
+        model = self.mass_model
+        if model == "auto":
+            bonded = material.tensile_strength > 0 and self.lattice != "explicit"
+            model = "cell" if bonded else "sphere"
+        if model == "cell":
+            if self.lattice == "explicit":
+                raise SceneError("body.mass_model", "cell", "'sphere' for an explicit body (it has no lattice cell)")
+            vol = CELL_VOLUME[self.lattice] * (2.0 * rad) ** 3
+        else:
+            vol = np.pi * (2.0 * rad) ** 3 / 6.0
+        return {"position": pos, "radius": rad, "volume": vol}
+
+
+def _boundary_common(b, path):
+    _name(f"{path}.name", b.name)
+    _num(f"{path}.young", b.young, lo=0, lo_open=True)
+    _num(f"{path}.friction", b.friction, lo=0)
+    if b.damping_ratio is not None:
+        _num(f"{path}.damping_ratio", b.damping_ratio, lo=0, hi=0.99)
+    if b.friction_viscosity_ratio is not None:
+        _num(f"{path}.friction_viscosity_ratio", b.friction_viscosity_ratio, lo=0)
+    _vec3(f"{path}.velocity", b.velocity)
+
+
+@dataclass
+class Plane:
+    """An infinite rigid plane through ``point`` with unit ``normal`` pointing to the
+    side where the particles are; it moves with constant ``velocity``.
+
+    young: E of the plane, combined with the particle's E' in series.
+    friction: particle-plane mu_d of Eq. 5. damping_ratio, friction_viscosity_ratio:
+    the pair values for particle-plane contacts (default: the particle material's).
+    """
+
+    name: str
+    point: Any
+    normal: Any
+    young: float
+    friction: float = 0.0
+    damping_ratio: float | None = None
+    friction_viscosity_ratio: float | None = None
+    velocity: Any = (0.0, 0.0, 0.0)
+    kind = "plane"
+
+    def validate(self, path):
+        _boundary_common(self, path)
+        _vec3(f"{path}.point", self.point)
+        _vec3(f"{path}.normal", self.normal, unit=True)
+
+
+@dataclass
+class Box:
+    """A finite rigid axis-aligned box (a plate, a blade, a support) centred at
+    ``center`` with half edge lengths ``half_size``; particles stay outside it."""
+
+    name: str
+    center: Any
+    half_size: Any
+    young: float
+    friction: float = 0.0
+    damping_ratio: float | None = None
+    friction_viscosity_ratio: float | None = None
+    velocity: Any = (0.0, 0.0, 0.0)
+    kind = "box"
+
+    def validate(self, path):
+        _boundary_common(self, path)
+        _vec3(f"{path}.center", self.center)
+        h = _vec3(f"{path}.half_size", self.half_size)
+        for k in range(3):
+            if h[k] <= 0:
+                raise SceneError(f"{path}.half_size[{k}]", float(h[k]), "a half edge length > 0")
+
+
+@dataclass
+class Load:
+    """A prescribed constant force [N] on a body, shared among its particles in
+    proportion to their mass (a uniform acceleration of the body)."""
+
+    body: str
+    force: Any
+
+    def validate(self, path, bodies):
+        if self.body not in bodies:
+            raise SceneError(f"{path}.body", self.body, "the name of a body: " + ", ".join(bodies))
+        _vec3(f"{path}.force", self.force)
+
+
+@dataclass
+class Run:
+    """Run settings.
+
+    t_end: simulated time [s]. dt: time step [s], or None for dt_safety x the
+    estimated stability limit; a dt above the limit is refused unless force_dt.
+    frame_interval / reaction_interval: output spacing [s] of particle frames and of
+    boundary reactions (default: 50 frames per run, 10 reaction samples per frame).
+    global_damping: gamma [1/s] of an extra viscous force -gamma m v (quasi-static runs).
+    contact_coordination: number of contacts per particle assumed by the time-step
+    estimate. neighbor_skin: skin of the contact neighbour list [m] (default R_min);
+    neighbor_capacity_multiplier: room allocated in the list per pair found.
+    bond_tolerance: relative tolerance of the influence-radius test.
+    chunk_steps: steps per compiled chunk between overflow checks and file writes.
+    """
+
+    t_end: float = 0.01
+    dt: float | None = None
+    dt_safety: float = 0.5
+    force_dt: bool = False
+    frame_interval: float | None = None
+    reaction_interval: float | None = None
+    gravity: Any = (0.0, 0.0, 0.0)
+    global_damping: float = 0.0
+    contact_coordination: int = 6
+    neighbor_skin: float | None = None
+    neighbor_capacity_multiplier: float = 1.25
+    bond_tolerance: float = 1e-6
+    chunk_steps: int = 2000
+    precision: str = "float32"
+
+    def validate(self, path="run"):
+        _num(f"{path}.t_end", self.t_end, lo=0, lo_open=True)
+        if self.dt is not None:
+            _num(f"{path}.dt", self.dt, lo=0, lo_open=True)
+        _num(f"{path}.dt_safety", self.dt_safety, lo=0, lo_open=True, hi=1.0)
+        if not isinstance(self.force_dt, bool):
+            raise SceneError(f"{path}.force_dt", self.force_dt, "true or false")
+        for k in ("frame_interval", "reaction_interval", "neighbor_skin"):
+            if getattr(self, k) is not None:
+                _num(f"{path}.{k}", getattr(self, k), lo=0, lo_open=True)
+        _vec3(f"{path}.gravity", self.gravity)
+        _num(f"{path}.global_damping", self.global_damping, lo=0)
+        _num(f"{path}.neighbor_capacity_multiplier", self.neighbor_capacity_multiplier, lo=1.0)
+        for k, lo in (("contact_coordination", 0), ("chunk_steps", 1)):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise SceneError(f"{path}.{k}", v, f"an integer >= {lo}")
+        _num(f"{path}.bond_tolerance", self.bond_tolerance, lo=0, hi=0.1)
+        _choice(f"{path}.precision", self.precision, ("float32", "float64"))
+
+
+@dataclass
+class Scene:
+    """Everything a run needs. Build it in Python or read it with
+    :func:`jaxdem.config.load_scene`."""
+
+    materials: list[Material]
+    bodies: list[Body]
+    boundaries: list = field(default_factory=list)
+    loads: list[Load] = field(default_factory=list)
+    run: Run = field(default_factory=Run)
+    name: str = "scene"
+
+    def material_map(self) -> dict[str, Material]:
+        return {m.name: m for m in self.materials}
+
+    def validate(self) -> None:
+        """Check every field; raise :class:`SceneError` on the first bad one."""
+        if not isinstance(self.materials, list) or not self.materials:
+            raise SceneError("materials", self.materials, "at least one material")
+        if not isinstance(self.bodies, list) or not self.bodies:
+            raise SceneError("bodies", self.bodies, "at least one body")
+        seen = set()
+        for k, m in enumerate(self.materials):
+            m.validate(f"materials.{getattr(m, 'name', k)}")
+            if m.name in seen:
+                raise SceneError(f"materials.{m.name}.name", m.name, "a name used once")
+            seen.add(m.name)
+        mats = self.material_map()
+        names = set()
+        for k, b in enumerate(self.bodies):
+            b.validate(f"bodies[{k}]", mats)
+            for other in (names,):
+                if b.name in other:
+                    raise SceneError(f"bodies[{k}].name", b.name, "a name used once")
+            names.add(b.name)
+        for k, b in enumerate(self.boundaries):
+            if not isinstance(b, (Plane, Box)):
+                raise SceneError(f"boundaries[{k}]", b, "a Plane or a Box")
+            b.validate(f"boundaries[{k}]")
+            if b.name in names:
+                raise SceneError(f"boundaries[{k}].name", b.name, "a name used once (bodies and boundaries share names)")
+            names.add(b.name)
+        body_names = [b.name for b in self.bodies]
+        for k, ld in enumerate(self.loads):
+            ld.validate(f"loads[{k}]", body_names)
+        self.run.validate()
+        for k, b in enumerate(self.bodies):
+            if len(b.particles(mats[b.material])["radius"]) == 0:
+                raise SceneError(f"bodies[{k}]", b.name, "a body with at least one particle")
+
+    def replace(self, **kw) -> "Scene":
+        return dataclasses.replace(self, **kw)

@@ -1,0 +1,86 @@
+"""Stable time step of the explicit leapfrog (Eq. 11).
+
+The paper bounds the step by dt = alpha * sqrt(m / K) over the stiffest particle.
+jaxdem bounds the largest eigenvalue of M^-1 K of the linearised scene with the
+Gershgorin theorem applied to the symmetrised M^-1/2 K M^-1/2, row i:
+
+    lambda_i = sum_bonds k_ij (1/m_i + 1/sqrt(m_i m_j))              (bonds)
+             + z_i k_c,i * 2 / m_i                                    (contacts)
+             + sum_walls k_w,i / m_i                                  (boundaries)
+
+with k = A E' / r_e. Unbonded contacts are not known in advance: each particle is
+assumed to carry z_i = max(0, z - b_i) of them (z = run.contact_coordination, b_i its
+bonds at touching distance, which broken bonds turn into contacts), each of the
+stiffest kind it can form. The undamped limit 2 / sqrt(max lambda_i) is reduced by
+the dashpot, dt_c = (2 / omega)(sqrt(1 + zeta^2) - zeta) with zeta the largest damping
+ratio, and bounded by the viscous terms (Eq. 5's eta and global damping) that need
+dt < 2 / max_i(sum eta / m_i). The barrier stiffens a pair only at large
+co-penetration and is not part of the estimate.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def series(e1, e2):
+    return 2.0 * e1 * e2 / (e1 + e2)
+
+
+def stable_dt(mass, radius, material, pairs, r_e, mat_table, walls, *,
+              contact_coordination: int, global_damping: float, contacts: bool) -> dict:
+    """Critical time step [s] of a scene and what limits it.
+
+    ``mat_table`` holds per-material arrays (e_prime, area_factor,
+    contact_area_factor, damping_ratio, friction, viscosity_ratio); ``walls`` is a
+    list of dicts with young, damping_ratio, viscosity_ratio, friction (None: the
+    material's value).
+    """
+    m = np.asarray(mass, np.float64)
+    R = np.asarray(radius, np.float64)
+    mat = np.asarray(material)
+    ep = np.asarray(mat_table["e_prime"], np.float64)
+    n = len(m)
+    lam = np.zeros(n)
+    zeta = float(np.max(mat_table["damping_ratio"]))
+    visc = np.zeros(n)
+    if len(pairs):
+        i, j = pairs[:, 0], pairs[:, 1]
+        a = np.minimum(mat_table["area_factor"][mat[i]], mat_table["area_factor"][mat[j]])
+        k = a * np.pi * (2 * R[i] + 2 * R[j]) ** 2 / 8 * series(ep[mat[i]], ep[mat[j]]) / r_e
+        g = 1.0 / np.sqrt(m[i] * m[j])
+        np.add.at(lam, i, k * (1 / m[i] + g))
+        np.add.at(lam, j, k * (1 / m[j] + g))
+        touching = r_e <= (R[i] + R[j]) * (1 + 1e-6)
+        nb = np.bincount(np.concatenate([i[touching], j[touching]]), minlength=n)
+    else:
+        nb = np.zeros(n, int)
+    ac = np.asarray(mat_table["contact_area_factor"], np.float64)
+    area = np.pi * (4 * R) ** 2 / 8  # A0 of a pair of equal spheres
+    if contacts and n > 1:
+        emax = np.max(series(ep[mat][:, None], ep[None, :]), axis=1)
+        kc = np.max(ac) * area * emax / (2 * R)
+        z = np.maximum(contact_coordination - nb, 0)
+        lam += z * kc * 2 / m
+        fric = mat_table["friction"][mat] > 0
+        eta = 2 * mat_table["viscosity_ratio"][mat] * np.sqrt(0.5 * m * kc)
+        visc += np.where(fric, z * eta * 2 / m, 0.0)
+    for w in walls:
+        kw = ac[mat] * area * series(ep[mat], w["young"]) / R
+        lam += kw / m
+        if w["damping_ratio"] is not None:
+            zeta = max(zeta, w["damping_ratio"])
+        if w["friction"] > 0:
+            zt = mat_table["viscosity_ratio"][mat] if w["viscosity_ratio"] is None else w["viscosity_ratio"]
+            visc += 2 * zt * np.sqrt(m * kw) / m
+    out = {"elastic": np.inf, "viscous": np.inf, "global_damping": np.inf}
+    if np.max(lam) > 0:
+        out["elastic"] = 2.0 / np.sqrt(np.max(lam)) * (np.sqrt(1 + zeta**2) - zeta)
+    if np.max(visc) > 0:
+        out["viscous"] = 2.0 / np.max(visc)
+    if global_damping > 0:
+        out["global_damping"] = 2.0 / global_damping
+    limit = min(out.values())
+    out["limit"] = limit
+    out["limited_by"] = min((v, k) for k, v in out.items() if k != "limit")[1]
+    out["particle"] = int(np.argmax(lam)) if np.max(lam) > 0 else 0
+    return out
