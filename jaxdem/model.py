@@ -142,13 +142,20 @@ class Model:
         f = lambda v: jnp.asarray(np.asarray(v, np.float64), self.dtype)
         return Params(**{k: f(v) for k, v in self.a["params"].items()})
 
-    def init_state(self, params: Params, nbrs=None) -> State:
-        """State at step 0: x_0 and v_{-1/2} = v_0 - dt/2 F_0 / m (leapfrog start)."""
+    def init_state(self, params: Params, nbrs=None, *, position=None, velocity=None,
+                   neighbor_capacity: int | None = None) -> State:
+        """State at step 0: x_0 and v_{-1/2} = v_0 - dt/2 F_0 / m (leapfrog start).
+
+        ``position`` / ``velocity`` (N, 3) replace the scene's initial values (the bond
+        list stays the one made from the scene's configuration); ``nbrs`` reuses an
+        allocated neighbour list, which makes this function traceable;
+        ``neighbor_capacity`` sets the room (pairs) of a newly allocated one."""
         self._check_precision()
-        x = jnp.asarray(self.a["position"], self.dtype)
-        v0 = jnp.asarray(self.a["velocity"], self.dtype)
+        x = jnp.asarray(self.a["position"] if position is None else position, self.dtype)
+        v0 = jnp.asarray(self.a["velocity"] if velocity is None else velocity, self.dtype)
         if nbrs is None:
-            nbrs = self.contact_list.allocate(x) if self.features.contacts else None
+            nbrs = self.contact_list.allocate(x, capacity=neighbor_capacity) \
+                if self.features.contacts else None
         zero = jnp.zeros((), self.dtype)
         st = State(x=x, v=v0, t=zero, step=jnp.zeros((), jnp.int32),
                    intact=jnp.ones(self.n_bonds, bool), dissipated=zero, boundary_work=zero,

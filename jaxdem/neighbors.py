@@ -7,13 +7,25 @@ more room and redoes the chunk (:mod:`jaxdem.runner`).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 import jax.numpy as jnp
+from jax import lax
 from jax_md import partition, space
+
+
+def canonical(idx, n):
+    """Pairs as (min, max), sorted by (i, j), padding (n) last: the same pair set gives
+    the same list whatever the capacity, so forces are summed in the same order."""
+    a, b = jnp.minimum(idx[0], idx[1]), jnp.maximum(idx[0], idx[1])
+    pad = a >= n
+    a, b = jnp.where(pad, n, a), jnp.where(pad, n, b)
+    order = jnp.lexsort((b, a))
+    return jnp.stack([a[order], b[order]])
 
 
 class ContactList:
@@ -34,12 +46,28 @@ class ContactList:
             capacity_multiplier=self.capacity_multiplier,
             format=partition.NeighborListFormat.OrderedSparse)
 
-    def allocate(self, x, extra_capacity: int = 0):
-        return self._fn.allocate(jnp.asarray(x) - jnp.asarray(self.origin, x.dtype),
-                                 extra_capacity=int(extra_capacity))
+    def allocate(self, x, extra_capacity: int = 0, capacity: int | None = None):
+        """A list at positions ``x``: room for capacity_multiplier x the pairs found
+        (plus N x ``extra_capacity``, jax-md's unit), or exactly ``capacity`` pairs
+        (never fewer than found) when that is given."""
+        x = jnp.asarray(x)
+        n = len(x)
+        nb = self._fn.allocate(x - jnp.asarray(self.origin, x.dtype), extra_capacity=int(extra_capacity))
+        idx = canonical(nb.idx, n)
+        if capacity is not None:
+            found = int(jnp.sum(idx[0] < n))
+            cap = min(max(int(capacity), found), n * (n - 1) // 2)
+            have = idx.shape[1]
+            idx = idx[:, :cap] if cap <= have else jnp.pad(idx, ((0, 0), (0, cap - have)), constant_values=n)
+            return dataclasses.replace(nb, idx=idx, max_occupancy=cap)
+        return dataclasses.replace(nb, idx=idx)
 
     def update(self, x, nbrs):
-        return nbrs.update(x - jnp.asarray(self.origin, x.dtype))
+        """Update inside jit; a rebuilt list is put in canonical order."""
+        new = nbrs.update(x - jnp.asarray(self.origin, x.dtype))
+        rebuilt = jnp.any(new.reference_position != nbrs.reference_position)
+        idx = lax.cond(rebuilt, lambda i: canonical(i, len(x)), lambda i: i, new.idx)
+        return dataclasses.replace(new, idx=idx)
 
     def count_pairs(self, x) -> int:
         """Exact number of pairs within cutoff + skin (k-d tree, host side)."""
@@ -48,11 +76,17 @@ class ContactList:
             return 0
         return len(cKDTree(x).query_pairs(self.cutoff + self.skin, output_type="ndarray"))
 
-    def grow(self, x_saved, x_failed, old_capacity: int, growth: float = 1.5):
-        """A list at ``x_saved`` with room for growth x the pairs seen at either state."""
-        need = max(self.count_pairs(x_saved), self.count_pairs(x_failed), int(old_capacity) + 1)
-        target = int(math.ceil(growth * need)) + 1
-        n = len(x_saved)
-        have = int(self.count_pairs(x_saved) * self.capacity_multiplier)
-        extra = max(1, math.ceil((target - have) / max(n, 1)))
-        return self.allocate(jnp.asarray(x_saved), extra_capacity=extra)
+    def grow(self, nbrs_saved, x_failed, growth: float = 1.5):
+        """A larger list to redo a chunk that overflowed.
+
+        It is built at the saved list's reference positions, so the redone chunk sees
+        the same pairs, in the same order, and rebuilds at the same steps as a run
+        that had room from the start; its room is growth x the pairs found at either
+        end of the failed chunk, and more than before."""
+        x_ref = np.asarray(nbrs_saved.reference_position) + self.origin
+        old = int(nbrs_saved.idx.shape[1])
+        need = max(self.count_pairs(x_ref), self.count_pairs(x_failed), old + 1)
+        cap = int(math.ceil(growth * need)) + 1
+        # extra_capacity = 1 also gives the cell list more room per cell
+        return self.allocate(jnp.asarray(x_ref, nbrs_saved.reference_position.dtype),
+                             extra_capacity=1, capacity=cap)

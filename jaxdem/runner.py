@@ -60,7 +60,8 @@ def _plan(model: Model) -> dict:
 
 
 def simulate(scene: Scene, out: str | Path | None = None, *, precision: str | None = None,
-             progress: bool | None = None, params=None, max_reallocations: int = 20) -> Result:
+             progress: bool | None = None, params=None, max_reallocations: int = 20,
+             neighbor_capacity: int | None = None) -> Result:
     """Run ``scene`` to ``scene.run.t_end``.
 
     Frames are recorded every ``run.frame_interval`` and boundary reactions every
@@ -69,21 +70,26 @@ def simulate(scene: Scene, out: str | Path | None = None, *, precision: str | No
     the contact neighbour list is checked for overflow; on overflow it is reallocated
     with more room and the chunk is redone from its saved start, so no interaction is
     dropped. ``params`` (a :class:`~jaxdem.model.Params`) replaces the scene's
-    parameters; ``precision`` overrides ``run.precision``.
+    parameters; ``precision`` overrides ``run.precision``; ``neighbor_capacity`` sets
+    the initial room of the contact list in pairs (default: capacity_multiplier x the
+    pairs found at the start, and at least one per particle).
     """
     if precision is not None:
         scene = dataclasses.replace(scene, run=dataclasses.replace(scene.run, precision=precision))
     scene.validate()
     with jax.enable_x64(scene.run.precision == "float64"):
         model = build(scene)
-        return _simulate(model, out, progress, params, max_reallocations)
+        return _simulate(model, out, progress, params, max_reallocations, neighbor_capacity)
 
 
-def _simulate(model: Model, out, progress, params, max_reallocations) -> Result:
+def _simulate(model: Model, out, progress, params, max_reallocations, capacity) -> Result:
     t0 = time.perf_counter()
     plan = _plan(model)
     params = model.params() if params is None else params
-    state = model.init_state(params)
+    if capacity is None and model.features.contacts:
+        capacity = max(model.n, int(model.contact_list.count_pairs(model.a["position"])
+                                    * model.contact_list.capacity_multiplier))
+    state = model.init_state(params, neighbor_capacity=capacity)
     chunk_fn = jax.jit(model.chunk, static_argnums=(2, 3, 4))
     observe_fn = jax.jit(lambda p, s: model.observe(p, model.derived(p), s))
     writer = None
@@ -109,8 +115,7 @@ def _simulate(model: Model, out, progress, params, max_reallocations) -> Result:
                 if reallocs > max_reallocations:
                     raise SimulationError(f"the contact list overflowed {reallocs} times; "
                                           "the particles may have exploded (check run.dt)")
-                cap = int(state.nbrs.idx.shape[1])
-                nbrs = model.contact_list.grow(np.asarray(state.x), np.asarray(new_state.x), cap)
+                nbrs = model.contact_list.grow(state.nbrs, np.asarray(new_state.x))
                 state = dataclasses.replace(state, nbrs=nbrs)
                 continue
             frames = jax.tree_util.tree_map(np.asarray, frames)

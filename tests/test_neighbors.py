@@ -1,0 +1,81 @@
+"""Contact neighbour lists (jax-md OrderedSparse) against an O(N^2) brute force, and
+the overflow handling of the runner.
+
+References: brute-force all-pairs sums of the contact law (jaxdem.potential) in NumPy
+order; a run with ample capacity as the reference of a run started tiny."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+import jax.numpy as jnp
+
+import jaxdem as jd
+from jaxdem import potential as P
+
+
+def random_grains(n=300, seed=1, box=0.08):
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(0, box, size=(n, 3))
+    rad = rng.uniform(0.004, 0.006, size=n)
+    mat = jd.Material("g", density=2500.0, young=1e7)
+    body = jd.Body("g", "g", lattice="explicit", positions=pos, radii=rad)
+    return jd.Scene([mat], [body], run=jd.Run(precision="float64", dt=1e-6)), pos, rad
+
+
+def test_contacts_equal_brute_force(x64):
+    sc, pos, rad = random_grains()
+    model = jd.build(sc)
+    p = model.params()
+    st = model.init_state(p)
+    F, aux = model.forces(p, model.derived(p), st.x, jnp.zeros_like(st.x), 0.0, st.intact, st.nbrs)
+    # brute force over all N(N-1)/2 pairs
+    i, j = np.triu_indices(len(pos), 1)
+    dx = pos[i] - pos[j]
+    r = np.linalg.norm(dx, axis=1)
+    rbar = 0.5 * (rad[i] + rad[j])
+    ae = np.asarray(P.reference_area(2 * rad[i], 2 * rad[j])) * 1e7
+    f = -np.asarray(P.contact_force(jnp.asarray(r), jnp.asarray(rbar), 0.25, jnp.asarray(ae)))
+    fv = np.where(r[:, None] < 2 * rbar[:, None], f[:, None] * dx / r[:, None], 0.0)
+    F_ref = np.zeros_like(pos)
+    np.add.at(F_ref, i, fv)
+    np.add.at(F_ref, j, -fv)
+    n_contacts = np.count_nonzero(r < 2 * rbar)
+    assert n_contacts > 100
+    scale = np.abs(F_ref).max()
+    np.testing.assert_allclose(np.asarray(F), F_ref, rtol=0, atol=1e-12 * scale)
+    e_ref = np.sum(np.asarray(P.contact_energy(jnp.asarray(r), jnp.asarray(rbar), 0.25, jnp.asarray(ae))))
+    assert float(aux["elastic"]) == pytest.approx(e_ref, rel=1e-12)
+    # the list holds exactly the pairs within cutoff + skin
+    idx = np.asarray(st.nbrs.idx)
+    listed = {tuple(sorted(p)) for p in idx.T if p[0] < len(pos)}
+    cut = model.contact_list.cutoff + model.contact_list.skin
+    assert listed == {(a, b) for a, b, rr in zip(i, j, r) if rr < cut}
+
+
+def falling_column():
+    # a 3 x 3 x 6 lattice of grains 1.5 diameters apart falls onto the floor and stacks:
+    # no pair is in the list at the start, about 2N at the end. Symmetric and
+    # frictionless, so round-off is not amplified chaotically.
+    g = np.stack(np.meshgrid(np.arange(3), np.arange(3), np.arange(6), indexing="ij"), -1).reshape(-1, 3)
+    pos = (g + 0.5) * 0.015 + np.array([0, 0, 0.002])
+    mat = jd.Material("g", density=2500.0, young=1e6, damping_ratio=0.3)
+    body = jd.Body("column", "g", lattice="explicit", positions=pos, radius=0.005)
+    floor = jd.Plane("floor", point=(0, 0, 0), normal=(0, 0, 1), young=1e7)
+    run = jd.Run(t_end=0.15, frame_interval=0.01, precision="float64", gravity=(0, 0, -9.81),
+                 chunk_steps=200, neighbor_skin=0.002)
+    return jd.Scene([mat], [body], [floor], run=run)
+
+
+def test_tiny_capacity_gives_the_ample_trajectory():
+    tiny = jd.simulate(falling_column(), neighbor_capacity=0)
+    ample = jd.simulate(falling_column(), neighbor_capacity=2000)
+    # the ample run may still grow its cell list once as the column packs
+    assert tiny.reallocations >= ample.reallocations + 2
+    x_t, x_a = tiny.frames["position"], ample.frames["position"]
+    # the column has landed and stacked: contacts everywhere at the end
+    r = np.linalg.norm(x_a[-1][:, None] - x_a[-1][None], axis=-1)
+    assert np.count_nonzero(np.triu(r < 0.01, 1)) > 40
+    # same trajectory: the redone chunks see the same pairs; XLA may compile lists of
+    # different length with different fused arithmetic (1 ulp), hence 1e-12 m, not 0
+    np.testing.assert_allclose(x_t, x_a, rtol=0, atol=1e-12)
