@@ -232,7 +232,7 @@ class Model:
         aux = {}
         scatter = lambda F, i, j, f: F.at[i].add(f, mode="drop").at[j].add(-f, mode="drop")
         if ft.contacts:
-            with jax.named_scope("contacts"):
+            with jax.named_scope("contact_forces"):
                 i, j = nbrs.idx[0], nbrs.idx[1]
                 mask = i < n
                 ic, jc = jnp.where(mask, i, 0), jnp.where(mask, j, 0)
@@ -241,7 +241,7 @@ class Model:
                 elastic += jnp.sum(e)
                 p_diss += jnp.sum(pd)
         if ft.bonds:
-            with jax.named_scope("bonds"):
+            with jax.named_scope("bond_forces"):
                 b = d["bond"]
                 i, j = b["i"], b["j"]
                 on = jnp.ones(i.shape, bool)

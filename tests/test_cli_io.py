@@ -1,0 +1,65 @@
+"""Scenes as TOML, --set overrides, the CLI and the HDF5 result layout."""
+import tomllib
+
+import h5py
+import numpy as np
+import pytest
+
+import jaxdem as jd
+from jaxdem.cli import main
+from jaxdem.config import apply_override, builtin_scenes, read_scene_dict, scene_from_dict
+
+
+def test_builtin_demo_and_toml_round_trip():
+    assert "demo" in builtin_scenes()
+    sc = jd.load_scene("demo")
+    again = scene_from_dict(tomllib.loads(jd.scene_to_toml(sc)))
+    assert jd.scene_to_toml(again) == jd.scene_to_toml(sc)
+    assert [b.name for b in again.boundaries] == ["floor", "left", "right", "front", "back"]
+
+
+def test_overrides():
+    d = read_scene_dict("demo")
+    apply_override(d, "run.t_end=0.01")
+    apply_override(d, "materials.grain.young=2e7")
+    apply_override(d, "block.velocity=4")          # magnitude along the current direction
+    apply_override(d, "floor.friction=0.5")
+    sc = scene_from_dict(d)
+    assert sc.run.t_end == 0.01 and sc.material_map()["grain"].young == 2e7
+    assert np.allclose(sc.bodies[1].velocity, [0, 0, -4.0])
+    assert sc.boundaries[0].friction == 0.5
+    with pytest.raises(jd.SceneError) as e:
+        apply_override(d, "hammer.velocity=4")
+    assert "block" in str(e.value)
+
+
+def test_cli_run_writes_the_result_layout(tmp_path, capsys):
+    out = tmp_path / "demo.h5"
+    assert main(["run", "demo", "--set", "run.t_end=0.004", "--set", "run.frame_interval=0.001",
+                 "--out", str(out), "--quiet"]) == 0
+    assert "energy balance" in capsys.readouterr().out
+    with h5py.File(out) as f:
+        for k in ("jaxdem_version", "scene", "dt", "precision", "units", "format_version"):
+            assert k in f.attrs
+        assert f.attrs["units"] == "SI" and f.attrs["precision"] == "float32"
+        n = f["particles/radius"].shape[0]
+        for k in ("radius", "mass", "material", "body"):
+            assert f[f"particles/{k}"].shape == (n,)
+        nf = f["frames/time"].shape[0]
+        assert nf >= 5
+        assert f["frames/position"].shape == (nf, n, 3) == f["frames/velocity"].shape
+        nb = f["bonds/pairs"].shape[0]
+        assert nb > 0 and f["frames/bond_intact"].shape == (nf, nb)
+        for k in ("time", "kinetic", "elastic", "dissipated", "boundary_work"):
+            assert f[f"energy/{k}"].shape == (nf,)
+        t, F = f["boundaries/floor/time"][:], f["boundaries/floor/force"][:]
+        assert F.shape == (len(t), 3) and len(t) > nf
+        scene = scene_from_dict(tomllib.loads(f.attrs["scene"]))
+        assert scene.run.t_end == 0.004
+
+
+def test_cli_reports_bad_input_without_traceback(tmp_path, capsys):
+    assert main(["run", "demo", "--set", "run.dt=1.0", "--out", str(tmp_path / "x.h5")]) == 2
+    err = capsys.readouterr().err
+    assert "run.dt" in err and "Traceback" not in err
+    assert main(["run", "nosuchscene"]) == 2
