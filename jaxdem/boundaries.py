@@ -39,12 +39,13 @@ def box_distance(x, center, half_size):
 
 def wall_forces(h, n, dv, radius, ae, alpha, c_coef, eta_coef, mu, *, damping, friction):
     """Force of one boundary on every particle, its elastic energy and the
-    dissipative power. ``dv`` is the particle velocity relative to the boundary."""
+    dissipative part of the force. ``dv`` is the particle velocity relative to the
+    boundary."""
     h_use = jnp.where(h < radius, h, radius)
     p_el = -potential.contact_force(2.0 * h_use, radius, alpha, ae)
     energy = 0.5 * potential.contact_energy(2.0 * h_use, radius, alpha, ae)
     active = h < radius
     k = ae / radius
-    f, p_diss = normal_and_friction(p_el, active, k, dv, n, c_coef, eta_coef, mu,
+    f, f_diss = normal_and_friction(p_el, active, k, dv, n, c_coef, eta_coef, mu,
                                     damping=damping, friction=friction)
-    return f, jnp.where(active, energy, 0.0), p_diss
+    return f, jnp.where(active, energy, 0.0), f_diss

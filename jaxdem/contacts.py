@@ -34,7 +34,7 @@ def safe_norm(dx, mask=None):
 def normal_and_friction(p_el, active, k, dv, n, c_coef, eta_coef, mu, *, damping, friction):
     """Total contact force on i from the repulsive elastic magnitude ``p_el``.
 
-    Returns (force (.., 3), dissipative power (..)). ``c_coef`` and ``eta_coef`` are
+    Returns (force (.., 3), its dissipative part (.., 3): all but the elastic term). ``c_coef`` and ``eta_coef`` are
     2 lambda_d sqrt(m_eff) and 2 zeta_t sqrt(m_eff); multiplied by sqrt(k) they give
     the dashpot and the Eq. 5 viscosity. Only the terms switched on are traced.
     """
@@ -53,15 +53,13 @@ def normal_and_friction(p_el, active, k, dv, n, c_coef, eta_coef, mu, *, damping
             coulomb = mu * p / jnp.where(moving, ut_abs, 1.0)
             gain = jnp.where(moving, jnp.minimum(eta, coulomb), 0.0)
             f = f - jnp.where(active, gain, 0.0)[..., None] * ut
-    # dissipative power: work rate of the non-conservative part of the force
-    f_diss = f - jnp.where(active, p_el, 0.0)[..., None] * n
-    return f, -jnp.sum(f_diss * dv, axis=-1)
+    return f, f - jnp.where(active, p_el, 0.0)[..., None] * n
 
 
 def contact_pairs(dx, dv, rbar, ae, alpha, c_coef, eta_coef, mu, mask, *, damping, friction):
     """Granular contact (compression only) between unbonded particles.
 
-    Returns (force on i, energy, dissipative power), each zero where ``mask`` is False.
+    Returns (force on i, energy, dissipative part of the force), zero where ``mask`` is False.
     """
     r, ok = safe_norm(dx, mask)
     n = dx / jnp.where(ok, r, 1.0)[..., None]
@@ -70,27 +68,24 @@ def contact_pairs(dx, dv, rbar, ae, alpha, c_coef, eta_coef, mu, mask, *, dampin
     energy = jnp.where(ok, potential.contact_energy(r_use, rbar, alpha, ae), 0.0)
     active = ok & (r_use < 2.0 * rbar)
     k = ae / (2.0 * rbar)
-    f, p_diss = normal_and_friction(p_el, active, k, dv, n, c_coef, eta_coef, mu,
+    f, f_diss = normal_and_friction(p_el, active, k, dv, n, c_coef, eta_coef, mu,
                                     damping=damping, friction=friction)
-    return f, energy, p_diss
+    return f, energy, f_diss
 
 
 def bond_pairs(dx, dv, r_e, rbar, ae, alpha, c_coef, mask, *, damping):
     """Bonded pair: the potential of Eqs. 3-4 in tension and compression, plus the
     dashpot of Eq. 10 on the normal relative velocity. Returns (force on i, energy,
-    dissipative power)."""
+    dissipative part of the force)."""
     r, ok = safe_norm(dx, mask)
     n = dx / jnp.where(ok, r, 1.0)[..., None]
     r_use = jnp.where(ok, r, r_e)
     dphi = potential.bond_force(r_use, r_e, rbar, alpha, ae)
     energy = jnp.where(ok, potential.bond_energy(r_use, r_e, rbar, alpha, ae), 0.0)
-    fmag = -dphi
-    p_diss = jnp.zeros_like(fmag)
+    fmag = jnp.where(ok, -dphi, 0.0)
+    fd = jnp.zeros_like(fmag)
     if damping:
         with jax.named_scope("pair_damping"):
             vn = jnp.sum(dv * n, axis=-1)
-            fd = -c_coef * jnp.sqrt(ae / r_e) * vn
-            fmag = fmag + fd
-            p_diss = -jnp.where(ok, fd * vn, 0.0)
-    fmag = jnp.where(ok, fmag, 0.0)
-    return fmag[..., None] * n, energy, p_diss
+            fd = jnp.where(ok, -c_coef * jnp.sqrt(ae / r_e) * vn, 0.0)
+    return (fmag + fd)[..., None] * n, energy, fd[..., None] * n

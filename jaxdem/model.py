@@ -209,7 +209,7 @@ class Model:
                          "eps_c": eps_c}
         return d
 
-    def _contact_terms(self, d, x, v, i, j, mask, mat_i=None):
+    def _contact_terms(self, d, x, v, i, j, mask):
         """Contact force, energy and dissipation for pair lists (i, j)."""
         mix, R, mass, mat = d["mix"], d["radius"], d["mass"], d["material"]
         mi, mj = mat[i], mat[j]
@@ -223,56 +223,67 @@ class Model:
                                damping=ft.pair_damping, friction=ft.pair_friction)
 
     def forces(self, params: Params, d: dict, x, v, t, intact, nbrs):
-        """Total force on every particle (Eq. 10: F_i + F_d + F_e + F_b) and the
-        energies and powers the runner records. ``v`` is v_{n-1/2}."""
+        """Total force on every particle (Eq. 10: F_i + F_d + F_e + F_b) and what the
+        runner records: elastic energy, boundary reactions, the dissipative part of
+        the force (dashpots, Eq. 5, global damping) and the rate of work of the
+        boundaries. ``v`` is v_{n-1/2}."""
         n, ft = self.n, self.features
         F = d["f_ext"]
+        F_diss = jnp.zeros_like(x)
         elastic = jnp.zeros((), x.dtype)
-        p_diss = jnp.zeros((), x.dtype)
         aux = {}
         scatter = lambda F, i, j, f: F.at[i].add(f, mode="drop").at[j].add(-f, mode="drop")
+        dissipative = ft.pair_damping or ft.pair_friction
         if ft.contacts:
             with jax.named_scope("contact_forces"):
                 i, j = nbrs.idx[0], nbrs.idx[1]
                 mask = i < n
                 ic, jc = jnp.where(mask, i, 0), jnp.where(mask, j, 0)
-                f, e, pd = self._contact_terms(d, x, v, ic, jc, mask)
-                F = scatter(F, jnp.where(mask, i, n), jnp.where(mask, j, n), f)
+                f, e, fd = self._contact_terms(d, x, v, ic, jc, mask)
+                i, j = jnp.where(mask, i, n), jnp.where(mask, j, n)
+                F = scatter(F, i, j, f)
+                if dissipative:
+                    F_diss = scatter(F_diss, i, j, fd)
                 elastic += jnp.sum(e)
-                p_diss += jnp.sum(pd)
         if ft.bonds:
             with jax.named_scope("bond_forces"):
                 b = d["bond"]
                 i, j = b["i"], b["j"]
                 on = jnp.ones(i.shape, bool)
-                f, e, pd = C.bond_pairs(x[i] - x[j], v[i] - v[j], b["r_e"], b["rbar"], b["ae"],
+                f, e, fd = C.bond_pairs(x[i] - x[j], v[i] - v[j], b["r_e"], b["rbar"], b["ae"],
                                         b["alpha"], b["c"], on, damping=ft.pair_damping)
                 w = intact.astype(x.dtype)
-                aux["bond_energy"] = e
                 if ft.contacts:  # an intact bond replaces the contact of its pair
-                    fc, ec, pdc = self._contact_terms(d, x, v, i, j, on)
-                    f, e, pd = f - fc, e - ec, pd - pdc
+                    fc, ec, fdc = self._contact_terms(d, x, v, i, j, on)
+                    f, e, fd = f - fc, e - ec, fd - fdc
                 F = scatter(F, i, j, f * w[:, None])
+                if dissipative:
+                    F_diss = scatter(F_diss, i, j, fd * w[:, None])
                 elastic += jnp.sum(e * w)
-                p_diss += jnp.sum(pd * w)
                 aux["bond_minus_contact_energy"] = e
-        reactions, p_bound = [], jnp.zeros((), x.dtype)
+        reactions = []
+        p_bound = jnp.zeros((), x.dtype)
+        p_wall_diss = jnp.zeros((), x.dtype)
         for b, kind in enumerate(self.boundary_kinds):
             with jax.named_scope(f"boundary_{self.boundary_names[b]}"):
-                fw, ew, pw = self._wall(params, d, x, v, t, b, kind)
+                fw, ew, fdw = self._wall(params, d, x, v, t, b, kind)
                 F = F + fw
+                F_diss = F_diss + fdw
                 reactions.append(-jnp.sum(fw, axis=0))
                 elastic += jnp.sum(ew)
-                p_diss += jnp.sum(pw)
+                # work rate of the moving boundary on the particles; its dissipative
+                # forces dissipate on the velocity relative to it, v_i - V_b
                 p_bound += jnp.sum(fw * params.wall_velocity[b])
+                p_wall_diss += jnp.sum(fdw * params.wall_velocity[b])
         if ft.global_damping:
             with jax.named_scope("global_damping"):
                 fg = -params.global_damping * d["mass"][:, None] * v
                 F = F + fg
-                p_diss += -jnp.sum(fg * v)
+                F_diss = F_diss + fg
         aux["elastic"] = elastic
-        aux["p_diss"] = p_diss
+        aux["f_diss"] = F_diss
         aux["p_boundary"] = p_bound
+        aux["p_wall_diss"] = p_wall_diss
         aux["reaction"] = jnp.stack(reactions) if reactions else jnp.zeros((0, 3), x.dtype)
         return F, aux
 
@@ -313,10 +324,12 @@ class Model:
             fracture = fracture + jnp.sum(released * aux["bond_minus_contact_energy"])
         v_half = st.v + dt * F * d["inv_mass"][:, None]
         x_new = st.x + dt * v_half
-        v_sync = 0.5 * (st.v + v_half)
-        p_ext = jnp.sum(d["f_load"] * v_sync) if self.features.loads else 0.0
+        # Works are booked on the step's displacement dt v_{n+1/2}, with which the
+        # leapfrog kinetic energy of observe() changes by exactly dt F_n . v_{n+1/2}.
+        p_ext = jnp.sum(d["f_load"] * v_half) if self.features.loads else 0.0
+        p_diss = aux["p_wall_diss"] - jnp.sum(aux["f_diss"] * v_half)
         new = State(x=x_new, v=v_half, t=st.t + dt, step=st.step + 1, intact=intact,
-                    dissipated=st.dissipated + dt * aux["p_diss"],
+                    dissipated=st.dissipated + dt * p_diss,
                     boundary_work=st.boundary_work + dt * aux["p_boundary"],
                     external_work=st.external_work + dt * p_ext, fracture=fracture, nbrs=nbrs)
         return new, aux, v_half

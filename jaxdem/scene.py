@@ -187,8 +187,6 @@ class Body:
             bonded = material.tensile_strength > 0 and self.lattice != "explicit"
             model = "cell" if bonded else "sphere"
         if model == "cell":
-            if self.lattice == "explicit":
-                raise SceneError("body.mass_model", "cell", "'sphere' for an explicit body (it has no lattice cell)")
             vol = CELL_VOLUME[self.lattice] * (2.0 * rad) ** 3
         else:
             vol = np.pi * (2.0 * rad) ** 3 / 6.0
@@ -353,9 +351,8 @@ class Scene:
         names = set()
         for k, b in enumerate(self.bodies):
             b.validate(f"bodies[{k}]", mats)
-            for other in (names,):
-                if b.name in other:
-                    raise SceneError(f"bodies[{k}].name", b.name, "a name used once")
+            if b.name in names:
+                raise SceneError(f"bodies[{k}].name", b.name, "a name used once")
             names.add(b.name)
         for k, b in enumerate(self.boundaries):
             if not isinstance(b, (Plane, Box)):
@@ -369,6 +366,9 @@ class Scene:
             ld.validate(f"loads[{k}]", body_names)
         self.run.validate()
         for k, b in enumerate(self.bodies):
+            if b.lattice == "explicit" and b.mass_model == "cell":
+                raise SceneError(f"bodies[{k}].mass_model", "cell",
+                                 "'sphere' or 'auto' for an explicit body (it has no lattice cell)")
             if len(b.particles(mats[b.material])["radius"]) == 0:
                 raise SceneError(f"bodies[{k}]", b.name, "a body with at least one particle")
 
