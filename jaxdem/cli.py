@@ -10,6 +10,7 @@ from .errors import SceneError
 
 def _run(args) -> int:
     from .config import load_scene
+    from .io import total_energy
     from .runner import SimulationError, simulate
 
     scene = load_scene(args.scene, args.set or [])
@@ -26,9 +27,9 @@ def _run(args) -> int:
     print(f"particles {m.n}, bonds {m.n_bonds} ({broken} broken), steps {res.n_steps}, "
           f"dt {m.dt:.3g} s (limit {m.dt_info['limit']:.3g} s), frames {len(e['time'])}, "
           f"wall time {res.wall_time:.1f} s")
-    total = e["kinetic"] + e["elastic"] + e["gravity"] + e["dissipated"] + e["fracture"] \
-        - e["boundary_work"] - e["external_work"]
-    print(f"energy balance: initial {total[0]:.6g} J, final {total[-1]:.6g} J")
+    total = total_energy(e)
+    print(f"energy balance: initial {total[0]:.6g} J, final {total[-1]:.6g} J "
+          f"(dissipated {e['dissipated'][-1]:.4g} J, fracture {e['fracture'][-1]:.4g} J)")
     for name, r in res.reactions.items():
         if len(r["force"]):
             mag = (r["force"] ** 2).sum(-1) ** 0.5

@@ -5,7 +5,8 @@ Layout: root attributes ``jaxdem_version``, ``format_version``, ``scene`` (TOML)
 ``/particles/{radius,mass,material,body}``, ``/bonds/{pairs,r_e}``,
 ``/frames/{time,position,velocity,bond_intact}``, ``/boundaries/<name>/{time,force}``
 (the reaction the boundary takes, averaged over each reaction interval),
-``/energy/{time,kinetic,elastic,gravity,dissipated,boundary_work,external_work,fracture}``.
+``/energy/{time,kinetic,kinetic_leapfrog,elastic,gravity,dissipated,boundary_work,
+external_work,fracture}``; ``total_energy`` below gives their balance.
 Frame datasets grow along their first axis and the file is flushed after every
 chunk, so a run that stops keeps every frame it had written.
 """
@@ -17,8 +18,15 @@ import h5py
 import numpy as np
 
 FORMAT_VERSION = 1
-ENERGY_KEYS = ("kinetic", "elastic", "gravity", "dissipated", "boundary_work",
+ENERGY_KEYS = ("kinetic", "kinetic_leapfrog", "elastic", "gravity", "dissipated", "boundary_work",
                "external_work", "fracture")
+
+
+def total_energy(e: dict):
+    """The balance that stays constant: leapfrog kinetic + elastic + gravity +
+    dissipated + fracture - boundary work - external work [J]."""
+    return (e["kinetic_leapfrog"] + e["elastic"] + e["gravity"] + e["dissipated"] + e["fracture"]
+            - e["boundary_work"] - e["external_work"])
 
 
 class ResultWriter:

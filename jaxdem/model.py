@@ -309,44 +309,62 @@ class Model:
         """One leapfrog step (Eq. 11) from x_n, v_{n-1/2}:
         F_n = F(x_n, v_{n-1/2}); v_{n+1/2} = v_{n-1/2} + dt F_n / m; x_{n+1} = x_n + dt v_{n+1/2}.
         Bonds whose strain reached eps_c at x_n break before F_n is computed.
-        Returns the new state and the boundary reactions at step n."""
+
+        Work of the non-conservative forces is booked so that the leapfrog kinetic
+        energy of :meth:`observe` balances it exactly: that energy changes from step
+        n-1 to n by dt (F_{n-1} + F_n) . v_{n-1/2} / 2, so step n adds dt F_n . v_n
+        (v_n the mean of the half-step velocities) and observe() adds the half step
+        dt F_n . v_{n-1/2} / 2 that closes the sum. Returns (new state, aux) with the
+        reactions, elastic energy and these "left" work rates in aux."""
         dt = params.dt
         nbrs = self.contact_list.update(st.x, st.nbrs) if self.features.contacts else None
-        intact = st.intact
-        fracture = st.fracture
+        intact, fracture = st.intact, st.fracture
         if self.features.bonds:
             b = d["bond"]
-            new = break_bonds(intact, bond_strain(st.x, jnp.stack([b["i"], b["j"]], 1), b["r_e"]), b["eps_c"])
-            intact_old, intact = intact, new
+            strain = bond_strain(st.x, jnp.stack([b["i"], b["j"]], 1), b["r_e"])
+            intact = break_bonds(st.intact, strain, b["eps_c"])
         F, aux = self.forces(params, d, st.x, st.v, st.t, intact, nbrs)
         if self.features.bonds:
-            released = (intact_old & ~intact).astype(st.x.dtype)
+            released = (st.intact & ~intact).astype(st.x.dtype)
             fracture = fracture + jnp.sum(released * aux["bond_minus_contact_energy"])
         v_half = st.v + dt * F * d["inv_mass"][:, None]
         x_new = st.x + dt * v_half
-        # Works are booked on the step's displacement dt v_{n+1/2}, with which the
-        # leapfrog kinetic energy of observe() changes by exactly dt F_n . v_{n+1/2}.
-        p_ext = jnp.sum(d["f_load"] * v_half) if self.features.loads else 0.0
-        p_diss = aux["p_wall_diss"] - jnp.sum(aux["f_diss"] * v_half)
+        v_mid = 0.5 * (st.v + v_half)
+        full = self._work_rates(d, aux, v_mid)
+        aux["left_rates"] = self._work_rates(d, aux, st.v)
+        aux["v_half"], aux["intact"], aux["fracture"] = v_half, intact, fracture
         new = State(x=x_new, v=v_half, t=st.t + dt, step=st.step + 1, intact=intact,
-                    dissipated=st.dissipated + dt * p_diss,
-                    boundary_work=st.boundary_work + dt * aux["p_boundary"],
-                    external_work=st.external_work + dt * p_ext, fracture=fracture, nbrs=nbrs)
-        return new, aux, v_half
+                    dissipated=st.dissipated + dt * full[0],
+                    boundary_work=st.boundary_work + dt * full[1],
+                    external_work=st.external_work + dt * full[2], fracture=fracture, nbrs=nbrs)
+        return new, aux
+
+    def _work_rates(self, d, aux, v):
+        """(dissipation, boundary, external) power with particle velocities ``v``."""
+        diss = aux["p_wall_diss"] - jnp.sum(aux["f_diss"] * v)
+        ext = jnp.sum(d["f_load"] * v) if self.features.loads else jnp.zeros((), v.dtype)
+        return diss, aux["p_boundary"], ext
 
     def observe(self, params: Params, d: dict, st: State) -> dict:
-        """Frame data at step n: x_n, v_n = (v_{n-1/2} + v_{n+1/2}) / 2, bond status and
-        energies. The kinetic energy is the leapfrog's own, sum m v_{n-1/2}.v_{n+1/2} / 2,
-        with which the total energy of a linear system is conserved exactly."""
-        _, aux, v_half = self.step(params, d, st)
+        """Frame data at step n: x_n, v_n = (v_{n-1/2} + v_{n+1/2}) / 2, the bonds intact
+        after the fracture test at x_n, and energies.
+
+        ``kinetic`` is sum m |v_n|^2 / 2. ``kinetic_leapfrog`` is the integrator's own,
+        sum m v_{n-1/2}.v_{n+1/2} / 2: with it the total energy of a linear system is
+        conserved exactly and the work booking of :meth:`step` balances exactly, so
+        energy balances use it. The two differ by O(dt^2) (by m a^2 dt^2 / 8)."""
+        _, aux = self.step(params, d, st)
+        v_half = aux["v_half"]
         m = d["mass"][:, None]
-        ke = 0.5 * jnp.sum(m * st.v * v_half)
+        half = [0.5 * params.dt * r for r in aux["left_rates"]]
         grav = -jnp.sum(m * st.x * params.gravity) if self.features.gravity else jnp.zeros((), st.x.dtype)
-        intact = st.intact
-        return {"time": st.t, "position": st.x, "velocity": 0.5 * (st.v + v_half), "bond_intact": intact,
-                "kinetic": ke, "elastic": aux["elastic"], "gravity": grav, "dissipated": st.dissipated,
-                "boundary_work": st.boundary_work, "external_work": st.external_work,
-                "fracture": st.fracture}
+        v_n = 0.5 * (st.v + v_half)
+        return {"time": st.t, "position": st.x, "velocity": v_n,
+                "bond_intact": aux["intact"], "kinetic": 0.5 * jnp.sum(m * v_n * v_n),
+                "kinetic_leapfrog": 0.5 * jnp.sum(m * st.v * v_half),
+                "elastic": aux["elastic"], "gravity": grav, "dissipated": st.dissipated + half[0],
+                "boundary_work": st.boundary_work + half[1], "external_work": st.external_work + half[2],
+                "fracture": aux["fracture"]}
 
     def run(self, params: Params, state: State, n_steps: int) -> State:
         """``n_steps`` leapfrog steps in one ``lax.scan``: a pure function of
@@ -366,7 +384,7 @@ class Model:
 
         def sample(s, _):
             def one(carry, _):
-                s2, aux, _ = self.step(params, d, carry)
+                s2, aux = self.step(params, d, carry)
                 return s2, aux["reaction"]
             s, r = lax.scan(one, s, None, length=steps_per_reaction)
             return s, jnp.mean(r, axis=0)
@@ -383,10 +401,13 @@ class Model:
 def _start(model: Model, params: Params, st: State) -> State:
     """v_{-1/2} = v_0 - dt/2 F(x_0, v_0) / m."""
     d = model.derived(params)
-    _, aux, v_half = model.step(params, d, st)
-    # step() gave v_{+1/2} from v passed as v_{-1/2}; F_0 dt / m = v_half - v0
-    v_minus = st.v - 0.5 * (v_half - st.v)
-    return dataclasses.replace(st, v=v_minus)
+    _, aux = model.step(params, d, st)
+    # step() gave v_{+1/2} from v_0 passed as v_{-1/2}: dt F_0 / m = v_half - v_0
+    st = dataclasses.replace(st, v=st.v - 0.5 * (aux["v_half"] - st.v))
+    # work accumulators start at -dt/2 F_0 . v_{-1/2}, so that they read 0 at step 0
+    _, aux = model.step(params, d, st)
+    w = [-0.5 * params.dt * r for r in aux["left_rates"]]
+    return dataclasses.replace(st, dissipated=w[0], boundary_work=w[1], external_work=w[2])
 
 
 def _stack(items, fill):

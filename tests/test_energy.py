@@ -25,7 +25,7 @@ def block_energy_error(dt_factor, n_base=10_000):
     n = int(round(n_base * 0.1 / dt_factor))
     state = model.init_state(p, velocity=v0 - v0.mean(axis=0))
     _, fr, _ = run_frames(model, p, state, 200, n // 200, n // 200)
-    total = fr["kinetic"] + fr["elastic"]
+    total = fr["kinetic_leapfrog"] + fr["elastic"]
     assert model.n_bonds == 564  # 4x4x4 cubic block, bonds to 2d inclusive (26 + 6 shells)
     assert fr["bond_intact"].all()
     return np.max(np.abs(total - total[0])) / total[0]

@@ -45,14 +45,14 @@ def test_bar_pulled_apart_breaks_at_critical_strain_and_never_heals(x64):
     r = np.linalg.norm(x[:, pairs[:, 0]] - x[:, pairs[:, 1]], axis=-1)
     u = (r - r_e) / r_e
     strain = u + u * u / 2                          # Eq. 3 by hand
-    # the rule, on every step: intact_{n+1} = intact_n and eps(x_n) < eps_c
-    np.testing.assert_array_equal(intact[1:], intact[:-1] & (strain[:-1] < eps_c))
+    # the rule, on every step: intact_n = intact_{n-1} and eps(x_n) < eps_c
+    np.testing.assert_array_equal(intact[1:], intact[:-1] & (strain[1:] < eps_c))
     assert not intact[-1].all() and intact[0].all()
     assert np.all(intact[1:] <= intact[:-1])       # never heals
     # a broken bond's strain crossed eps_c at the step it broke
     n_break = np.argmax(~intact, axis=0)
     for b in np.flatnonzero(~intact[-1]):
-        assert strain[n_break[b] - 1, b] >= eps_c > strain[n_break[b] - 2, b]
+        assert strain[n_break[b], b] >= eps_c > strain[n_break[b] - 1, b]
 
 
 def test_broken_pair_resists_compression_as_a_contact(x64):

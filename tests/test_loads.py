@@ -31,7 +31,7 @@ def test_gravity_and_load_accelerate_exactly(x64):
     # work of the load = F . displacement; gravity shows as its potential
     disp_y = fr["position"][-1, :, 1].mean() - x0[:, 1].mean()
     assert fr["external_work"][-1] == pytest.approx(0.16 * disp_y, rel=1e-6)
-    total = fr["kinetic"] + fr["elastic"] + fr["gravity"] - fr["external_work"]
+    total = fr["kinetic_leapfrog"] + fr["elastic"] + fr["gravity"] - fr["external_work"]
     assert np.ptp(total) < 1e-9 * fr["kinetic"][0]
 
 
@@ -46,5 +46,5 @@ def test_global_damping_decay(x64):
     ratio = v[1:] / v[:-1]
     np.testing.assert_allclose(ratio, (1 - gamma * model.dt) ** 10, rtol=1e-9)
     # the energy lost is booked as dissipated
-    total = fr["kinetic"] + fr["elastic"] + fr["dissipated"]
+    total = fr["kinetic_leapfrog"] + fr["elastic"] + fr["dissipated"]
     assert np.ptp(total) / fr["kinetic"][0] < 5 * gamma * model.dt
