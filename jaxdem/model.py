@@ -222,17 +222,24 @@ class Model:
                                2 * mix["zt"][mi, mj] * jnp.sqrt(m_eff), mix["mu"][mi, mj], mask,
                                damping=ft.pair_damping, friction=ft.pair_friction)
 
-    def forces(self, params: Params, d: dict, x, v, t, intact, nbrs):
+    def forces(self, params: Params, d: dict, x, v, t, intact, nbrs, *, stress: bool = False):
         """Total force on every particle (Eq. 10: F_i + F_d + F_e + F_b) and what the
         runner records: elastic energy, boundary reactions, the dissipative part of
         the force (dashpots, Eq. 5, global damping) and the rate of work of the
-        boundaries. ``v`` is v_{n-1/2}."""
+        boundaries. ``v`` is v_{n-1/2}. With ``stress`` aux also holds the virial
+        sum W_i = -sum_j f_ij (x) r_ij / 2 - sum_walls f_iw (x) r_iw [N m] of
+        :func:`jaxdem.stress.particle_stress` (Eq. 9)."""
         n, ft = self.n, self.features
         F = d["f_ext"]
         F_diss = jnp.zeros_like(x)
+        W = jnp.zeros((n, 3, 3), x.dtype) if stress else None
         elastic = jnp.zeros((), x.dtype)
         aux = {}
         scatter = lambda F, i, j, f: F.at[i].add(f, mode="drop").at[j].add(-f, mode="drop")
+
+        def virial(W, i, j, f, dx):
+            w = -0.5 * f[:, :, None] * dx[:, None, :]
+            return W.at[i].add(w, mode="drop").at[j].add(w, mode="drop")
         dissipative = ft.pair_damping or ft.pair_friction
         if ft.contacts:
             with jax.named_scope("contact_forces"):
@@ -240,6 +247,8 @@ class Model:
                 mask = i < n
                 ic, jc = jnp.where(mask, i, 0), jnp.where(mask, j, 0)
                 f, e, fd = self._contact_terms(d, x, v, ic, jc, mask)
+                if stress:
+                    W = virial(W, jnp.where(mask, i, n), jnp.where(mask, j, n), f, x[ic] - x[jc])
                 i, j = jnp.where(mask, i, n), jnp.where(mask, j, n)
                 F = scatter(F, i, j, f)
                 if dissipative:
@@ -257,6 +266,8 @@ class Model:
                     fc, ec, fdc = self._contact_terms(d, x, v, i, j, on)
                     f, e, fd = f - fc, e - ec, fd - fdc
                 F = scatter(F, i, j, f * w[:, None])
+                if stress:
+                    W = virial(W, i, j, f * w[:, None], x[i] - x[j])
                 if dissipative:
                     F_diss = scatter(F_diss, i, j, fd * w[:, None])
                 elastic += jnp.sum(e * w)
@@ -266,8 +277,10 @@ class Model:
         p_wall_diss = jnp.zeros((), x.dtype)
         for b, kind in enumerate(self.boundary_kinds):
             with jax.named_scope(f"boundary_{self.boundary_names[b]}"):
-                fw, ew, fdw = self._wall(params, d, x, v, t, b, kind)
+                fw, ew, fdw, arm = self._wall(params, d, x, v, t, b, kind)
                 F = F + fw
+                if stress:
+                    W = W - fw[:, :, None] * arm[:, None, :]
                 F_diss = F_diss + fdw
                 reactions.append(-jnp.sum(fw, axis=0))
                 elastic += jnp.sum(ew)
@@ -281,6 +294,8 @@ class Model:
                 F = F + fg
                 F_diss = F_diss + fg
         aux["elastic"] = elastic
+        if stress:
+            aux["virial"] = W
         aux["f_diss"] = F_diss
         aux["p_boundary"] = p_bound
         aux["p_wall_diss"] = p_wall_diss
@@ -300,9 +315,10 @@ class Model:
         lam = jnp.where(params.wall_damping[b] < 0, params.damping_ratio[mat], params.wall_damping[b])
         zt = jnp.where(params.wall_viscosity[b] < 0, params.viscosity_ratio[mat], params.wall_viscosity[b])
         sm = jnp.sqrt(mass)
-        return wall_forces(h, nrm, v - vel, R, ae, params.alpha[mat], 2 * lam * sm, 2 * zt * sm,
-                           params.wall_friction[b], damping=self.features.wall_damping[b],
-                           friction=self.features.wall_friction[b])
+        f, e, fd = wall_forces(h, nrm, v - vel, R, ae, params.alpha[mat], 2 * lam * sm, 2 * zt * sm,
+                               params.wall_friction[b], damping=self.features.wall_damping[b],
+                               friction=self.features.wall_friction[b])
+        return f, e, fd, h[:, None] * nrm
 
     # ---------------------------------------------------------------- stepping
     def step(self, params: Params, d: dict, st: State):
