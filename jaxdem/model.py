@@ -52,7 +52,8 @@ class Params:
     Per boundary [B]: wall_young, wall_friction, wall_damping and wall_viscosity
     (negative: the particle material's value), wall_velocity [B, 3], wall_origin
     [B, 3] (plane point or box centre at t = 0), wall_shape [B, 3] (plane normal or box
-    half size). Global: gravity [3], global_damping, load_force [L, 3], dt.
+    half size), wall_motion [B, 2] (start and end time of the motion). Global:
+    gravity [3], global_damping, load_force [L, 3], dt.
     """
 
     density: Any
@@ -72,6 +73,7 @@ class Params:
     wall_velocity: Any
     wall_origin: Any
     wall_shape: Any
+    wall_motion: Any
     gravity: Any
     global_damping: Any
     load_force: Any
@@ -286,8 +288,9 @@ class Model:
                 elastic += jnp.sum(ew)
                 # work rate of the moving boundary on the particles; its dissipative
                 # forces dissipate on the velocity relative to it, v_i - V_b
-                p_bound += jnp.sum(fw * params.wall_velocity[b])
-                p_wall_diss += jnp.sum(fdw * params.wall_velocity[b])
+                vel_b = self.wall_kinematics(params, b, t)[0]
+                p_bound += jnp.sum(fw * vel_b)
+                p_wall_diss += jnp.sum(fdw * vel_b)
         if ft.global_damping:
             with jax.named_scope("global_damping"):
                 fg = -params.global_damping * d["mass"][:, None] * v
@@ -302,10 +305,18 @@ class Model:
         aux["reaction"] = jnp.stack(reactions) if reactions else jnp.zeros((0, 3), x.dtype)
         return F, aux
 
+    def wall_kinematics(self, params: Params, b: int, t):
+        """Velocity and reference point of boundary b at time t: it moves with
+        wall_velocity while wall_motion[0] <= t < wall_motion[1]."""
+        t0, t1 = params.wall_motion[b, 0], params.wall_motion[b, 1]
+        moving = (t >= t0) & (t < t1)
+        vel = jnp.where(moving, params.wall_velocity[b], 0.0)
+        origin = params.wall_origin[b] + params.wall_velocity[b] * (jnp.clip(t, t0, t1) - t0)
+        return vel, origin
+
     def _wall(self, params, d, x, v, t, b, kind):
         mat, R, mass = d["material"], d["radius"], d["mass"]
-        vel = params.wall_velocity[b]
-        origin = params.wall_origin[b] + vel * t
+        vel, origin = self.wall_kinematics(params, b, t)
         if kind == "plane":
             h, nrm = plane_distance(x, origin, params.wall_shape[b] / jnp.linalg.norm(params.wall_shape[b]))
         else:
@@ -474,6 +485,8 @@ def build(scene: Scene) -> Model:
         wall_damping=_stack([neg(b.damping_ratio) for b in B], (0,)),
         wall_viscosity=_stack([neg(b.friction_viscosity_ratio) for b in B], (0,)),
         wall_velocity=_stack([np.asarray(b.velocity, float) for b in B], (0, 3)),
+        wall_motion=_stack([[b.motion_start, np.inf if b.motion_end is None else b.motion_end]
+                            for b in B], (0, 2)),
         wall_origin=_stack([np.asarray(b.point if isinstance(b, Plane) else b.center, float) for b in B], (0, 3)),
         wall_shape=_stack([np.asarray(b.normal if isinstance(b, Plane) else b.half_size, float) for b in B], (0, 3)),
         gravity=np.asarray(run.gravity, np.float64),

@@ -202,12 +202,17 @@ def _boundary_common(b, path):
     if b.friction_viscosity_ratio is not None:
         _num(f"{path}.friction_viscosity_ratio", b.friction_viscosity_ratio, lo=0)
     _vec3(f"{path}.velocity", b.velocity)
+    t0 = _num(f"{path}.motion_start", b.motion_start, lo=0)
+    if b.motion_end is not None:
+        _num(f"{path}.motion_end", b.motion_end, lo=t0, lo_open=True)
 
 
 @dataclass
 class Plane:
     """An infinite rigid plane through ``point`` with unit ``normal`` pointing to the
-    side where the particles are; it moves with constant ``velocity``.
+    side where the particles are; it moves with constant ``velocity`` from
+    ``motion_start`` to ``motion_end`` [s] (default: from 0, for ever) and rests
+    otherwise.
 
     young: E of the plane, combined with the particle's E' in series.
     friction: particle-plane mu_d of Eq. 5. damping_ratio, friction_viscosity_ratio:
@@ -222,6 +227,8 @@ class Plane:
     damping_ratio: float | None = None
     friction_viscosity_ratio: float | None = None
     velocity: Any = (0.0, 0.0, 0.0)
+    motion_start: float = 0.0
+    motion_end: float | None = None
     kind = "plane"
 
     def validate(self, path):
@@ -243,6 +250,8 @@ class Box:
     damping_ratio: float | None = None
     friction_viscosity_ratio: float | None = None
     velocity: Any = (0.0, 0.0, 0.0)
+    motion_start: float = 0.0
+    motion_end: float | None = None
     kind = "box"
 
     def validate(self, path):

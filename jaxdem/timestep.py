@@ -6,7 +6,7 @@ Gershgorin theorem applied to the symmetrised M^-1/2 K M^-1/2, row i:
 
     lambda_i = sum_bonds k_ij (1/m_i + 1/sqrt(m_i m_j))              (bonds)
              + z_i k_c,i * 2 / m_i                                    (contacts)
-             + sum_walls k_w,i / m_i                                  (boundaries)
+             + sum_walls k_w,i / m_i     (the three stiffest walls)   (boundaries)
 
 with k = A E' / r_e. Unbonded contacts are not known in advance: each particle is
 assumed to carry z_i = max(0, z - b_i) of them (z = run.contact_coordination, b_i its
@@ -64,14 +64,17 @@ def stable_dt(mass, radius, material, pairs, r_e, mat_table, walls, *,
         fric = mat_table["friction"][mat] > 0
         eta = 2 * mat_table["viscosity_ratio"][mat] * np.sqrt(0.5 * m * kc)
         visc += np.where(fric, z * eta * 2 / m, 0.0)
+    wall_lam, wall_visc = [], []
     for w in walls:
         kw = ac[mat] * area * series(ep[mat], w["young"]) / R
-        lam += kw / m
+        wall_lam.append(kw / m)
         if w["damping_ratio"] is not None:
             zeta = max(zeta, w["damping_ratio"])
-        if w["friction"] > 0:
-            zt = mat_table["viscosity_ratio"][mat] if w["viscosity_ratio"] is None else w["viscosity_ratio"]
-            visc += 2 * zt * np.sqrt(m * kw) / m
+        zt = mat_table["viscosity_ratio"][mat] if w["viscosity_ratio"] is None else w["viscosity_ratio"]
+        wall_visc.append(2 * zt * np.sqrt(m * kw) / m if w["friction"] > 0 else np.zeros(n))
+    if walls:  # a sphere touches at most three mutually orthogonal walls at once
+        lam += np.sort(np.stack(wall_lam), axis=0)[-3:].sum(axis=0)
+        visc += np.sort(np.stack(wall_visc), axis=0)[-3:].sum(axis=0)
     out = {"elastic": np.inf, "viscous": np.inf, "global_damping": np.inf}
     if np.max(lam) > 0:
         out["elastic"] = 2.0 / np.sqrt(np.max(lam)) * (np.sqrt(1 + zeta**2) - zeta)

@@ -73,3 +73,15 @@ def test_energy_balance_of_driven_run(x64):
     assert err < 5e-4 * work       # measured 3.0e-4 of the work put in by the blade
     err_half, _ = balance(0.25)
     assert err_half < err / 3      # discretisation error, O(dt^2) (measured ratio 4.6)
+
+
+def test_boundary_motion_window(x64):
+    # prescribed motion: rest until motion_start, velocity V until motion_end, rest after
+    sc = pushed_grain()
+    sc.boundaries[1].motion_start, sc.boundaries[1].motion_end = 0.1, 0.3
+    model = jd.build(sc)
+    p = model.params()
+    for t, v_expect, dx in ((0.05, 0.0, 0.0), (0.2, V, 0.1 * V), (0.5, 0.0, 0.2 * V)):
+        vel, origin = model.wall_kinematics(p, 1, t)
+        assert float(vel[0]) == v_expect
+        assert float(origin[0] - p.wall_origin[1, 0]) == pytest.approx(dx, abs=1e-15)
