@@ -13,10 +13,6 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-import jax.numpy as jnp
-
-from . import potential
-
 
 def find_bonds(position, radius, body, material, r_infl, bondable, tol=1e-6):
     """Bonded pairs (i < j) of the initial configuration, found with a k-d tree.
@@ -43,13 +39,6 @@ def find_bonds(position, radius, body, material, r_infl, bondable, tol=1e-6):
     r_e = r_e[keep]
     order = np.lexsort((pairs[:, 1], pairs[:, 0]))
     return pairs[order].astype(np.int64), r_e[order]
-
-
-def bond_strain(x, pairs, r_e):
-    """Strain of Eq. 3 of every bond, for the fracture test."""
-    dx = x[pairs[:, 0]] - x[pairs[:, 1]]
-    r = jnp.sqrt(jnp.sum(dx * dx, axis=-1))
-    return potential.bar_strain(r, r_e)
 
 
 def break_bonds(intact, strain, eps_c):

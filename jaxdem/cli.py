@@ -38,6 +38,31 @@ def _run(args) -> int:
     return 0
 
 
+def _calibrate(args) -> int:
+    import jax
+
+    from .calibration import calibrate, write_toml
+
+    with jax.enable_x64(True):
+        rec = calibrate(args.lattice, args.r_infl, args.young, args.poisson, args.tensile_strength,
+                        name=args.name, density=args.density, n=args.size, fit=args.fit)
+    m, c = rec["material"], rec["calibration"]
+    print(f"{args.name}: {args.lattice}, r_infl = {args.r_infl:g} R: a = {m['area_factor']:.6g}, "
+          f"area_exponent = {m['area_exponent']:.6g}, E' = {m['bar_modulus']:.6g} Pa "
+          f"({c['elastic_fit']['iterations']} iterations)")
+    print(f"periodic: E = {c['periodic']['young']:.6g} Pa, nu = {c['periodic']['poisson']:.5f}, "
+          f"Zener = {c['periodic']['zener']:.4f}; reachable nu {c['reachable_poisson'][0]:.4f}"
+          f"..{c['reachable_poisson'][1]:.4f}")
+    sp = c["specimen"]
+    line = f"specimen ({sp['particles']} particles): E = {sp['young']:.6g} Pa, nu = {sp['poisson']:.5f}"
+    if "tensile_strength" in sp:
+        line += f", f_t = {sp['tensile_strength']:.6g} Pa (bond tensile_strength {m['tensile_strength']:.6g} Pa)"
+    print(line)
+    write_toml([rec], args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="jaxdem", description="Differentiable particle simulator "
                                 "(Brighenti, Carpinteri & Corbari 2015) in JAX.")
@@ -50,10 +75,23 @@ def main(argv=None) -> int:
     r.add_argument("--precision", choices=("float32", "float64"))
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     sub.add_parser("scenes", help="list the built-in scenes")
+    c = sub.add_parser("calibrate", help="fit a, the bond-area exponent and f_t to E, nu, f_t")
+    c.add_argument("--lattice", choices=("cubic", "fcc", "random"), default="cubic")
+    c.add_argument("--r-infl", type=float, default=4.0, help="influence radius in units of R")
+    c.add_argument("--young", type=float, required=True, help="target E [Pa]")
+    c.add_argument("--poisson", type=float, help="target nu (default: keep area_exponent = 0)")
+    c.add_argument("--tensile-strength", type=float, help="target f_t [Pa]")
+    c.add_argument("--density", type=float, help="density to write to the material [kg/m3]")
+    c.add_argument("--name", default="material", help="material name in the output")
+    c.add_argument("--size", type=int, default=8, help="specimen edge in particles (virtual tests)")
+    c.add_argument("--fit", choices=("area_factor", "bar_modulus"), default="area_factor")
+    c.add_argument("--out", default="params.toml")
     args = p.parse_args(argv)
     try:
         if args.cmd == "run":
             return _run(args)
+        if args.cmd == "calibrate":
+            return _calibrate(args)
         if args.cmd == "scenes":
             from .config import builtin_scenes
             print("\n".join(builtin_scenes()))

@@ -3,7 +3,8 @@
 Layout: root attributes ``jaxdem_version``, ``format_version``, ``scene`` (TOML),
 ``dt``, ``precision``, ``units`` = "SI", ``dt_limit``; datasets
 ``/particles/{radius,mass,material,body}``, ``/bonds/{pairs,r_e}``,
-``/frames/{time,position,velocity,bond_intact}``, ``/boundaries/<name>/{time,force}``
+``/frames/{time,position,velocity,displacement,stress,broken_bonds,bond_intact}``
+(stress: the per-particle virial stress of Eq. 9 [Pa], (frames, N, 3, 3)), ``/boundaries/<name>/{time,force}``
 (the reaction the boundary takes, averaged over each reaction interval),
 ``/energy/{time,kinetic,kinetic_leapfrog,elastic,gravity,dissipated,boundary_work,
 external_work,fracture}``; ``total_energy`` below gives their balance.
@@ -18,6 +19,7 @@ import h5py
 import numpy as np
 
 FORMAT_VERSION = 1
+FRAME_KEYS = ("time", "position", "velocity", "displacement", "stress", "broken_bonds", "bond_intact")
 ENERGY_KEYS = ("kinetic", "kinetic_leapfrog", "elastic", "gravity", "dissipated", "boundary_work",
                "external_work", "fracture")
 
@@ -56,8 +58,9 @@ class ResultWriter:
         data = np.asarray(data)
         g = self.f[group]
         if name not in g:
-            g.create_dataset(name, data=data, maxshape=(None,) + data.shape[1:],
-                             chunks=(max(1, min(len(data), 64)),) + data.shape[1:] if data.ndim else None)
+            chunks = (max(1, min(len(data), 64)),) + tuple(max(1, k) for k in data.shape[1:])
+            maxshape = (None,) + tuple(k if k else None for k in data.shape[1:])  # h5py: no 0-size chunk
+            g.create_dataset(name, data=data, maxshape=maxshape, chunks=chunks)
         else:
             ds = g[name]
             n = ds.shape[0]
@@ -67,7 +70,7 @@ class ResultWriter:
     def append(self, frames: dict, reaction_time, reactions):
         """Append frames (dict of arrays with a leading frame axis) and boundary
         reaction samples ([k, B, 3]) and flush to disk."""
-        for k in ("time", "position", "velocity", "bond_intact"):
+        for k in FRAME_KEYS:
             self._append("frames", k, frames[k])
         self._append("energy", "time", frames["time"])
         for k in ENERGY_KEYS:

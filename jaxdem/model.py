@@ -28,13 +28,14 @@ from jax import lax
 from . import contacts as C
 from . import potential
 from .boundaries import box_distance, plane_distance, wall_forces
-from .bonds import bond_strain, break_bonds, find_bonds
+from .bonds import break_bonds, find_bonds
+from .potential import bar_strain
 from .errors import SceneError
 from .neighbors import ContactList
 from .scene import Box, Plane, Scene
 from .timestep import stable_dt
 
-_MAT_FIELDS = ("density", "young", "e_prime", "area_factor", "contact_area_factor",
+_MAT_FIELDS = ("density", "young", "e_prime", "area_factor", "area_exponent", "contact_area_factor",
                "tensile_strength", "damping_ratio", "friction", "viscosity_ratio", "alpha")
 
 
@@ -47,6 +48,7 @@ class Params:
     """Every continuous parameter of a run, as arrays: gradients and vmap reach them.
 
     Per material [M]: density, young (E), e_prime (E'), area_factor (a of bonds),
+    area_exponent (p: bond area a (r_e / 2 rbar)^p A0),
     contact_area_factor, tensile_strength (f_t), damping_ratio (lambda_d), friction
     (mu_d), viscosity_ratio (eta / critical), alpha (co-penetration fraction).
     Per boundary [B]: wall_young, wall_friction, wall_damping and wall_viscosity
@@ -60,6 +62,7 @@ class Params:
     young: Any
     e_prime: Any
     area_factor: Any
+    area_exponent: Any
     contact_area_factor: Any
     tensile_strength: Any
     damping_ratio: Any
@@ -82,10 +85,14 @@ class Params:
 
 @_dataclass_pytree
 class State:
-    """Dynamic state at step n: x_n, v = v_{n-1/2} (leapfrog, Eq. 11), time, bond
-    status, cumulative energies [J] and the contact neighbour list."""
+    """Dynamic state at step n: positions x_n = x0 + u (reference positions and the
+    displacement since, kept apart so that in float32 the small differences that
+    strain a stiff bond are not lost to the rounding of large coordinates),
+    v = v_{n-1/2} (leapfrog, Eq. 11), time, bond status, cumulative energies [J] and
+    the contact neighbour list."""
 
-    x: Any
+    x0: Any
+    u: Any
     v: Any
     t: Any
     step: Any
@@ -95,6 +102,11 @@ class State:
     external_work: Any
     fracture: Any
     nbrs: Any
+
+    @property
+    def x(self):
+        """Positions x_n = x0 + u."""
+        return self.x0 + self.u
 
 
 @dataclass(frozen=True)
@@ -159,7 +171,7 @@ class Model:
             nbrs = self.contact_list.allocate(x, capacity=neighbor_capacity) \
                 if self.features.contacts else None
         zero = jnp.zeros((), self.dtype)
-        st = State(x=x, v=v0, t=zero, step=jnp.zeros((), jnp.int32),
+        st = State(x0=x, u=jnp.zeros_like(x), v=v0, t=zero, step=jnp.zeros((), jnp.int32),
                    intact=jnp.ones(self.n_bonds, bool), dissipated=zero, boundary_work=zero,
                    external_work=zero, fracture=zero, nbrs=nbrs)
         return _start(self, params, st)
@@ -197,6 +209,9 @@ class Model:
             mi, mj = mat[i], mat[j]
             a0 = potential.reference_area(2 * R[i], 2 * R[j])
             af = jnp.minimum(params.area_factor[mi], params.area_factor[mj])
+            # bond-area shape (docs/calibration.md): a (r_e / 2 rbar)^p; p = 0 gives 1 exactly
+            p_shape = 0.5 * (params.area_exponent[mi] + params.area_exponent[mj])
+            af = af * (jnp.asarray(a["r_e"], dt_) / (R[i] + R[j])) ** p_shape
             m_eff = mass[i] * mass[j] / (mass[i] + mass[j])
             eps_c = jnp.minimum(params.tensile_strength[mi] / params.young[mi],
                                 params.tensile_strength[mj] / params.young[mj])
@@ -211,7 +226,7 @@ class Model:
                          "eps_c": eps_c}
         return d
 
-    def _contact_terms(self, d, x, v, i, j, mask):
+    def _contact_terms(self, d, x, u, v, i, j, mask):
         """Contact force, energy and dissipation for pair lists (i, j)."""
         mix, R, mass, mat = d["mix"], d["radius"], d["mass"], d["material"]
         mi, mj = mat[i], mat[j]
@@ -219,19 +234,22 @@ class Model:
         a0 = potential.reference_area(2 * R[i], 2 * R[j])
         m_eff = mass[i] * mass[j] / (mass[i] + mass[j])
         ft = self.features
-        return C.contact_pairs(x[i] - x[j], v[i] - v[j], rbar, mix["ac"][mi, mj] * a0 * mix["e"][mi, mj],
+        return C.contact_pairs(_rel(x, u, i, j), v[i] - v[j], rbar, mix["ac"][mi, mj] * a0 * mix["e"][mi, mj],
                                mix["alpha"][mi, mj], 2 * mix["lam"][mi, mj] * jnp.sqrt(m_eff),
                                2 * mix["zt"][mi, mj] * jnp.sqrt(m_eff), mix["mu"][mi, mj], mask,
                                damping=ft.pair_damping, friction=ft.pair_friction)
 
-    def forces(self, params: Params, d: dict, x, v, t, intact, nbrs, *, stress: bool = False):
+    def forces(self, params: Params, d: dict, x, v, t, intact, nbrs, *, stress: bool = False, u=None):
         """Total force on every particle (Eq. 10: F_i + F_d + F_e + F_b) and what the
         runner records: elastic energy, boundary reactions, the dissipative part of
         the force (dashpots, Eq. 5, global damping) and the rate of work of the
-        boundaries. ``v`` is v_{n-1/2}. With ``stress`` aux also holds the virial
+        boundaries. ``v`` is v_{n-1/2}; positions are ``x + u`` (``u`` defaults to 0; the
+        step passes the reference positions and the displacement, see
+        :class:`State`). With ``stress`` aux also holds the virial
         sum W_i = -sum_j f_ij (x) r_ij / 2 - sum_walls f_iw (x) r_iw [N m] of
         :func:`jaxdem.stress.particle_stress` (Eq. 9)."""
         n, ft = self.n, self.features
+        u = jnp.zeros_like(x) if u is None else u
         F = d["f_ext"]
         F_diss = jnp.zeros_like(x)
         W = jnp.zeros((n, 3, 3), x.dtype) if stress else None
@@ -248,9 +266,9 @@ class Model:
                 i, j = nbrs.idx[0], nbrs.idx[1]
                 mask = i < n
                 ic, jc = jnp.where(mask, i, 0), jnp.where(mask, j, 0)
-                f, e, fd = self._contact_terms(d, x, v, ic, jc, mask)
+                f, e, fd = self._contact_terms(d, x, u, v, ic, jc, mask)
                 if stress:
-                    W = virial(W, jnp.where(mask, i, n), jnp.where(mask, j, n), f, x[ic] - x[jc])
+                    W = virial(W, jnp.where(mask, i, n), jnp.where(mask, j, n), f, _rel(x, u, ic, jc))
                 i, j = jnp.where(mask, i, n), jnp.where(mask, j, n)
                 F = scatter(F, i, j, f)
                 if dissipative:
@@ -261,15 +279,16 @@ class Model:
                 b = d["bond"]
                 i, j = b["i"], b["j"]
                 on = jnp.ones(i.shape, bool)
-                f, e, fd = C.bond_pairs(x[i] - x[j], v[i] - v[j], b["r_e"], b["rbar"], b["ae"],
+                dx = _rel(x, u, i, j)
+                f, e, fd = C.bond_pairs(dx, v[i] - v[j], b["r_e"], b["rbar"], b["ae"],
                                         b["alpha"], b["c"], on, damping=ft.pair_damping)
                 w = intact.astype(x.dtype)
                 if ft.contacts:  # an intact bond replaces the contact of its pair
-                    fc, ec, fdc = self._contact_terms(d, x, v, i, j, on)
+                    fc, ec, fdc = self._contact_terms(d, x, u, v, i, j, on)
                     f, e, fd = f - fc, e - ec, fd - fdc
                 F = scatter(F, i, j, f * w[:, None])
                 if stress:
-                    W = virial(W, i, j, f * w[:, None], x[i] - x[j])
+                    W = virial(W, i, j, f * w[:, None], dx)
                 if dissipative:
                     F_diss = scatter(F_diss, i, j, fd * w[:, None])
                 elastic += jnp.sum(e * w)
@@ -279,7 +298,7 @@ class Model:
         p_wall_diss = jnp.zeros((), x.dtype)
         for b, kind in enumerate(self.boundary_kinds):
             with jax.named_scope(f"boundary_{self.boundary_names[b]}"):
-                fw, ew, fdw, arm = self._wall(params, d, x, v, t, b, kind)
+                fw, ew, fdw, arm = self._wall(params, d, x, u, v, t, b, kind)
                 F = F + fw
                 if stress:
                     W = W - fw[:, :, None] * arm[:, None, :]
@@ -308,19 +327,24 @@ class Model:
     def wall_kinematics(self, params: Params, b: int, t):
         """Velocity and reference point of boundary b at time t: it moves with
         wall_velocity while wall_motion[0] <= t < wall_motion[1]."""
+        vel, shift = self._wall_motion(params, b, t)
+        return vel, params.wall_origin[b] + shift
+
+    def _wall_motion(self, params, b, t):
         t0, t1 = params.wall_motion[b, 0], params.wall_motion[b, 1]
         moving = (t >= t0) & (t < t1)
         vel = jnp.where(moving, params.wall_velocity[b], 0.0)
-        origin = params.wall_origin[b] + params.wall_velocity[b] * (jnp.clip(t, t0, t1) - t0)
-        return vel, origin
+        return vel, params.wall_velocity[b] * (jnp.clip(t, t0, t1) - t0)
 
-    def _wall(self, params, d, x, v, t, b, kind):
+    def _wall(self, params, d, x, u, v, t, b, kind):
         mat, R, mass = d["material"], d["radius"], d["mass"]
-        vel, origin = self.wall_kinematics(params, b, t)
+        vel, shift = self._wall_motion(params, b, t)
+        rel = (x - params.wall_origin[b]) + (u - shift)   # centre relative to the boundary
+        zero = jnp.zeros(3, x.dtype)
         if kind == "plane":
-            h, nrm = plane_distance(x, origin, params.wall_shape[b] / jnp.linalg.norm(params.wall_shape[b]))
+            h, nrm = plane_distance(rel, zero, params.wall_shape[b] / jnp.linalg.norm(params.wall_shape[b]))
         else:
-            h, nrm = box_distance(x, origin, params.wall_shape[b])
+            h, nrm = box_distance(rel, zero, params.wall_shape[b])
         e = potential.series_modulus(params.e_prime[mat], params.wall_young[b])
         ae = params.contact_area_factor[mat] * potential.reference_area(2 * R, 2 * R) * e
         lam = jnp.where(params.wall_damping[b] < 0, params.damping_ratio[mat], params.wall_damping[b])
@@ -332,7 +356,7 @@ class Model:
         return f, e, fd, h[:, None] * nrm
 
     # ---------------------------------------------------------------- stepping
-    def step(self, params: Params, d: dict, st: State):
+    def step(self, params: Params, d: dict, st: State, *, stress: bool = False):
         """One leapfrog step (Eq. 11) from x_n, v_{n-1/2}:
         F_n = F(x_n, v_{n-1/2}); v_{n+1/2} = v_{n-1/2} + dt F_n / m; x_{n+1} = x_n + dt v_{n+1/2}.
         Bonds whose strain reached eps_c at x_n break before F_n is computed.
@@ -348,23 +372,38 @@ class Model:
         intact, fracture = st.intact, st.fracture
         if self.features.bonds:
             b = d["bond"]
-            strain = bond_strain(st.x, jnp.stack([b["i"], b["j"]], 1), b["r_e"])
-            intact = break_bonds(st.intact, strain, b["eps_c"])
-        F, aux = self.forces(params, d, st.x, st.v, st.t, intact, nbrs)
+            dx = _rel(st.x0, st.u, b["i"], b["j"])
+            r = jnp.sqrt(jnp.sum(dx * dx, axis=-1))
+            intact = break_bonds(st.intact, bar_strain(r, b["r_e"]), b["eps_c"])
+        F, aux = self.forces(params, d, st.x0, st.v, st.t, intact, nbrs, u=st.u, stress=stress)
         if self.features.bonds:
-            released = (st.intact & ~intact).astype(st.x.dtype)
-            fracture = fracture + jnp.sum(released * aux["bond_minus_contact_energy"])
+            fracture = fracture + self._released(params, d, st, intact, dx, r,
+                                                 aux["bond_minus_contact_energy"])
         v_half = st.v + dt * F * d["inv_mass"][:, None]
-        x_new = st.x + dt * v_half
         v_mid = 0.5 * (st.v + v_half)
         full = self._work_rates(d, aux, v_mid)
         aux["left_rates"] = self._work_rates(d, aux, st.v)
         aux["v_half"], aux["intact"], aux["fracture"] = v_half, intact, fracture
-        new = State(x=x_new, v=v_half, t=st.t + dt, step=st.step + 1, intact=intact,
+        new = State(x0=st.x0, u=st.u + dt * v_half, v=v_half, t=(st.step + 1) * dt,
+                    step=st.step + 1, intact=intact,
                     dissipated=st.dissipated + dt * full[0],
                     boundary_work=st.boundary_work + dt * full[1],
                     external_work=st.external_work + dt * full[2], fracture=fracture, nbrs=nbrs)
         return new, aux
+
+    def _released(self, params, d, st, intact, dx, r, energy):
+        """Energy bonds take with them when they break at x_n: their energy (less the
+        contact's that replaces them) minus half their work over the last step,
+        Phi(r_n) - Phi'(r_n) (r_n - r_{n-1}) / 2, of which the leapfrog kinetic energy
+        has seen only half (the bond force is in F_{n-1}, not in F_n)."""
+        b = d["bond"]
+        gone = st.intact & ~intact
+        dv = st.v[b["i"]] - st.v[b["j"]]                    # v_{n-1/2}: x_n - x_{n-1} = dt v
+        r_prev = jnp.sqrt(jnp.sum((dx - params.dt * dv) ** 2, axis=-1))
+        dphi = potential.bond_force(r, b["r_e"], b["rbar"], b["alpha"], b["ae"])
+        if self.features.contacts:
+            dphi = dphi - potential.contact_force(r, b["rbar"], b["alpha"], b["ae_c"])
+        return jnp.sum(jnp.where(gone, energy - 0.5 * dphi * (r - r_prev), 0.0))
 
     def _work_rates(self, d, aux, v):
         """(dissipation, boundary, external) power with particle velocities ``v``."""
@@ -373,20 +412,28 @@ class Model:
         return diss, aux["p_boundary"], ext
 
     def observe(self, params: Params, d: dict, st: State) -> dict:
-        """Frame data at step n: x_n, v_n = (v_{n-1/2} + v_{n+1/2}) / 2, the bonds intact
-        after the fracture test at x_n, and energies.
+        """Frame data at step n: x_n, v_n = (v_{n-1/2} + v_{n+1/2}) / 2, the displacement
+        u_n = x_n - x_0, the per-particle virial stress of Eq. 9
+        (:mod:`jaxdem.stress`), the bonds intact after the fracture test at x_n, the
+        number of broken bonds of each particle, and energies.
 
         ``kinetic`` is sum m |v_n|^2 / 2. ``kinetic_leapfrog`` is the integrator's own,
         sum m v_{n-1/2}.v_{n+1/2} / 2: with it the total energy of a linear system is
         conserved exactly and the work booking of :meth:`step` balances exactly, so
         energy balances use it. The two differ by O(dt^2) (by m a^2 dt^2 / 8)."""
-        _, aux = self.step(params, d, st)
+        _, aux = self.step(params, d, st, stress=True)
         v_half = aux["v_half"]
         m = d["mass"][:, None]
+        vol = jnp.asarray(self.a["volume"], st.u.dtype)
+        broken = jnp.zeros(self.n, jnp.int32)
+        if self.features.bonds:
+            gone = (~aux["intact"]).astype(jnp.int32)
+            broken = broken.at[d["bond"]["i"]].add(gone).at[d["bond"]["j"]].add(gone)
         half = [0.5 * params.dt * r for r in aux["left_rates"]]
         grav = -jnp.sum(m * st.x * params.gravity) if self.features.gravity else jnp.zeros((), st.x.dtype)
         v_n = 0.5 * (st.v + v_half)
-        return {"time": st.t, "position": st.x, "velocity": v_n,
+        return {"time": st.t, "position": st.x, "velocity": v_n, "displacement": st.u,
+                "stress": aux["virial"] / vol[:, None, None], "broken_bonds": broken,
                 "bond_intact": aux["intact"], "kinetic": 0.5 * jnp.sum(m * v_n * v_n),
                 "kinetic_leapfrog": 0.5 * jnp.sum(m * st.v * v_half),
                 "elastic": aux["elastic"], "gravity": grav, "dissipated": st.dissipated + half[0],
@@ -423,6 +470,13 @@ class Model:
 
         state, (frames, reac) = lax.scan(block, state, None, length=n_frames)
         return state, frames, reac.reshape((n_frames * n_sub,) + reac.shape[2:])
+
+
+def _rel(x0, u, i, j):
+    """x_i - x_j from reference positions and displacements: (x0_i - x0_j) + (u_i - u_j).
+    The first difference is a constant of the pair, so its float rounding does not
+    change from step to step (no round-off heating of stiff bonds)."""
+    return (x0[i] - x0[j]) + (u[i] - u[j])
 
 
 def _start(model: Model, params: Params, st: State) -> State:
@@ -463,6 +517,7 @@ def build(scene: Scene) -> Model:
         "young": [m.young for m in scene.materials],
         "e_prime": [m.e_prime for m in scene.materials],
         "area_factor": [m.area_factor for m in scene.materials],
+        "area_exponent": [m.area_exponent for m in scene.materials],
         "contact_area_factor": [m.contact_area_factor for m in scene.materials],
         "tensile_strength": [m.tensile_strength for m in scene.materials],
         "damping_ratio": [m.damping_ratio for m in scene.materials],

@@ -67,6 +67,10 @@ class Material:
     young: target Young's modulus E [Pa]; sets the bond critical strain f_t / E.
     bar_modulus: E' of the bars of Eq. 3 [Pa]; defaults to ``young``.
     area_factor: a(r_infl) of bonds, A_ij = a * pi (d_i + d_j)^2 / 8.
+    area_exponent: shape parameter p of the bond area, A_ij = a * (r_e / (2 rbar))^p
+        * pi (d_i + d_j)^2 / 8 (docs/calibration.md); it sets the weight of the far
+        neighbour shells and so the reachable Poisson ratio. 0 (default) is the paper's
+        A_ij = a A0_ij.
     contact_area_factor: a of unbonded contacts (the paper's granular a ~ 1).
     tensile_strength: f_t [Pa]; 0 makes no bonds (granular matter).
     r_infl: influence radius in units of the particle radius R, the paper's
@@ -85,6 +89,7 @@ class Material:
     young: float
     bar_modulus: float | None = None
     area_factor: float = 1.0
+    area_exponent: float = 0.0
     contact_area_factor: float = 1.0
     tensile_strength: float = 0.0
     r_infl: float = 2.0
@@ -100,6 +105,7 @@ class Material:
         if self.bar_modulus is not None:
             _num(f"{path}.bar_modulus", self.bar_modulus, lo=0, lo_open=True)
         _num(f"{path}.area_factor", self.area_factor, lo=0, lo_open=True)
+        _num(f"{path}.area_exponent", self.area_exponent, lo=-20.0, hi=20.0)
         _num(f"{path}.contact_area_factor", self.contact_area_factor, lo=0, lo_open=True)
         _num(f"{path}.tensile_strength", self.tensile_strength, lo=0, allow_inf=True)
         _num(f"{path}.r_infl", self.r_infl, lo=2.0)

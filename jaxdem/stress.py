@@ -23,13 +23,13 @@ def particle_stress(model, params, state, d=None):
     (forces evaluated with v_{n-1/2}, as in the step)."""
     d = model.derived(params) if d is None else d
     nbrs = model.contact_list.update(state.x, state.nbrs) if model.features.contacts else None
-    _, aux = model.forces(params, d, state.x, state.v, state.t, state.intact, nbrs, stress=True)
-    vol = jnp.asarray(model.a["volume"], state.x.dtype)
+    _, aux = model.forces(params, d, state.x0, state.v, state.t, state.intact, nbrs, stress=True, u=state.u)
+    vol = jnp.asarray(model.a["volume"], state.u.dtype)
     return aux["virial"] / vol[:, None, None]
 
 
 def mean_stress(model, params, state, d=None):
     """Volume-weighted mean of sigma_i over all particles: sum_i W_i / sum_i V_i [Pa]."""
     sig = particle_stress(model, params, state, d)
-    vol = jnp.asarray(model.a["volume"], state.x.dtype)
+    vol = jnp.asarray(model.a["volume"], state.u.dtype)
     return jnp.einsum("nij,n->ij", sig, vol) / jnp.sum(vol)

@@ -46,6 +46,9 @@ def stable_dt(mass, radius, material, pairs, r_e, mat_table, walls, *,
     if len(pairs):
         i, j = pairs[:, 0], pairs[:, 1]
         a = np.minimum(mat_table["area_factor"][mat[i]], mat_table["area_factor"][mat[j]])
+        if "area_exponent" in mat_table:  # bond-area shape a (r_e / 2 rbar)^p
+            p = 0.5 * (mat_table["area_exponent"][mat[i]] + mat_table["area_exponent"][mat[j]])
+            a = a * (r_e / (R[i] + R[j])) ** p
         k = a * np.pi * (2 * R[i] + 2 * R[j]) ** 2 / 8 * series(ep[mat[i]], ep[mat[j]]) / r_e
         g = 1.0 / np.sqrt(m[i] * m[j])
         np.add.at(lam, i, k * (1 / m[i] + g))
