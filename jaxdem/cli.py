@@ -63,6 +63,27 @@ def _calibrate(args) -> int:
     return 0
 
 
+def _info(args) -> int:
+    from .results import load, summary
+
+    print(summary(load(args.result)))
+    return 0
+
+
+def _plot(args) -> int:
+    from .plot import animate, standard_figures
+    from .results import load
+
+    res = load(args.result)
+    out_dir = Path(args.out_dir) if args.out_dir else res["path"].parent
+    if args.animate:
+        print(f"wrote {animate(res, args.out, field=args.field)}")
+    else:
+        for p in standard_figures(res, out_dir, field=args.field):
+            print(f"wrote {p}")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="jaxdem", description="Differentiable particle simulator "
                                 "(Brighenti, Carpinteri & Corbari 2015) in JAX.")
@@ -75,6 +96,16 @@ def main(argv=None) -> int:
     r.add_argument("--precision", choices=("float32", "float64"))
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     sub.add_parser("scenes", help="list the built-in scenes")
+    i = sub.add_parser("info", help="summarise a result file")
+    i.add_argument("result")
+    pl = sub.add_parser("plot", help="standard figures of a result file, or an animation")
+    pl.add_argument("result")
+    pl.add_argument("--field", default="displacement_x",
+                    help="colour of the particles: displacement_x|y|z, displacement, speed, "
+                         "broken_bonds, stress_xx|yy|zz, pressure")
+    pl.add_argument("--animate", action="store_true", help="write an MP4 (ffmpeg) or a GIF")
+    pl.add_argument("--out", help="animation file (default: beside the result)")
+    pl.add_argument("--out-dir", help="folder of the figures (default: beside the result)")
     c = sub.add_parser("calibrate", help="fit a, the bond-area exponent and f_t to E, nu, f_t")
     c.add_argument("--lattice", choices=("cubic", "fcc", "random"), default="cubic")
     c.add_argument("--r-infl", type=float, default=4.0, help="influence radius in units of R")
@@ -92,6 +123,10 @@ def main(argv=None) -> int:
             return _run(args)
         if args.cmd == "calibrate":
             return _calibrate(args)
+        if args.cmd == "info":
+            return _info(args)
+        if args.cmd == "plot":
+            return _plot(args)
         if args.cmd == "scenes":
             from .config import builtin_scenes
             print("\n".join(builtin_scenes()))

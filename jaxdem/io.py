@@ -9,7 +9,8 @@ Layout: root attributes ``jaxdem_version``, ``format_version``, ``scene`` (TOML)
 ``/energy/{time,kinetic,kinetic_leapfrog,elastic,gravity,dissipated,boundary_work,
 external_work,fracture}``; ``total_energy`` below gives their balance.
 Frame datasets grow along their first axis and the file is flushed after every
-chunk, so a run that stops keeps every frame it had written.
+chunk, so a run that stops keeps every frame it had written. An XDMF file beside it
+(:mod:`jaxdem.xdmf`) opens the frames in ParaView.
 """
 from __future__ import annotations
 
@@ -17,6 +18,8 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+
+from .xdmf import add_frame_views, write_xdmf
 
 FORMAT_VERSION = 1
 FRAME_KEYS = ("time", "position", "velocity", "displacement", "stress", "broken_bonds", "bond_intact")
@@ -70,15 +73,21 @@ class ResultWriter:
     def append(self, frames: dict, reaction_time, reactions):
         """Append frames (dict of arrays with a leading frame axis) and boundary
         reaction samples ([k, B, 3]) and flush to disk."""
+        start = self.f["frames/time"].shape[0] if "time" in self.f["frames"] else 0
         for k in FRAME_KEYS:
             self._append("frames", k, frames[k])
+        stop = self.f["frames/time"].shape[0]
         self._append("energy", "time", frames["time"])
         for k in ENERGY_KEYS:
             self._append("energy", k, frames[k])
         for b, name in enumerate(self.boundary_names):
             self._append(f"boundaries/{name}", "time", reaction_time)
             self._append(f"boundaries/{name}", "force", reactions[:, b, :])
+        if stop > start:
+            add_frame_views(self.f, start, stop)
         self.f.flush()
+        if stop > start:
+            write_xdmf(self.f, self.path)
 
     def close(self, **attrs):
         for k, v in attrs.items():

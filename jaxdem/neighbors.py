@@ -56,7 +56,9 @@ class ContactList:
         idx = canonical(nb.idx, n)
         if capacity is not None:
             found = int(jnp.sum(idx[0] < n))
-            cap = min(max(int(capacity), found), n * (n - 1) // 2)
+            # a rebuild inside jit returns at most N x (candidates per particle) pairs
+            per = 27 * nb.cell_list_capacity if nb.cell_list_capacity else n
+            cap = min(max(int(capacity), found), n * (n - 1) // 2, n * per)
             have = idx.shape[1]
             idx = idx[:, :cap] if cap <= have else jnp.pad(idx, ((0, 0), (0, cap - have)), constant_values=n)
             return dataclasses.replace(nb, idx=idx, max_occupancy=cap)
@@ -76,17 +78,18 @@ class ContactList:
             return 0
         return len(cKDTree(x).query_pairs(self.cutoff + self.skin, output_type="ndarray"))
 
-    def grow(self, nbrs_saved, x_failed, growth: float = 1.5):
+    def grow(self, nbrs_saved, growth: float = 2.0):
         """A larger list to redo a chunk that overflowed.
 
         It is built at the saved list's reference positions, so the redone chunk sees
         the same pairs, in the same order, and rebuilds at the same steps as a run
-        that had room from the start; its room is growth x the pairs found at either
-        end of the failed chunk, and more than before."""
+        that had room from the start. Its room is growth x the old room (and at least
+        1.5 x the pairs at the reference): repeated overflows double it. The state at
+        the end of the failed chunk is not used, since the dropped pairs may have let
+        it go wrong."""
         x_ref = np.asarray(nbrs_saved.reference_position) + self.origin
         old = int(nbrs_saved.idx.shape[1])
-        need = max(self.count_pairs(x_ref), self.count_pairs(x_failed), old + 1)
-        cap = int(math.ceil(growth * need)) + 1
+        cap = max(int(math.ceil(growth * old)), int(math.ceil(1.5 * self.count_pairs(x_ref))), 16)
         # extra_capacity = 1 also gives the cell list more room per cell
         return self.allocate(jnp.asarray(x_ref, nbrs_saved.reference_position.dtype),
                              extra_capacity=1, capacity=cap)

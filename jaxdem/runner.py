@@ -53,7 +53,7 @@ def _plan(model: Model) -> dict:
     spf = max(1, int(round(frame_interval / dt)))
     reaction_interval = run.reaction_interval or frame_interval / 10
     spr = max(1, min(spf, int(round(reaction_interval / dt))))
-    spf = int(math.ceil(spf / spr)) * spr
+    spf = max(1, int(round(spf / spr))) * spr   # nearest multiple of the reaction interval
     n_blocks = int(math.ceil(n_steps / spf))
     per_chunk = max(1, run.chunk_steps // spf)
     return dict(n_steps=n_blocks * spf, spf=spf, spr=spr, n_blocks=n_blocks, per_chunk=per_chunk)
@@ -115,7 +115,7 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity) 
                 if reallocs > max_reallocations:
                     raise SimulationError(f"the contact list overflowed {reallocs} times; "
                                           "the particles may have exploded (check run.dt)")
-                nbrs = model.contact_list.grow(state.nbrs, np.asarray(new_state.x))
+                nbrs = model.contact_list.grow(state.nbrs)
                 state = dataclasses.replace(state, nbrs=nbrs)
                 continue
             frames = jax.tree_util.tree_map(np.asarray, frames)

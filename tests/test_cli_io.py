@@ -63,3 +63,25 @@ def test_cli_reports_bad_input_without_traceback(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "run.dt" in err and "Traceback" not in err
     assert main(["run", "nosuchscene"]) == 2
+
+
+def test_xdmf_reads_back_with_meshio(tmp_path):
+    # meshio (tests only) reads the XDMF + HDF5 time series: geometry of frame 0 and,
+    # for every frame, the per-particle fields with the right shapes and values
+    import meshio
+
+    out = tmp_path / "demo.h5"
+    sc = jd.load_scene("demo", ["run.t_end=0.003", "run.frame_interval=0.001"])
+    res = jd.simulate(sc, out)
+    n, nf = res.model.n, len(res.frames["time"])
+    with meshio.xdmf.TimeSeriesReader(out.with_suffix(".xdmf")) as reader:
+        points, cells = reader.read_points_cells()
+        assert points.shape == (n, 3) and cells[0].type == "vertex" and len(cells[0].data) == n
+        assert reader.num_steps == nf
+        for k in range(nf):
+            t, pd, _ = reader.read_data(k)
+            assert t == pytest.approx(res.frames["time"][k], rel=1e-6)
+            assert pd["velocity"].shape == (n, 3) and pd["displacement"].shape == (n, 3)
+            assert pd["broken_bonds"].shape == (n,) and pd["stress"].shape == (n, 9)
+            np.testing.assert_array_equal(pd["stress"].reshape(n, 3, 3), res.frames["stress"][k])
+            np.testing.assert_array_equal(pd["displacement"], res.frames["displacement"][k])
