@@ -215,7 +215,12 @@ class Model:
             m_eff = mass[i] * mass[j] / (mass[i] + mass[j])
             eps_c = jnp.minimum(params.tensile_strength[mi] / params.young[mi],
                                 params.tensile_strength[mj] / params.young[mj])
-            d["bond"] = {"i": i, "j": j, "r_e": jnp.asarray(a["r_e"], dt_),
+            # r_e in the working precision, from the same arithmetic as the step's
+            # x_i - x_j: a bond of the initial configuration carries exactly no force
+            x0 = jnp.asarray(a["position"], dt_)
+            dx0 = _rel(x0, jnp.zeros_like(x0), i, j)
+            r_e = jnp.sqrt(jnp.sum(dx0 * dx0, axis=-1))
+            d["bond"] = {"i": i, "j": j, "r_e": r_e,
                          "rbar": 0.5 * (R[i] + R[j]),
                          "ae": af * a0 * d["mix"]["e"][mi, mj],
                          "ae_c": d["mix"]["ac"][mi, mj] * a0 * d["mix"]["e"][mi, mj],
@@ -581,6 +586,10 @@ def build(scene: Scene) -> Model:
     a["params"]["dt"] = np.float64(dt)
     lo = np.min(a["position"], axis=0)
     hi = np.max(a["position"], axis=0)
+    for b in B:   # the cell list spans the finite boundaries too (a blade's path, supports)
+        if isinstance(b, Box):
+            c, h = np.asarray(b.center, float), np.asarray(b.half_size, float)
+            lo, hi = np.minimum(lo, c - h), np.maximum(hi, c + h)
     rmax, rmin = float(np.max(a["radius"])), float(np.min(a["radius"]))
     skin = run.neighbor_skin if run.neighbor_skin is not None else rmin
     cl = ContactList(2 * rmax, skin, lo, hi, run.neighbor_capacity_multiplier) if feats.contacts else None

@@ -37,9 +37,12 @@ class ContactList:
     def __init__(self, cutoff: float, skin: float, lo, hi, capacity_multiplier: float = 1.25):
         self.cutoff, self.skin = float(cutoff), float(skin)
         self.capacity_multiplier = float(capacity_multiplier)
-        margin = self.cutoff + self.skin
-        self.origin = np.asarray(lo, np.float64) - margin
-        self.box = np.asarray(hi, np.float64) - self.origin + margin
+        # room around the scene for heaps, splashes and fragments: particles that
+        # leave the box are still found, but fold onto cells of the far side
+        lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+        margin = np.maximum(self.cutoff + self.skin, 0.25 * (hi - lo))
+        self.origin = lo - margin
+        self.box = hi - self.origin + margin
         displacement, _ = space.free()
         self._fn = partition.neighbor_list(
             displacement, jnp.asarray(self.box), self.cutoff, dr_threshold=self.skin,
@@ -84,12 +87,14 @@ class ContactList:
         It is built at the saved list's reference positions, so the redone chunk sees
         the same pairs, in the same order, and rebuilds at the same steps as a run
         that had room from the start. Its room is growth x the old room (and at least
-        1.5 x the pairs at the reference): repeated overflows double it. The state at
+        1.5 x the pairs at the reference), and so is the room of each cell of the cell
+        list: repeated overflows double them. The state at
         the end of the failed chunk is not used, since the dropped pairs may have let
         it go wrong."""
         x_ref = np.asarray(nbrs_saved.reference_position) + self.origin
         old = int(nbrs_saved.idx.shape[1])
         cap = max(int(math.ceil(growth * old)), int(math.ceil(1.5 * self.count_pairs(x_ref))), 16)
-        # extra_capacity = 1 also gives the cell list more room per cell
+        # jax-md adds extra_capacity to the room of every cell: at least doubles it
+        extra = max(1, int(nbrs_saved.cell_list_capacity or 0))
         return self.allocate(jnp.asarray(x_ref, nbrs_saved.reference_position.dtype),
-                             extra_capacity=1, capacity=cap)
+                             extra_capacity=extra, capacity=cap)

@@ -116,6 +116,11 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity) 
                     raise SimulationError(f"the contact list overflowed {reallocs} times; "
                                           "the particles may have exploded (check run.dt)")
                 nbrs = model.contact_list.grow(state.nbrs)
+                if show:
+                    print(f"jaxdem: contact list overflow in the chunk from step {done * plan['spf']}: "
+                          f"room {state.nbrs.idx.shape[1]} -> {nbrs.idx.shape[1]} pairs, "
+                          f"cell room {state.nbrs.cell_list_capacity} -> {nbrs.cell_list_capacity}; "
+                          "redoing the chunk", file=sys.stderr)
                 state = dataclasses.replace(state, nbrs=nbrs)
                 continue
             frames = jax.tree_util.tree_map(np.asarray, frames)

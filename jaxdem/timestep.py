@@ -46,6 +46,9 @@ def stable_dt(mass, radius, material, pairs, r_e, mat_table, walls, *,
     if len(pairs):
         i, j = pairs[:, 0], pairs[:, 1]
         a = np.minimum(mat_table["area_factor"][mat[i]], mat_table["area_factor"][mat[j]])
+        if "area_exponent" in mat_table:   # the bond-area shape of model.derived
+            p = 0.5 * (mat_table["area_exponent"][mat[i]] + mat_table["area_exponent"][mat[j]])
+            a = a * (r_e / (R[i] + R[j])) ** p
         if "area_exponent" in mat_table:  # bond-area shape a (r_e / 2 rbar)^p
             p = 0.5 * (mat_table["area_exponent"][mat[i]] + mat_table["area_exponent"][mat[j]])
             a = a * (r_e / (R[i] + R[j])) ** p
