@@ -85,3 +85,19 @@ def test_xdmf_reads_back_with_meshio(tmp_path):
             assert pd["broken_bonds"].shape == (n,) and pd["stress"].shape == (n, 9)
             np.testing.assert_array_equal(pd["stress"].reshape(n, 3, 3), res.frames["stress"][k])
             np.testing.assert_array_equal(pd["displacement"], res.frames["displacement"][k])
+
+
+def test_info_plot_and_animate(tmp_path, capsys):
+    out = tmp_path / "demo.h5"
+    jd.simulate(jd.load_scene("demo", ["run.t_end=0.003", "run.frame_interval=0.001"]), out)
+    assert main(["info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "energy balance" in text and "boundary floor: peak reaction" in text and "broken bonds" in text
+    assert main(["plot", str(out), "--out-dir", str(tmp_path / "fig")]) == 0
+    names = sorted(p.name for p in (tmp_path / "fig").iterdir())
+    assert names == ["demo_energy.png", "demo_fracture.png", "demo_reactions.png",
+                     "demo_snapshots_displacement_x.png"]
+    assert main(["plot", str(out), "--animate", "--field", "speed", "--out", str(tmp_path / "a.gif")]) == 0
+    assert (tmp_path / "a.gif").stat().st_size > 1000
+    assert main(["plot", str(out), "--field", "nonsense"]) == 2          # clear error, no traceback
+    assert main(["info", str(tmp_path / "missing.h5")]) == 2
