@@ -43,11 +43,12 @@ def geometry(res):
     hammer = x0[body == 1]
     sup = {t["name"]: t for t in res["scene"]["boundaries"]}
     impact = np.array([hammer[:, 0].mean(), hammer[:, 1].mean(), beam[:, 2].max()])
-    support = np.asarray(sup["support_left"]["center"]) + np.array([0, 0, sup["support_left"]["half_size"][2]])
+    s = sup["support_left"]
+    support = np.asarray(s["center"]) + np.array([s["half_size"][0], 0, s["half_size"][2]])   # its inner top edge
     return beam, impact, support
 
 
-def arrival(res, name="support_left", frac=0.02, t_impact=0.0):
+def arrival(res, name="support_left", frac=0.1, t_impact=0.0):
     """First time the support reaction exceeds frac x its peak of the run."""
     bd = res["boundaries"][name]
     mag = np.abs(bd["force"][:, 2])
@@ -100,12 +101,15 @@ def main():
     t_imp = impact_time(wave)
     c_meas, ta, da = wave_front(wave, t_imp)
     beam, impact, support = geometry(wave)
-    dist = float(np.linalg.norm(support - impact))
+    hammer = wave["particles"]["initial_position"][wave["particles"]["body"] == 1]
+    edge = np.array([hammer[:, 0].min() - 0.035, impact[1], impact[2]])   # the hammer's near edge
+    dist = float(np.hypot(edge[0] - support[0], edge[2] - support[2]))
     summary["impact_time_s"] = t_imp
     summary["p_wave_speed_measured_m_s"] = c_meas
-    summary["impact_to_support_m"] = dist
+    summary["hammer_edge_to_support_edge_m"] = dist
     summary["arrival_expected_s"] = dist / c_meas
-    summary["arrival_measured_s"] = arrival(wave, t_impact=t_imp)
+    summary["arrival_measured_s"] = {f"{f:g} of peak": arrival(wave, frac=f, t_impact=t_imp)
+                                     for f in (0.02, 0.1, 0.5)}
     fig, axes = plt.subplots(3, 1, figsize=(9, 5.5), layout="constrained")
     times = [t_imp + f * dist / c_meas for f in (0.25, 0.5, 0.9)]
     ks = [int(np.argmin(np.abs(wave["frames"]["time"] - t))) for t in times]
@@ -119,19 +123,43 @@ def main():
     results = {}
     for v0 in (2.0, 4.0, 6.0, 8.0):
         results[v0] = run(v0, t_full if v0 == 2.0 else t_hist, f"v{v0:g}")
-    fig, ax = plt.subplots(figsize=(7, 4), layout="constrained")
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), layout="constrained")
     peaks = {}
     for v0, res in results.items():
         bd = res["boundaries"]["support_left"]
         keep = bd["time"] <= t_hist
-        ax.plot(1e3 * bd["time"][keep], -1e-3 * bd["force"][keep, 2], label=f"v0 = {v0:g} m/s", lw=0.9)
+        for ax in axes:
+            ax.plot(1e3 * bd["time"][keep], -1e-3 * bd["force"][keep, 2], label=f"v0 = {v0:g} m/s", lw=0.9)
         peaks[f"{v0:g}"] = float(np.abs(bd["force"][keep, 2]).max())
-    ax.set_xlabel("t [ms]")
-    ax.set_ylabel("support reaction (left) [kN]")
-    ax.legend()
+    axes[0].set_xlim(0, 2.0)
+    axes[0].set_title("first 2 ms")
+    axes[1].set_title(f"first {1e3 * t_hist:g} ms")
+    for ax in axes:
+        ax.set_xlabel("t [ms]")
+        ax.set_ylabel("support reaction (left) [kN]")
+    axes[0].legend()
     fig.savefig(FIG / "beam_reactions.png", dpi=120)
     plt.close(fig)
     summary["peak_support_reaction_N"] = peaks
+
+    # the same at v0 = 4 m/s with gravity: the beam rests on its supports under its
+    # weight, lifts off after the first compressive pulse and lands again
+    grav = run(4.0, t_hist, "v4_gravity", ["run.gravity=[0,0,-9.81]", "run.reaction_interval=5e-5"])
+    bd = grav["boundaries"]["support_left"]
+    fig, ax = plt.subplots(figsize=(7, 3.5), layout="constrained")
+    ax.plot(1e3 * bd["time"], -1e-3 * bd["force"][:, 2], lw=0.9)
+    ax.set_xlabel("t [ms]")
+    ax.set_ylabel("support reaction (left) [kN]")
+    ax.set_title("v0 = 4 m/s with gravity")
+    fig.savefig(FIG / "beam_reaction_gravity.png", dpi=120)
+    plt.close(fig)
+    fz = -bd["force"][:, 2]
+    t = bd["time"]
+    k_off = int(np.argmax((t > 0.0005) & (fz <= 0)))
+    k_land = k_off + int(np.argmax(fz[k_off:] > 0))
+    summary["gravity_v4"] = {"lift_off_s": float(t[k_off]), "landing_s": float(t[k_land]),
+                             "peak_after_landing_N": float(fz[bd["time"] > 0.005].max()),
+                             "self_weight_per_support_N": float(0.5 * 9.81 * grav["particles"]["mass"][grav["particles"]["body"] == 0].sum())}
 
     res = results[2.0]
     fig, ax = plt.subplots(figsize=(9, 2.8), layout="constrained")
