@@ -1,0 +1,143 @@
+"""End-to-end calibration of a material: elastic fit, virtual tests, strength fit, TOML.
+
+:func:`calibrate` fits (a, p) to E, nu on the exact periodic tensor
+(:mod:`.fit`), checks them in the finite-specimen uniaxial test (:mod:`.specimen`),
+then fits the bond tensile strength (the material's ``tensile_strength``, which sets
+the bond critical strain eps_c = tensile_strength / young) so that the specimen's
+tension test to failure gives the target f_t, and re-runs that test to report what
+is achieved. :func:`write_toml` writes ``[materials.<name>]`` (Material fields only,
+to paste or load into a scene) and ``[calibration.<name>]`` (targets, achieved values,
+iterations, gradient checks).
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+import jax
+import jax.numpy as jnp
+import optax
+import tomli_w
+
+from ..errors import SceneError
+from ..scene import Material
+from .fit import fit_elastic, gradient_check
+from .specimen import specimen_model, specimen_neighbors, tension_to_failure, uniaxial
+
+
+def fit_strength(model, params, v_cell, target: float, *, margin=None, max_iter: int = 50,
+                 tol: float = 1e-12):
+    """Fit the bond tensile strength (log-parametrised, optax L-BFGS) so that the
+    specimen's tension test gives ``target`` [Pa]; the damage sequence is that of the
+    starting value (it does not change when eps_c of one material is scaled).
+    Returns (fitted tensile_strength, iterations, gradient check, first record)."""
+    _, at_peak, rec = tension_to_failure(model, params, v_cell, margin=margin)
+    with_ft = lambda th: dataclasses.replace(params, tensile_strength=jnp.exp(th))
+    loss = lambda th: 0.5 * jnp.sum(jnp.log(at_peak(with_ft(th)) / target) ** 2)
+    theta = jnp.log(params.tensile_strength)
+    opt = optax.lbfgs()
+    state = opt.init(theta)
+    vg = optax.value_and_grad_from_state(loss)
+
+    @jax.jit
+    def step(theta, state):
+        value, grad = vg(theta, state=state)
+        upd, state = opt.update(grad, state, theta, value=value, grad=grad, value_fn=loss)
+        theta = optax.apply_updates(theta, upd)
+        return theta, state, loss(theta)
+
+    it = 0
+    for it in range(1, max_iter + 1):
+        theta, state, value = step(theta, state)
+        if float(value) < tol:
+            break
+    return float(jnp.exp(theta)[0]), it, gradient_check(loss, theta * 1.01, h=1e-6), rec
+
+
+def calibrate(lattice: str, r_infl: float, young: float, poisson: float | None = None,
+              tensile_strength: float | None = None, *, name: str = "material",
+              density: float | None = None, n: int = 8, n_z: int | None = None,
+              fit: str = "area_factor", start=None) -> dict:
+    """Calibrate a material on ``lattice`` at ``r_infl`` (units of R). Run inside
+    ``jax.enable_x64(True)``. Returns a dict with "material" (Material fields) and
+    "calibration" (targets, achieved values, iterations, checks)."""
+    if tensile_strength is not None and not (np.isfinite(tensile_strength) and tensile_strength > 0):
+        raise SceneError("tensile_strength", tensile_strength, "a tensile strength > 0 [Pa]")
+    if not isinstance(n, (int, np.integer)) or n < r_infl + 2:
+        raise SceneError("size", n, f"a specimen edge of at least r_infl + 2 = {r_infl + 2:g} particles, "
+                         "so that its core (the bond reach from every face) holds particles")
+    f = fit_elastic(lattice, r_infl, young, poisson, fit=fit, start=start)
+    mat = Material(name=name, density=density or 1000.0, young=float(young), bar_modulus=f.bar_modulus,
+                   area_factor=f.area_factor, area_exponent=f.area_exponent,
+                   tensile_strength=float(tensile_strength or 1.0), r_infl=float(r_infl))
+    n_z = n_z or (2 * n if tensile_strength else n)
+    model, v_cell = specimen_model(lattice, n, mat, n_z=n_z)
+    params = model.params()
+    nb = specimen_neighbors(model)
+    spec = jax.jit(lambda p: uniaxial(model, p, v_cell, nbrs=nb))(params)
+    cal = {"lattice": lattice, "r_infl": float(r_infl), "fit": fit,
+           "target": {"young": float(young)},
+           "periodic": {"young": f.young, "poisson": f.poisson, "zener": f.moduli["zener"],
+                        "young_hill": f.moduli["E_hill"], "poisson_hill": f.moduli["nu_hill"],
+                        "C11": f.moduli["C11"], "C12": f.moduli["C12"], "C44": f.moduli["C44"]},
+           "reachable_poisson": list(f.reachable),
+           "elastic_fit": {"iterations": f.iterations, "final_loss": f.loss_history[-1] if f.loss_history else 0.0,
+                           "young_rel_error": f.young_rel_error, "gradient_check": f.grad_check},
+           "specimen": {"particles": model.n, "shape": [n, n, n_z], "young": float(spec["E"]),
+                        "poisson": float(spec["nu"])}}
+    if poisson is not None:
+        cal["target"]["poisson"] = float(poisson)
+        cal["elastic_fit"]["poisson_error"] = f.poisson_error
+    out = {"r_infl": float(r_infl), "young": float(young), "bar_modulus": f.bar_modulus,
+           "area_factor": f.area_factor, "area_exponent": f.area_exponent}
+    if density is not None:
+        out["density"] = float(density)
+    if tensile_strength is not None:
+        cal["target"]["tensile_strength"] = float(tensile_strength)
+        ft, it, gc, rec0 = fit_strength(model, params, v_cell, tensile_strength)
+        p2 = dataclasses.replace(params, tensile_strength=jnp.asarray([ft]))
+        achieved, _, rec = tension_to_failure(model, p2, v_cell)
+        cal["strength_fit"] = {"iterations": it, "start_strength": rec0["events"][rec0["peak_event"]]["stress"],
+                               "gradient_check": gc, "bond_critical_strain": ft / young}
+        cal["specimen"]["tensile_strength"] = float(achieved)
+        cal["specimen"]["failure_events"] = len(rec["events"])
+        cal["specimen"]["peak_event"] = rec["peak_event"]
+        out["tensile_strength"] = ft
+    return {"name": name, "material": out, "calibration": cal}
+
+
+def _plain(v):
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    if isinstance(v, float) and not np.isfinite(v):
+        return str(v)
+    return v
+
+
+def write_toml(records: list[dict], path) -> None:
+    """``[materials.<name>]`` and ``[calibration.<name>]`` of each record."""
+    doc = {"materials": {r["name"]: _plain(r["material"]) for r in records},
+           "calibration": {r["name"]: _plain(r["calibration"]) for r in records}}
+    head = ("# jaxdem calibration (jaxdem calibrate / calibration/*.py).\n"
+            "# [materials.<name>]: Material fields to use in a scene's [materials.<name>]\n"
+            "# (add density and the other fields there). [calibration.<name>]: targets and\n"
+            "# the values the virtual tests achieve with these parameters.\n")
+    Path(path).write_text(head + tomli_w.dumps(doc))
+
+
+def read_material(path, name: str, **fields) -> Material:
+    """The calibrated ``[materials.<name>]`` of a file as a Material (``fields`` add
+    or override, e.g. density)."""
+    doc = tomllib.loads(Path(path).read_text())
+    table = doc.get("materials", {}).get(name)
+    if table is None:
+        raise SceneError("materials", name, f"a material of {path}: " + ", ".join(doc.get("materials", {})))
+    kw = {"density": 1000.0, **table, **fields}
+    return Material(name=name, **kw)

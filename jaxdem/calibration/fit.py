@@ -1,0 +1,188 @@
+"""Gradient fit (optax L-BFGS) of the bond parameters to a target E and nu.
+
+The continuous parameters are the area factor a, E' and the bond-area exponent p of
+A_ij = a (r_e / d)^p A0_ij (jaxdem.model.derived). a and E' enter the bonds only as the
+product a E', so they scale the stiffness together and cannot be fitted together: jaxdem
+fits theta = (log a, p) with E' fixed (E' = E, the paper's choice, by default), or
+(log E', p) with a fixed. nu does not depend on the scale; it depends on p only, so the
+reachable nu of an arrangement is the range of nu(p) over p in [-P_MAX, P_MAX]. A
+target outside it is refused with that range, before any fit.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from ..errors import SceneError
+from .arrangements import make_cell
+from .elastic import elastic_tensor, moduli, periodic_bonds
+
+P_MAX = 8.0          # |p| searched for the reachable range
+NU_WEIGHT = 4.0      # residual weight of nu against log(E / E_target)
+
+
+def default_measure(kind: str) -> str:
+    """Which E, nu a target means: along a lattice axis (the uniaxial test of a
+    specimen cut along the lattice, as the paper's beams are), or the isotropic
+    Hill average for a random packing."""
+    return "hill" if kind == "random" else "axis"
+
+
+def response(pb, a, p, e_prime, measure):
+    """(E, nu) of the cell for bond parameters a, p, E'."""
+    m = moduli(elastic_tensor(pb, a, p, e_prime))
+    return m[f"E_{measure}"], m[f"nu_{measure}"]
+
+
+def nu_curve(pb, measure, p_grid):
+    """nu(p) on a grid (nan where the cell is unstable: C not positive definite)."""
+    def one(p):
+        C = elastic_tensor(pb, 1.0, p, 1.0)
+        ok = jnp.min(jnp.linalg.eigvalsh(C)) > 1e-9 * jnp.max(jnp.diagonal(C))
+        return jnp.where(ok, moduli(C)[f"nu_{measure}"], jnp.nan)
+    return np.asarray(jax.vmap(one)(jnp.asarray(p_grid)))
+
+
+def reachable_nu(pb, measure, n_grid: int = 161):
+    """(nu_min, nu_max, p_grid, nu_grid) of central bonds with |p| <= P_MAX."""
+    p = np.linspace(-P_MAX, P_MAX, n_grid)
+    nu = nu_curve(pb, measure, p)
+    ok = np.isfinite(nu)
+    if not ok.any():
+        return np.nan, np.nan, p, nu
+    return float(nu[ok].min()), float(nu[ok].max()), p, nu
+
+
+@dataclass
+class Fit:
+    """Result of :func:`fit_elastic`: fitted parameters, achieved values and the run."""
+
+    area_factor: float
+    area_exponent: float
+    bar_modulus: float
+    young: float
+    poisson: float
+    target_young: float
+    target_poisson: float
+    iterations: int
+    loss_history: list = field(default_factory=list)
+    grad_check: dict = field(default_factory=dict)
+    reachable: tuple = (np.nan, np.nan)
+    moduli: dict = field(default_factory=dict)
+
+    @property
+    def young_rel_error(self):
+        return abs(self.young / self.target_young - 1.0)
+
+    @property
+    def poisson_error(self):
+        return abs(self.poisson - self.target_poisson)
+
+
+def _check_target(kind, r_infl, measure, young, poisson, lo, hi):
+    if not (np.isfinite(young) and young > 0):
+        raise SceneError("young", young, "a Young's modulus > 0 [Pa]")
+    if not np.isfinite(lo):
+        raise SceneError("r_infl", r_infl, f"an influence radius at which the {kind} arrangement "
+                         "with central bonds is stable (at this r_infl it has no shear stiffness)")
+    if poisson is not None and not (lo - 1e-12 <= poisson <= hi + 1e-12):
+        raise SceneError("poisson", poisson,
+                         f"a value in the range [{lo:.4f}, {hi:.4f}] reachable by central bonds on the "
+                         f"{kind} arrangement at r_infl = {r_infl:g} ({measure} nu, area_exponent in "
+                         f"[-{P_MAX:g}, {P_MAX:g}]); a nu outside it needs a non-central term")
+
+
+def fit_elastic(kind: str, r_infl: float, young: float, poisson: float | None = None, *,
+                measure: str | None = None, fit: str = "area_factor", bar_modulus: float | None = None,
+                area_factor: float = 1.0, start: tuple | None = None, cell=None,
+                max_iter: int = 200, tol: float = 1e-14) -> Fit:
+    """Fit (a or E', p) so that the arrangement has Young's modulus ``young`` and Poisson
+    ratio ``poisson`` (None: keep p = 0, fit the scale only).
+
+    ``fit`` = "area_factor" (E' = ``bar_modulus`` or ``young``) or "bar_modulus" (a =
+    ``area_factor``). ``start`` = (scale, p) starts the fit there; by default the scale
+    is the exact one at the p of the grid point whose nu is nearest the target.
+    Run it inside ``jax.enable_x64(True)``."""
+    if fit not in ("area_factor", "bar_modulus"):
+        raise SceneError("fit", fit, "'area_factor' or 'bar_modulus'")
+    measure = measure or default_measure(kind)
+    cell = cell if cell is not None else make_cell(kind)
+    pb = periodic_bonds(cell, r_infl)
+    lo, hi, pg, nug = reachable_nu(pb, measure)
+    _check_target(kind, r_infl, measure, young, poisson, lo, hi)
+    fixed = float(bar_modulus if bar_modulus is not None else young) if fit == "area_factor" \
+        else float(area_factor)
+
+    def forward(theta):
+        scale = jnp.exp(theta[0])
+        a, ep = (scale, fixed) if fit == "area_factor" else (fixed, scale)
+        return response(pb, a, theta[1], ep, measure)
+
+    def residual(theta):
+        E, nu = forward(theta)
+        r = [jnp.log(E / young)]
+        if poisson is not None:
+            r.append(NU_WEIGHT * (nu - poisson))
+        return jnp.stack(r)
+
+    loss = lambda th: 0.5 * jnp.sum(residual(th) ** 2)
+    if start is None:
+        p0 = 0.0 if poisson is None else _nearest_root(pg, nug, poisson)
+        E1, _ = forward(jnp.array([0.0, p0]))
+        start = (float(young / E1), p0)
+    theta = jnp.array([np.log(start[0]), start[1] if poisson is not None else 0.0])
+    if poisson is None:  # the exponent stays where it is: fit the scale only
+        mask = jnp.array([1.0, 0.0])
+        loss_m = lambda th: loss(th * mask + theta * (1 - mask))
+    else:
+        loss_m = loss
+    opt = optax.lbfgs()
+    state = opt.init(theta)
+    vg = optax.value_and_grad_from_state(loss_m)
+    step = jax.jit(lambda th, st: _lbfgs_step(opt, vg, loss_m, th, st))
+    hist = []
+    it = 0
+    for it in range(1, max_iter + 1):
+        theta, state, value = step(theta, state)
+        hist.append(float(value))
+        if float(loss_m(theta)) < tol:
+            break
+    E, nu = (float(v) for v in forward(theta))
+    scale, p = float(np.exp(theta[0])), float(theta[1])
+    a, ep = (scale, fixed) if fit == "area_factor" else (fixed, scale)
+    m = {k: float(v) for k, v in moduli(elastic_tensor(pb, a, p, ep)).items()}
+    return Fit(area_factor=a, area_exponent=p, bar_modulus=ep, young=E, poisson=nu,
+               target_young=young, target_poisson=np.nan if poisson is None else poisson,
+               iterations=it, loss_history=hist, grad_check=gradient_check(loss_m, theta + 0.05),
+               reachable=(lo, hi), moduli=m)
+
+
+def _nearest_root(p, nu, target):
+    """The grid p nearest 0 where nu(p) crosses the target (nu(p) need not be monotone:
+    of several solutions, the one with the smallest |p| keeps the shells most alike)."""
+    r = nu - target
+    cross = np.nonzero(np.isfinite(r[:-1]) & np.isfinite(r[1:]) & (r[:-1] * r[1:] <= 0))[0]
+    if len(cross) == 0:
+        return float(p[np.nanargmin(np.abs(r))])
+    roots = p[cross] - r[cross] * (p[cross + 1] - p[cross]) / (r[cross + 1] - r[cross] + 1e-300)
+    return float(roots[np.argmin(np.abs(roots))])
+
+
+def _lbfgs_step(opt, vg, loss, theta, state):
+    value, grad = vg(theta, state=state)
+    updates, state = opt.update(grad, state, theta, value=value, grad=grad, value_fn=loss)
+    return optax.apply_updates(theta, updates), state, value
+
+
+def gradient_check(loss, theta, h: float = 1e-5) -> dict:
+    """jax.grad of ``loss`` against central finite differences (step h) at ``theta``."""
+    g = np.asarray(jax.grad(loss)(theta))
+    fd = np.array([(float(loss(theta + h * e)) - float(loss(theta - h * e))) / (2 * h)
+                   for e in np.eye(len(theta))])
+    rel = float(np.max(np.abs(g - fd)) / max(np.max(np.abs(fd)), 1e-300))
+    return {"theta": np.asarray(theta).tolist(), "grad": g.tolist(), "fd": fd.tolist(), "max_rel_diff": rel}
