@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import KW_ONLY, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -199,35 +199,19 @@ class Body:
         return {"position": pos, "radius": rad, "volume": vol}
 
 
-def _boundary_common(b, path):
-    _name(f"{path}.name", b.name)
-    _num(f"{path}.young", b.young, lo=0, lo_open=True)
-    _num(f"{path}.friction", b.friction, lo=0)
-    if b.damping_ratio is not None:
-        _num(f"{path}.damping_ratio", b.damping_ratio, lo=0, hi=0.99)
-    if b.friction_viscosity_ratio is not None:
-        _num(f"{path}.friction_viscosity_ratio", b.friction_viscosity_ratio, lo=0)
-    _vec3(f"{path}.velocity", b.velocity)
-    t0 = _num(f"{path}.motion_start", b.motion_start, lo=0)
-    if b.motion_end is not None:
-        _num(f"{path}.motion_end", b.motion_end, lo=t0, lo_open=True)
-
-
 @dataclass
-class Plane:
-    """An infinite rigid plane through ``point`` with unit ``normal`` pointing to the
-    side where the particles are; it moves with constant ``velocity`` from
-    ``motion_start`` to ``motion_end`` [s] (default: from 0, for ever) and rests
-    otherwise.
+class _Boundary:
+    """Fields every rigid boundary has (keyword-only after the name).
 
-    young: E of the plane, combined with the particle's E' in series.
-    friction: particle-plane mu_d of Eq. 5. damping_ratio, friction_viscosity_ratio:
-    the pair values for particle-plane contacts (default: the particle material's).
+    young: E of the boundary, combined with the particle's E' in series.
+    friction: particle-boundary mu_d of Eq. 5. damping_ratio, friction_viscosity_ratio:
+    the pair values for particle-boundary contacts (default: the particle material's).
+    velocity: constant velocity [m/s] from ``motion_start`` to ``motion_end`` [s]
+    (default: from 0, for ever); the boundary rests otherwise.
     """
 
     name: str
-    point: Any
-    normal: Any
+    _: KW_ONLY
     young: float
     friction: float = 0.0
     damping_ratio: float | None = None
@@ -235,33 +219,48 @@ class Plane:
     velocity: Any = (0.0, 0.0, 0.0)
     motion_start: float = 0.0
     motion_end: float | None = None
+
+    def validate(self, path):
+        _name(f"{path}.name", self.name)
+        _num(f"{path}.young", self.young, lo=0, lo_open=True)
+        _num(f"{path}.friction", self.friction, lo=0)
+        if self.damping_ratio is not None:
+            _num(f"{path}.damping_ratio", self.damping_ratio, lo=0, hi=0.99)
+        if self.friction_viscosity_ratio is not None:
+            _num(f"{path}.friction_viscosity_ratio", self.friction_viscosity_ratio, lo=0)
+        _vec3(f"{path}.velocity", self.velocity)
+        t0 = _num(f"{path}.motion_start", self.motion_start, lo=0)
+        if self.motion_end is not None:
+            _num(f"{path}.motion_end", self.motion_end, lo=t0, lo_open=True)
+
+
+@dataclass
+class Plane(_Boundary):
+    """An infinite rigid plane through ``point`` with unit ``normal`` pointing to the
+    side where the particles are (other fields: :class:`_Boundary`)."""
+
+    point: Any = None
+    normal: Any = None
     kind = "plane"
 
     def validate(self, path):
-        _boundary_common(self, path)
+        super().validate(path)
         _vec3(f"{path}.point", self.point)
         _vec3(f"{path}.normal", self.normal, unit=True)
 
 
 @dataclass
-class Box:
+class Box(_Boundary):
     """A finite rigid axis-aligned box (a plate, a blade, a support) centred at
-    ``center`` with half edge lengths ``half_size``; particles stay outside it."""
+    ``center`` with half edge lengths ``half_size``; particles stay outside it
+    (other fields: :class:`_Boundary`)."""
 
-    name: str
-    center: Any
-    half_size: Any
-    young: float
-    friction: float = 0.0
-    damping_ratio: float | None = None
-    friction_viscosity_ratio: float | None = None
-    velocity: Any = (0.0, 0.0, 0.0)
-    motion_start: float = 0.0
-    motion_end: float | None = None
+    center: Any = None
+    half_size: Any = None
     kind = "box"
 
     def validate(self, path):
-        _boundary_common(self, path)
+        super().validate(path)
         _vec3(f"{path}.center", self.center)
         h = _vec3(f"{path}.half_size", self.half_size)
         for k in range(3):
