@@ -35,9 +35,6 @@ from .neighbors import ContactList
 from .scene import Box, Plane, Scene
 from .timestep import stable_dt
 
-_MAT_FIELDS = ("density", "young", "e_prime", "area_factor", "area_exponent", "contact_area_factor",
-               "tensile_strength", "damping_ratio", "friction", "viscosity_ratio", "alpha")
-
 
 def _dataclass_pytree(cls):
     return jax.tree_util.register_dataclass(dataclass(cls))
