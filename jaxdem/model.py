@@ -223,8 +223,6 @@ class Model:
                          "ae_c": d["mix"]["ac"][mi, mj] * a0 * d["mix"]["e"][mi, mj],
                          "alpha": d["mix"]["alpha"][mi, mj],
                          "c": 2 * d["mix"]["lam"][mi, mj] * jnp.sqrt(m_eff),
-                         "eta": 2 * d["mix"]["zt"][mi, mj] * jnp.sqrt(m_eff),
-                         "mu": d["mix"]["mu"][mi, mj],
                          "eps_c": eps_c}
         return d
 

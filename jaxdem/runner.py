@@ -7,13 +7,12 @@ import dataclasses
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 import jax
-import jax.numpy as jnp
 
 from . import __version__
 from .config import scene_to_toml
