@@ -7,6 +7,7 @@ Gershgorin theorem applied to the symmetrised M^-1/2 K M^-1/2, row i:
     lambda_i = sum_bonds k_ij (1/m_i + 1/sqrt(m_i m_j))              (bonds)
              + z_i k_c,i * 2 / m_i                                    (contacts)
              + sum_walls k_w,i / m_i     (the three stiffest walls)   (boundaries)
+             + sum_p 2 c_p |h_pi| sum_l |h_pl| / sqrt(m_i m_l)          (multibody)
 
 with k = A E' / r_e. Unbonded contacts are not known in advance: each particle is
 assumed to carry z_i = max(0, z - b_i) of them (z = run.contact_coordination, b_i its
@@ -15,7 +16,9 @@ stiffest kind it can form. The undamped limit 2 / sqrt(max lambda_i) is reduced 
 the dashpot, dt_c = (2 / omega)(sqrt(1 + zeta^2) - zeta) with zeta the largest damping
 ratio, and bounded by the viscous terms (Eq. 5's eta and global damping) that need
 dt < 2 / max_i(sum eta / m_i). The barrier stiffens a pair only at large
-co-penetration and is not part of the estimate.
+co-penetration and is not part of the estimate. The multibody term of
+:mod:`jaxdem.multibody` enters by block Gershgorin on its linearisation (see
+:func:`multibody_lambda`).
 """
 from __future__ import annotations
 
@@ -26,30 +29,63 @@ def series(e1, e2):
     return 2.0 * e1 * e2 / (e1 + e2)
 
 
+def multibody_lambda(mass, pairs, dX, vg):
+    """Gershgorin rows of the multibody term. Linearised at rest, W_p = c_p |dev sym
+    sum_l u_l (x) h_pl|^2 with h_pq = -K_p^-1 (X_p - X_q) for each bond (p, q) and
+    h_pp = -sum_q h_pq; its Hessian blocks have norm <= 2 c_p |h_pk| |h_pl| (|dev sym| <= 1),
+    so row k of M^-1/2 H M^-1/2 is at most sum_p 2 c_p |h_pk| sum_l |h_pl| / sqrt(m_k m_l).
+    ``vg`` = c_p = V_p G_p [J]."""
+    m = np.asarray(mass, np.float64)
+    n = len(m)
+    i, j = pairs[:, 0], pairs[:, 1]
+    dX = np.asarray(dX, np.float64)
+    K = np.zeros((n, 3, 3))
+    o = dX[:, :, None] * dX[:, None, :]
+    np.add.at(K, i, o)
+    np.add.at(K, j, o)
+    ok = np.linalg.det(K) > 1e-6 * (np.trace(K, axis1=1, axis2=2) / 3) ** 3
+    Kinv = np.where(ok[:, None, None], np.linalg.pinv(K), 0.0)
+    g_i = np.einsum("bkl,bl->bk", Kinv[i], dX)        # h_ij = -g_i, seen from i
+    g_j = np.einsum("bkl,bl->bk", Kinv[j], -dX)       # h_ji = -g_j, seen from j
+    h_self = np.zeros((n, 3))
+    np.add.at(h_self, i, g_i)
+    np.add.at(h_self, j, g_j)
+    a_self = np.linalg.norm(h_self, axis=1)
+    ni, nj = np.linalg.norm(g_i, axis=1), np.linalg.norm(g_j, axis=1)
+    rs = 1.0 / np.sqrt(m)
+    S = a_self * rs                                   # sum_l |h_pl| / sqrt(m_l)
+    np.add.at(S, i, ni * rs[j])
+    np.add.at(S, j, nj * rs[i])
+    c = np.where(ok, np.asarray(vg, np.float64), 0.0)
+    lam = 2 * c * a_self * S * rs                     # p = k
+    np.add.at(lam, j, 2 * c[i] * ni * S[i] * rs[j])   # p = i, k = j
+    np.add.at(lam, i, 2 * c[j] * nj * S[j] * rs[i])
+    return lam
+
+
 def stable_dt(mass, radius, material, pairs, r_e, mat_table, walls, *,
-              contact_coordination: int, global_damping: float, contacts: bool) -> dict:
+              contact_coordination: int, global_damping: float, contacts: bool,
+              extra_lambda=None) -> dict:
     """Critical time step [s] of a scene and what limits it.
 
     ``mat_table`` holds per-material arrays (e_prime, area_factor,
     contact_area_factor, damping_ratio, friction, viscosity_ratio); ``walls`` is a
     list of dicts with young, damping_ratio, viscosity_ratio, friction (None: the
-    material's value).
+    material's value); ``extra_lambda`` adds rows of further terms
+    (:func:`multibody_lambda`).
     """
     m = np.asarray(mass, np.float64)
     R = np.asarray(radius, np.float64)
     mat = np.asarray(material)
     ep = np.asarray(mat_table["e_prime"], np.float64)
     n = len(m)
-    lam = np.zeros(n)
+    lam = np.zeros(n) if extra_lambda is None else np.asarray(extra_lambda, np.float64).copy()
     zeta = float(np.max(mat_table["damping_ratio"]))
     visc = np.zeros(n)
     if len(pairs):
         i, j = pairs[:, 0], pairs[:, 1]
         a = np.minimum(mat_table["area_factor"][mat[i]], mat_table["area_factor"][mat[j]])
         if "area_exponent" in mat_table:   # the bond-area shape of model.derived
-            p = 0.5 * (mat_table["area_exponent"][mat[i]] + mat_table["area_exponent"][mat[j]])
-            a = a * (r_e / (R[i] + R[j])) ** p
-        if "area_exponent" in mat_table:  # bond-area shape a (r_e / 2 rbar)^p
             p = 0.5 * (mat_table["area_exponent"][mat[i]] + mat_table["area_exponent"][mat[j]])
             a = a * (r_e / (R[i] + R[j])) ** p
         k = a * np.pi * (2 * R[i] + 2 * R[j]) ** 2 / 8 * series(ep[mat[i]], ep[mat[j]]) / r_e

@@ -151,7 +151,7 @@ def test_model_bond_stiffness_uses_area_exponent(x64):
 def test_tension_strength_scales_with_critical_strain_and_fit_hits_target(x64):
     from jaxdem.calibration import fit_strength, tension_to_failure
     mat = jd.Material("m", density=1000.0, young=1e9, area_factor=0.3, tensile_strength=1e6, r_infl=4.0)
-    model, vc = specimen_model("cubic", 4, mat, n_z=10)
+    model, vc = specimen_model("cubic", 4, mat, n_z=8)
     p = model.params()
     ft, it, gc, rec = fit_strength(model, p, vc, 7e5, margin=0.0)
     s1 = rec["events"][rec["peak_event"]]["stress"]  # strength at f_t = 1e6

@@ -36,6 +36,11 @@ def test_cli_unreachable_target_is_a_clear_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "poisson = 0.3" in err and "reachable" in err and "[0.04" in err
     assert not (tmp_path / "p.toml").exists()
+    # with the multibody term nu below the central range is reachable, above it is not
+    rc = main(["calibrate", "--lattice", "cubic", "--r-infl", "4", "--young", "30e9", "--poisson", "0.3",
+               "--multibody", "--out", str(tmp_path / "p.toml")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "with the multibody term" in err and "0.2217]" in err
 
 
 def test_calibrated_concrete_reproduces_targets(x64):

@@ -12,6 +12,10 @@ The relaxed (Cauchy-Born with internal relaxation) tensor is, in Voigt notation,
 exact for small strains; for a Bravais lattice the relaxation term vanishes and C is
 the Cauchy-Born lattice sum C_ijkl = (1 / 2V) sum_nb k r_e^2 n_i n_j n_k n_l,
 k = A E' / r_e. Lengths are in units of d (C does not depend on d).
+
+With ``multibody_shear`` g the cell energy also holds the non-central term of
+:mod:`jaxdem.multibody` (the same function the dynamics uses), V_p = pi / 6 and
+G = g E' per site.
 """
 from __future__ import annotations
 
@@ -22,7 +26,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-from .. import potential
+from .. import multibody, potential
 from .arrangements import Cell
 
 VOIGT = ((0, 0), (1, 1), (2, 2), (1, 2), (0, 2), (0, 1))
@@ -84,13 +88,35 @@ def cell_energy(pb: PeriodicBonds, ae, eps, w):
     return jnp.sum(potential.bar_energy(r, jnp.asarray(pb.r_e), ae))
 
 
-def elastic_tensor(pb: PeriodicBonds, area_factor, area_exponent, e_prime, extra=None):
+def multibody_energy(pb: PeriodicBonds, shear):
+    """``extra(eps, w)``: the multibody energy of the cell's sites, with V G = (pi / 6)
+    ``shear`` per site (``shear`` = g E')."""
+    R0 = jnp.asarray(pb.R0)
+    i, j, n = jnp.asarray(pb.i), jnp.asarray(pb.j), pb.n_sites
+    vol = jnp.full(n, np.pi / 6.0, R0.dtype)
+    const = multibody.setup(R0, i, j, n, vol, shear, jnp.full(n, 0.5, R0.dtype),
+                            jnp.zeros(n, jnp.int32), 1)
+    ones = jnp.ones(len(pb.i), R0.dtype)
+
+    def extra(eps, w):
+        wall = jnp.concatenate([jnp.zeros((1, 3), eps.dtype), w.reshape(-1, 3)])
+        R = R0 @ (jnp.eye(3) + eps).T + wall[j] - wall[i]
+        return jnp.sum(multibody.terms(R, R0, i, j, ones, const, n)[1])
+    return extra
+
+
+def elastic_tensor(pb: PeriodicBonds, area_factor, area_exponent, e_prime, extra=None,
+                   multibody_shear=None):
     """Relaxed 6x6 Voigt tensor [Pa] of the cell (differentiable in the parameters).
 
-    ``extra(eps, w) -> energy`` adds a further energy term (the optional non-central
-    term) to the cell energy. Particle 0 is held fixed (it removes the translations)."""
+    ``multibody_shear`` (g, None: off) adds the non-central term of
+    :mod:`jaxdem.multibody`; ``extra(eps, w) -> energy`` adds any further energy term.
+    Particle 0 is held fixed (it removes the translations)."""
     ae = bond_ae(jnp.asarray(pb.r_e), area_factor, area_exponent, e_prime)
     nw = 3 * (pb.n_sites - 1)
+    if multibody_shear is not None:
+        mb, more = multibody_energy(pb, multibody_shear * e_prime), extra
+        extra = mb if more is None else (lambda eps, w: mb(eps, w) + more(eps, w))
 
     def U(z):
         eps, w = voigt_strain(z[:6]), z[6:]

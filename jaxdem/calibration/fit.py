@@ -7,6 +7,11 @@ fits theta = (log a, p) with E' fixed (E' = E, the paper's choice, by default), 
 (log E', p) with a fixed. nu does not depend on the scale; it depends on p only, so the
 reachable nu of an arrangement is the range of nu(p) over p in [-P_MAX, P_MAX]. A
 target outside it is refused with that range, before any fit.
+
+With ``multibody=True`` the non-central term of :mod:`jaxdem.multibody` is on and jaxdem
+fits theta = (log scale, log g) at p = ``area_exponent`` (default 0): g lowers nu below
+the central-force value nu(p) without the anisotropy that p brings, down to
+nu(G_MB_MAX) (the term's shear G = G_MB_MAX x the central shear modulus).
 """
 from __future__ import annotations
 
@@ -23,6 +28,8 @@ from .arrangements import make_cell
 from .elastic import elastic_tensor, moduli, periodic_bonds
 
 P_MAX = 8.0          # |p| searched for the reachable range
+G_MB_MAX = 20.0      # the multibody term's shear at the low end of its reachable nu, in
+                     # units of the central bonds' (Hill) shear modulus
 NU_WEIGHT = 4.0      # residual weight of nu against log(E / E_target)
 
 
@@ -33,9 +40,9 @@ def default_measure(kind: str) -> str:
     return "hill" if kind == "random" else "axis"
 
 
-def response(pb, a, p, e_prime, measure):
-    """(E, nu) of the cell for bond parameters a, p, E'."""
-    m = moduli(elastic_tensor(pb, a, p, e_prime))
+def response(pb, a, p, e_prime, measure, multibody_shear=None):
+    """(E, nu) of the cell for bond parameters a, p, E' (and the multibody g)."""
+    m = moduli(elastic_tensor(pb, a, p, e_prime, multibody_shear=multibody_shear))
     return m[f"E_{measure}"], m[f"nu_{measure}"]
 
 
@@ -65,6 +72,7 @@ class Fit:
     area_factor: float
     area_exponent: float
     bar_modulus: float
+    multibody_shear: float
     young: float
     poisson: float
     target_young: float
@@ -84,25 +92,34 @@ class Fit:
         return abs(self.poisson - self.target_poisson)
 
 
-def _check_target(kind, r_infl, measure, young, poisson, lo, hi):
+def _check_target(kind, r_infl, measure, young, poisson, lo, hi, multibody=False):
     if not (np.isfinite(young) and young > 0):
         raise SceneError("young", young, "a Young's modulus > 0 [Pa]")
     if not np.isfinite(lo):
         raise SceneError("r_infl", r_infl, f"an influence radius at which the {kind} arrangement "
                          "with central bonds is stable (at this r_infl it has no shear stiffness)")
+    if multibody and poisson is not None and not (lo - 1e-12 <= poisson <= hi + 1e-12):
+        raise SceneError("poisson", poisson,
+                         f"a value in the range [{lo:.4f}, {hi:.4f}] reachable on the {kind} "
+                         f"arrangement at r_infl = {r_infl:g} with the multibody term ({measure} nu; "
+                         f"its top is the central-bond value, above it fit area_exponent without "
+                         f"the multibody term)")
     if poisson is not None and not (lo - 1e-12 <= poisson <= hi + 1e-12):
         raise SceneError("poisson", poisson,
                          f"a value in the range [{lo:.4f}, {hi:.4f}] reachable by central bonds on the "
                          f"{kind} arrangement at r_infl = {r_infl:g} ({measure} nu, area_exponent in "
-                         f"[-{P_MAX:g}, {P_MAX:g}]); a nu outside it needs a non-central term")
+                         f"[-{P_MAX:g}, {P_MAX:g}]); a nu below it needs the non-central term "
+                         f"(multibody=True, --multibody)")
 
 
 def fit_elastic(kind: str, r_infl: float, young: float, poisson: float | None = None, *,
                 measure: str | None = None, fit: str = "area_factor", bar_modulus: float | None = None,
                 area_factor: float = 1.0, start: tuple | None = None, cell=None,
-                max_iter: int = 200, tol: float = 1e-14) -> Fit:
+                max_iter: int = 200, tol: float = 1e-14, multibody: bool = False,
+                area_exponent: float = 0.0) -> Fit:
     """Fit (a or E', p) so that the arrangement has Young's modulus ``young`` and Poisson
-    ratio ``poisson`` (None: keep p = 0, fit the scale only).
+    ratio ``poisson`` (None: keep p = 0, fit the scale only); with ``multibody`` fit
+    (a or E', g) at p = ``area_exponent`` (``start`` = (scale, g)).
 
     ``fit`` = "area_factor" (E' = ``bar_modulus`` or ``young``) or "bar_modulus" (a =
     ``area_factor``). ``start`` = (scale, p) starts the fit there; by default the scale
@@ -113,15 +130,26 @@ def fit_elastic(kind: str, r_infl: float, young: float, poisson: float | None = 
     measure = measure or default_measure(kind)
     cell = cell if cell is not None else make_cell(kind)
     pb = periodic_bonds(cell, r_infl)
-    lo, hi, pg, nug = reachable_nu(pb, measure)
-    _check_target(kind, r_infl, measure, young, poisson, lo, hi)
     fixed = float(bar_modulus if bar_modulus is not None else young) if fit == "area_factor" \
         else float(area_factor)
+    if multibody:
+        if poisson is None:
+            raise SceneError("poisson", None, "a target nu for the multibody term to fit")
+        lo, hi, g_max = reachable_nu_multibody(pb, measure, area_exponent)
+        _check_target(kind, r_infl, measure, young, poisson, lo, hi, multibody=True)
+    else:
+        lo, hi, pg, nug = reachable_nu(pb, measure)
+        _check_target(kind, r_infl, measure, young, poisson, lo, hi)
 
-    def forward(theta):
+    def unpack(theta):
         scale = jnp.exp(theta[0])
         a, ep = (scale, fixed) if fit == "area_factor" else (fixed, scale)
-        return response(pb, a, theta[1], ep, measure)
+        if multibody:
+            return a, area_exponent, ep, jnp.exp(theta[1])
+        return a, theta[1], ep, None
+
+    def forward(theta):
+        return response(pb, *unpack(theta)[:3], measure, multibody_shear=unpack(theta)[3])
 
     def residual(theta):
         E, nu = forward(theta)
@@ -131,11 +159,22 @@ def fit_elastic(kind: str, r_infl: float, young: float, poisson: float | None = 
         return jnp.stack(r)
 
     loss = lambda th: 0.5 * jnp.sum(residual(th) ** 2)
-    if start is None:
+    if start is None and multibody:   # nu is set by g / a: start at the affine estimate
+        gr = _multibody_start(pb, measure, area_exponent, poisson, g_max)
+        if fit == "area_factor":      # E is linear in (a, g) at fixed g / a
+            E1, _ = forward(jnp.array([0.0, np.log(gr)]))
+            start = (float(young / E1), float(gr * young / E1))
+        else:                         # E is linear in E' at fixed a, g
+            E1, _ = forward(jnp.array([0.0, np.log(gr * fixed)]))
+            start = (float(young / E1), float(gr * fixed))
+    elif start is None:
         p0 = 0.0 if poisson is None else _nearest_root(pg, nug, poisson)
         E1, _ = forward(jnp.array([0.0, p0]))
         start = (float(young / E1), p0)
-    theta = jnp.array([np.log(start[0]), start[1] if poisson is not None else 0.0])
+    if multibody:
+        theta = jnp.array([np.log(start[0]), np.log(start[1])])
+    else:
+        theta = jnp.array([np.log(start[0]), start[1] if poisson is not None else 0.0])
     if poisson is None:  # the exponent stays where it is: fit the scale only
         mask = jnp.array([1.0, 0.0])
         loss_m = lambda th: loss(th * mask + theta * (1 - mask))
@@ -153,13 +192,41 @@ def fit_elastic(kind: str, r_infl: float, young: float, poisson: float | None = 
         if float(loss_m(theta)) < tol:
             break
     E, nu = (float(v) for v in forward(theta))
-    scale, p = float(np.exp(theta[0])), float(theta[1])
-    a, ep = (scale, fixed) if fit == "area_factor" else (fixed, scale)
-    m = {k: float(v) for k, v in moduli(elastic_tensor(pb, a, p, ep)).items()}
-    return Fit(area_factor=a, area_exponent=p, bar_modulus=ep, young=E, poisson=nu,
+    a, p, ep, g = (float(v) if v is not None else None for v in unpack(theta))
+    m = {k: float(v) for k, v in moduli(elastic_tensor(pb, a, p, ep, multibody_shear=g)).items()}
+    return Fit(area_factor=a, area_exponent=p, bar_modulus=ep, multibody_shear=g or 0.0,
+               young=E, poisson=nu,
                target_young=young, target_poisson=np.nan if poisson is None else poisson,
                iterations=it, loss_history=hist, grad_check=gradient_check(loss_m, theta + 0.05),
                reachable=(lo, hi), moduli=m)
+
+
+def _central_shear(pb, measure, p):
+    """(nu, Hill shear modulus G, volume fraction phi) of central bonds (a = E' = 1)."""
+    m = moduli(elastic_tensor(pb, 1.0, p, 1.0))
+    phi = pb.n_sites * np.pi / 6.0 / pb.volume
+    return float(m[f"nu_{measure}"]), float(m["G_hill"]), phi
+
+
+def reachable_nu_multibody(pb, measure, p: float = 0.0):
+    """(nu_min, nu_max, g_max) with the multibody term at area exponent p (a = E' = 1):
+    nu_max is the central-bond value (g = 0), nu_min that at g_max, where the term's
+    affine shear phi g equals G_MB_MAX x the central shear modulus."""
+    nu0, G, phi = _central_shear(pb, measure, p)
+    g_max = G_MB_MAX * G / phi
+    nu_lo = float(response(pb, 1.0, p, 1.0, measure, multibody_shear=g_max)[1])
+    return nu_lo, nu0, g_max
+
+
+def _multibody_start(pb, measure, p, nu, g_max):
+    """g whose affine shear phi g brings the Hill moduli of central bonds (a = E' = 1) to
+    nu: x = (3K (1 - 2 nu) - 2G (1 + nu)) / (2 (1 + nu)); then a = 1 scales with the fit's
+    starting scale (the ratio g / a is what sets nu)."""
+    m = moduli(elastic_tensor(pb, 1.0, p, 1.0))
+    K, G = float(m["K_hill"]), float(m["G_hill"])
+    phi = pb.n_sites * np.pi / 6.0 / pb.volume
+    x = (3 * K * (1 - 2 * nu) - 2 * G * (1 + nu)) / (2 * (1 + nu))
+    return float(np.clip(x / phi, 1e-6 * g_max, g_max))
 
 
 def _nearest_root(p, nu, target):

@@ -1,7 +1,8 @@
 """Virtual tests on a finite specimen, through the model's own forces (jaxdem.model).
 
 A block of the arrangement is stretched along z: the particles of the bottom layer
-have u_z = 0, those of the top layer u_z = strain * L, every other component is free
+have u_z = 0, those of the top layer u_z = strain * L (a random packing: the particles
+within d/2 of an end, u_z = strain * (z - z_min)), every other component is free
 (frictionless grips, free lateral faces). The small-strain equilibrium K u = 0 of the
 free components is solved by conjugate gradients on the Jacobian of
 ``model.forces`` (jax.jvp; K is never formed), so the result is differentiable in
@@ -37,8 +38,9 @@ STRAIN = 1e-6  # applied strain of the elastic solve (the force law's nonlineari
 
 def specimen_model(kind: str, n: int, material: Material, *, seed: int = 0, n_z: int | None = None):
     """A model of an n x n x n_z block (particle counts per edge for cubic; conventional
-    cells for fcc; for random, a periodic packing of n^3 spheres cut open) of spheres of
-    diameter 1. Returns (model, volume per particle)."""
+    cells for fcc; for random, a periodic packing of n^3 spheres, tiled round(n_z / n)
+    times along z, cut open) of spheres of diameter 1. Returns (model, volume per
+    particle)."""
     n_z = n if n_z is None else n_z
     mat = Material(**{**material.__dict__, "name": "specimen",
                       "tensile_strength": material.tensile_strength or 1.0})
@@ -48,9 +50,11 @@ def specimen_model(kind: str, n: int, material: Material, *, seed: int = 0, n_z:
         hi = (a * n, a * n, a * n_z)
         body = Body("block", "specimen", lattice=kind, lo=(0, 0, 0), hi=hi, radius=0.5)
         v_cell = float(CELL_VOLUME[kind])
-    else:
+    else:   # the periodic cell tiled round(n_z / n) times along z (exact: it is periodic)
         cell = make_cell("random", n_random=n ** 3, seed=seed)
-        body = Body("block", "specimen", lattice="explicit", positions=cell.position, radius=0.5)
+        reps = max(1, int(round(n_z / n)))
+        pos = np.concatenate([cell.position + np.array([0.0, 0.0, k * cell.L]) for k in range(reps)])
+        body = Body("block", "specimen", lattice="explicit", positions=pos, radius=0.5)
         v_cell = cell.volume / n ** 3
     return build(Scene([mat], [body], run=run)), v_cell
 
@@ -65,11 +69,14 @@ def _setup(model, strain, slab, margin):
     z = np.asarray(model.a["position"][:, 2])
     lo, hi = z.min(), z.max()
     L = hi - lo
+    # the grips: the end layers of a lattice; for an explicit (random) packing, whose
+    # ends are single particles, every centre within half a diameter of an end
+    depth = 1e-6 if model.scene.bodies[0].lattice != "explicit" else 0.5
+    ends = (z < lo + depth) | (z > hi - depth)
     fixed = np.zeros(x0.shape, bool)
-    fixed[z < lo + 1e-6, 2] = True
-    fixed[z > hi - 1e-6, 2] = True
+    fixed[ends, 2] = True
     uc = np.zeros(x0.shape)
-    uc[z > hi - 1e-6, 2] = strain * L
+    uc[ends, 2] = strain * (z[ends] - lo)     # affine in the grips (0 and strain L on a lattice)
     c = x0 - jnp.mean(x0, axis=0)
     gauge = jnp.stack([jnp.zeros_like(x0).at[:, 0].set(1.0), jnp.zeros_like(x0).at[:, 1].set(1.0),
                        jnp.stack([-c[:, 1], c[:, 0], jnp.zeros_like(c[:, 0])], 1)])
