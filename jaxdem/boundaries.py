@@ -13,12 +13,12 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from . import potential
-from .contacts import normal_and_friction, safe_norm
+from .contacts import dot3, normal_and_friction, safe_norm
 
 
 def plane_distance(x, point, normal):
     """Signed distance of centres x (N, 3) from the plane and the unit normal."""
-    h = jnp.sum((x - point) * normal, axis=-1)
+    h = dot3(x - point, normal)
     return h, jnp.broadcast_to(normal, x.shape)
 
 

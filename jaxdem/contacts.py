@@ -23,9 +23,16 @@ import jax.numpy as jnp
 from . import potential
 
 
+def dot3(a, b):
+    """a . b along a last axis of length 3, written out by component: XLA on CPU
+    vectorises this over the pairs, while a reduction over an axis of 3 runs about 5x
+    slower (docs/performance.md)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
 def safe_norm(dx, mask=None):
     """|dx| along the last axis, with a finite gradient where dx = 0."""
-    r2 = jnp.sum(dx * dx, axis=-1)
+    r2 = dot3(dx, dx)
     ok = r2 > 0 if mask is None else (r2 > 0) & mask
     r = jnp.sqrt(jnp.where(ok, r2, 1.0))
     return jnp.where(ok, r, 0.0), ok
@@ -39,7 +46,7 @@ def normal_and_friction(p_el, active, k, dv, n, c_coef, eta_coef, mu, *, damping
     the dashpot and the Eq. 5 viscosity. Only the terms switched on are traced.
     """
     p = p_el
-    vn = jnp.sum(dv * n, axis=-1)
+    vn = dot3(dv, n)
     if damping:
         with jax.named_scope("pair_damping"):
             p = p - c_coef * jnp.sqrt(k) * vn
@@ -86,6 +93,6 @@ def bond_pairs(dx, dv, r_e, rbar, ae, alpha, c_coef, mask, *, damping):
     fd = jnp.zeros_like(fmag)
     if damping:
         with jax.named_scope("pair_damping"):
-            vn = jnp.sum(dv * n, axis=-1)
+            vn = dot3(dv, n)
             fd = jnp.where(ok, -c_coef * jnp.sqrt(ae / r_e) * vn, 0.0)
     return (fmag + fd)[..., None] * n, energy, fd[..., None] * n

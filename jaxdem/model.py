@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import contacts as C
+from . import multibody as MB
 from . import potential
 from .boundaries import box_distance, plane_distance, wall_forces
 from .bonds import break_bonds, find_bonds
@@ -33,7 +34,8 @@ from .potential import bar_strain
 from .errors import SceneError
 from .neighbors import ContactList
 from .scene import Box, Plane, Scene
-from .timestep import stable_dt
+from .extremes import check_scales, impact_limit
+from .timestep import multibody_lambda, stable_dt
 
 
 def _dataclass_pytree(cls):
@@ -45,7 +47,8 @@ class Params:
     """Every continuous parameter of a run, as arrays: gradients and vmap reach them.
 
     Per material [M]: density, young (E), e_prime (E'), area_factor (a of bonds),
-    area_exponent (p: bond area a (r_e / 2 rbar)^p A0),
+    area_exponent (p: bond area a (r_e / 2 rbar)^p A0), multibody_shear (g of the
+    optional non-central term, :mod:`jaxdem.multibody`),
     contact_area_factor, tensile_strength (f_t), damping_ratio (lambda_d), friction
     (mu_d), viscosity_ratio (eta / critical), alpha (co-penetration fraction).
     Per boundary [B]: wall_young, wall_friction, wall_damping and wall_viscosity
@@ -60,6 +63,7 @@ class Params:
     e_prime: Any
     area_factor: Any
     area_exponent: Any
+    multibody_shear: Any
     contact_area_factor: Any
     tensile_strength: Any
     damping_ratio: Any
@@ -111,6 +115,7 @@ class Features:
     """Which force terms the compiled step contains."""
 
     bonds: bool
+    multibody: bool
     contacts: bool
     pair_damping: bool
     pair_friction: bool
@@ -136,6 +141,11 @@ class Model:
         self.boundary_kinds = tuple(b.kind for b in scene.boundaries)
         self.boundary_names = tuple(b.name for b in scene.boundaries)
         self.precision = scene.run.precision
+        # one material and one particle size: the contact kernel's coefficients are
+        # scalars (the material's index), else None (static, decides what compiles)
+        mat, rad, vol = arrays["material"], arrays["radius"], arrays["volume"]
+        same = self.n > 0 and np.all(mat == mat[0]) and np.all(rad == rad[0]) and np.all(vol == vol[0])
+        self.uniform = int(mat[0]) if same else None
 
     # ---------------------------------------------------------------- set-up
     @property
@@ -171,7 +181,7 @@ class Model:
         st = State(x0=x, u=jnp.zeros_like(x), v=v0, t=zero, step=jnp.zeros((), jnp.int32),
                    intact=jnp.ones(self.n_bonds, bool), dissipated=zero, boundary_work=zero,
                    external_work=zero, fracture=zero, nbrs=nbrs)
-        return _start(self, params, st)
+        return _start_jit(self, params, st)
 
     # ---------------------------------------------------------------- physics
     def derived(self, params: Params) -> dict:
@@ -217,26 +227,53 @@ class Model:
             x0 = jnp.asarray(a["position"], dt_)
             dx0 = _rel(x0, jnp.zeros_like(x0), i, j)
             r_e = jnp.sqrt(jnp.sum(dx0 * dx0, axis=-1))
+            if self.features.multibody:
+                vol = 4.0 / 3.0 * jnp.pi * R ** 3   # the sphere's volume, whatever the mass model
+                shear = params.multibody_shear[mat] * ep[mat]
+                d["multibody"] = {"dX": dx0, **MB.setup(dx0, i, j, self.n, vol, shear, R, mat,
+                                                         len(self.scene.materials))}
             d["bond"] = {"i": i, "j": j, "r_e": r_e,
                          "rbar": 0.5 * (R[i] + R[j]),
                          "ae": af * a0 * d["mix"]["e"][mi, mj],
                          "ae_c": d["mix"]["ac"][mi, mj] * a0 * d["mix"]["e"][mi, mj],
                          "alpha": d["mix"]["alpha"][mi, mj],
                          "c": 2 * d["mix"]["lam"][mi, mj] * jnp.sqrt(m_eff),
+                         # the contact's Eq. 5 coefficients, for the contact it replaces
+                         "eta": 2 * d["mix"]["zt"][mi, mj] * jnp.sqrt(m_eff),
+                         "mu": d["mix"]["mu"][mi, mj],
                          "eps_c": eps_c}
         return d
 
     def _contact_terms(self, d, x, u, v, i, j, mask):
-        """Contact force, energy and dissipation for pair lists (i, j)."""
-        mix, R, mass, mat = d["mix"], d["radius"], d["mass"], d["material"]
-        mi, mj = mat[i], mat[j]
-        rbar = 0.5 * (R[i] + R[j])
-        a0 = potential.reference_area(2 * R[i], 2 * R[j])
-        m_eff = mass[i] * mass[j] / (mass[i] + mass[j])
-        ft = self.features
-        return C.contact_pairs(_rel(x, u, i, j), v[i] - v[j], rbar, mix["ac"][mi, mj] * a0 * mix["e"][mi, mj],
-                               mix["alpha"][mi, mj], 2 * mix["lam"][mi, mj] * jnp.sqrt(m_eff),
-                               2 * mix["zt"][mi, mj] * jnp.sqrt(m_eff), mix["mu"][mi, mj], mask,
+        """Contact force, energy and dissipation for pair lists (i, j).
+
+        The pair kernel gathers one packed (N, 9) block [x0, u, v] per side (one
+        gather instead of six). A scene whose particles share one material and one
+        size (``self.uniform``, known at build time) uses scalar pair coefficients and
+        gathers nothing else; otherwise (R, m) is gathered packed and the mixed
+        coefficients by pair type. Same arithmetic as :func:`_rel` for x_i - x_j."""
+        mix, ft = d["mix"], self.features
+        dx, dv = _pair_vectors(x, u, v, i, j)
+        if self.uniform is not None:
+            m0 = self.uniform
+            R, mass = d["radius"][0], d["mass"][0]
+            rbar, a0, m_eff = R, potential.reference_area(2 * R, 2 * R), 0.5 * mass
+            c = {k: t[m0, m0] for k, t in mix.items()}
+        else:
+            pm = jnp.stack([d["radius"], d["mass"]], axis=1)
+            pi, pj = pm[i], pm[j]
+            rbar = 0.5 * (pi[:, 0] + pj[:, 0])
+            a0 = potential.reference_area(2 * pi[:, 0], 2 * pj[:, 0])
+            m_eff = pi[:, 1] * pj[:, 1] / (pi[:, 1] + pj[:, 1])
+            nm = mix["e"].shape[0]
+            mat = d["material"]
+            t = mat[i] * nm + mat[j]
+            keys = ("e", "ac", "alpha", "lam", "mu", "zt")
+            tab = jnp.stack([mix[k].reshape(-1) for k in keys], axis=1)[t]
+            c = {k: tab[:, n] for n, k in enumerate(keys)}
+        sm = jnp.sqrt(m_eff)
+        return C.contact_pairs(dx, dv, rbar, c["ac"] * a0 * c["e"], c["alpha"], 2 * c["lam"] * sm,
+                               2 * c["zt"] * sm, c["mu"], mask,
                                damping=ft.pair_damping, friction=ft.pair_friction)
 
     def forces(self, params: Params, d: dict, x, v, t, intact, nbrs, *, stress: bool = False, u=None):
@@ -279,12 +316,16 @@ class Model:
                 b = d["bond"]
                 i, j = b["i"], b["j"]
                 on = jnp.ones(i.shape, bool)
-                dx = _rel(x, u, i, j)
-                f, e, fd = C.bond_pairs(dx, v[i] - v[j], b["r_e"], b["rbar"], b["ae"],
+                dx, dv = _pair_vectors(x, u, v, i, j)
+                f, e, fd = C.bond_pairs(dx, dv, b["r_e"], b["rbar"], b["ae"],
                                         b["alpha"], b["c"], on, damping=ft.pair_damping)
                 w = intact.astype(x.dtype)
                 if ft.contacts:  # an intact bond replaces the contact of its pair
-                    fc, ec, fdc = self._contact_terms(d, x, u, v, i, j, on)
+                    # the contact law on the bond's own dx, dv and per-bond coefficients
+                    # (what _contact_terms gives for (i, j), without its gathers)
+                    fc, ec, fdc = C.contact_pairs(dx, dv, b["rbar"], b["ae_c"], b["alpha"], b["c"],
+                                                  b["eta"], b["mu"], on, damping=ft.pair_damping,
+                                                  friction=ft.pair_friction)
                     f, e, fd = f - fc, e - ec, fd - fdc
                 F = scatter(F, i, j, f * w[:, None])
                 if stress:
@@ -293,6 +334,15 @@ class Model:
                     F_diss = scatter(F_diss, i, j, fd * w[:, None])
                 elastic += jnp.sum(e * w)
                 aux["bond_minus_contact_energy"] = e
+                if ft.multibody:
+                    with jax.named_scope("multibody"):
+                        fm, wm = MB.terms(dx, d["multibody"]["dX"], i, j, w, d["multibody"], n)
+                        F = scatter(F, i, j, fm)
+                        if stress:
+                            W = virial(W, i, j, fm, dx)
+                        elastic += jnp.sum(wm)
+                        aux["multibody_force"] = fm
+                        aux["multibody_energy"] = jnp.sum(wm)
         reactions = []
         p_bound = jnp.zeros((), x.dtype)
         p_wall_diss = jnp.zeros((), x.dtype)
@@ -372,13 +422,15 @@ class Model:
         intact, fracture = st.intact, st.fracture
         if self.features.bonds:
             b = d["bond"]
-            dx = _rel(st.x0, st.u, b["i"], b["j"])
-            r = jnp.sqrt(jnp.sum(dx * dx, axis=-1))
+            dx = _pair_vectors(st.x0, st.u, st.v, b["i"], b["j"])[0]   # shared with forces()
+            r = jnp.sqrt(C.dot3(dx, dx))
             intact = break_bonds(st.intact, bar_strain(r, b["r_e"]), b["eps_c"])
         F, aux = self.forces(params, d, st.x0, st.v, st.t, intact, nbrs, u=st.u, stress=stress)
         if self.features.bonds:
             fracture = fracture + self._released(params, d, st, intact, dx, r,
                                                  aux["bond_minus_contact_energy"])
+        if self.features.multibody:
+            fracture = fracture + self._released_multibody(params, d, st, intact, dx, aux)
         v_half = st.v + dt * F * d["inv_mass"][:, None]
         v_mid = 0.5 * (st.v + v_half)
         full = self._work_rates(d, aux, v_mid)
@@ -398,12 +450,33 @@ class Model:
         has seen only half (the bond force is in F_{n-1}, not in F_n)."""
         b = d["bond"]
         gone = st.intact & ~intact
-        dv = st.v[b["i"]] - st.v[b["j"]]                    # v_{n-1/2}: x_n - x_{n-1} = dt v
-        r_prev = jnp.sqrt(jnp.sum((dx - params.dt * dv) ** 2, axis=-1))
-        dphi = potential.bond_force(r, b["r_e"], b["rbar"], b["alpha"], b["ae"])
-        if self.features.contacts:
-            dphi = dphi - potential.contact_force(r, b["rbar"], b["alpha"], b["ae_c"])
-        return jnp.sum(jnp.where(gone, energy - 0.5 * dphi * (r - r_prev), 0.0))
+
+        def released(_):
+            dv = st.v[b["i"]] - st.v[b["j"]]                # v_{n-1/2}: x_n - x_{n-1} = dt v
+            ddx = dx - params.dt * dv
+            r_prev = jnp.sqrt(C.dot3(ddx, ddx))
+            dphi = potential.bond_force(r, b["r_e"], b["rbar"], b["alpha"], b["ae"])
+            if self.features.contacts:
+                dphi = dphi - potential.contact_force(r, b["rbar"], b["alpha"], b["ae_c"])
+            return jnp.sum(jnp.where(gone, energy - 0.5 * dphi * (r - r_prev), 0.0))
+        # evaluated only in the steps where a bond breaks (most steps: none)
+        return lax.cond(jnp.any(gone), released, lambda _: jnp.zeros((), r.dtype), None)
+
+    def _released_multibody(self, params, d, st, intact, dx, aux):
+        """Energy the multibody term releases when bonds break at x_n: W_old(x_n) -
+        W_new(x_n) plus (f_old - f_new) . (dx_n - dx_{n-1}) / 2, the half step of work
+        the leapfrog kinetic energy did not see (the booking of :meth:`_released`)."""
+        b = d["bond"]
+        i, j = b["i"], b["j"]
+
+        def released(_):
+            f_old, w_old = MB.terms(dx, d["multibody"]["dX"], i, j, st.intact.astype(dx.dtype),
+                                    d["multibody"], self.n)
+            ddx = params.dt * (st.v[i] - st.v[j])
+            return (jnp.sum(w_old) - aux["multibody_energy"]
+                    + 0.5 * jnp.sum((f_old - aux["multibody_force"]) * ddx))
+        return lax.cond(jnp.any(st.intact & ~intact), released,
+                        lambda _: jnp.zeros((), dx.dtype), None)
 
     def _work_rates(self, d, aux, v):
         """(dissipation, boundary, external) power with particle velocities ``v``."""
@@ -479,6 +552,15 @@ def _rel(x0, u, i, j):
     return (x0[i] - x0[j]) + (u[i] - u[j])
 
 
+def _pair_vectors(x0, u, v, i, j):
+    """(x_i - x_j, v_i - v_j) with the arithmetic of :func:`_rel`, from one gather per
+    side of the packed (N, 9) block [x0, u, v]; the fracture test and the bond kernel
+    make the identical gather, which XLA's common-subexpression pass can merge."""
+    s = jnp.concatenate([x0, u, v], axis=1)
+    si, sj = s[i], s[j]
+    return (si[:, 0:3] - sj[:, 0:3]) + (si[:, 3:6] - sj[:, 3:6]), si[:, 6:9] - sj[:, 6:9]
+
+
 def _start(model: Model, params: Params, st: State) -> State:
     """v_{-1/2} = v_0 - dt/2 F(x_0, v_0) / m."""
     d = model.derived(params)
@@ -489,6 +571,10 @@ def _start(model: Model, params: Params, st: State) -> State:
     _, aux = model.step(params, d, st)
     w = [-0.5 * params.dt * r for r in aux["left_rates"]]
     return dataclasses.replace(st, dissipated=w[0], boundary_work=w[1], external_work=w[2])
+
+
+# compiled: op-by-op dispatch of two force evaluations costs seconds in a large scene
+_start_jit = jax.jit(_start, static_argnums=0)
 
 
 def _stack(items, fill):
@@ -518,6 +604,7 @@ def build(scene: Scene) -> Model:
         "e_prime": [m.e_prime for m in scene.materials],
         "area_factor": [m.area_factor for m in scene.materials],
         "area_exponent": [m.area_exponent for m in scene.materials],
+        "multibody_shear": [m.multibody_shear for m in scene.materials],
         "contact_area_factor": [m.contact_area_factor for m in scene.materials],
         "tensile_strength": [m.tensile_strength for m in scene.materials],
         "damping_ratio": [m.damping_ratio for m in scene.materials],
@@ -554,6 +641,7 @@ def build(scene: Scene) -> Model:
     any_damp = bool(np.any(mt["damping_ratio"] > 0))
     feats = Features(
         bonds=len(pairs) > 0,
+        multibody=len(pairs) > 0 and bool(np.any(mt["multibody_shear"][a["material"][pairs[:, 0]]] > 0)),
         contacts=n > 1,
         pair_damping=any_damp,
         pair_friction=bool(np.any(mt["friction"] > 0)),
@@ -565,9 +653,32 @@ def build(scene: Scene) -> Model:
     )
     walls = [{"young": b.young, "damping_ratio": b.damping_ratio, "friction": b.friction,
               "viscosity_ratio": b.friction_viscosity_ratio} for b in B]
+    extra = None
+    if feats.multibody:
+        dX = a["position"][pairs[:, 0]] - a["position"][pairs[:, 1]]
+        vg = 4.0 / 3.0 * np.pi * a["radius"] ** 3 * mt["multibody_shear"][a["material"]] \
+            * mt["e_prime"][a["material"]]
+        extra = multibody_lambda(mass, pairs, dX, vg)
     info = stable_dt(mass, a["radius"], a["material"], pairs, r_e, mt, walls,
                      contact_coordination=run.contact_coordination,
-                     global_damping=run.global_damping, contacts=feats.contacts)
+                     global_damping=run.global_damping, contacts=feats.contacts,
+                     extra_lambda=extra)
+    # the fastest impact of the initial state, and particles too small for the
+    # working precision (jaxdem/extremes.py)
+    check_scales(scene, a["radius"], mass, a["body"], mt, run.precision)
+    imp = impact_limit(mass, a["radius"], a["material"], a["velocity"], mt,
+                       [{"young": b.young, "velocity": np.asarray(b.velocity, float)} for b in B],
+                       mt["alpha"])
+    info["impact"], info["impact_energy_ratio"] = imp["dt"], imp["energy_ratio"]
+    if imp["energy_ratio"] >= 1.0 and not run.force_dt:
+        k = int(a["body"][int(np.argmax(np.linalg.norm(a["velocity"], axis=1)))])
+        raise SceneError(f"bodies[{k}].velocity", list(scene.bodies[k].velocity),
+                         f"a speed whose head-on impact the no-penetration barrier can hold: at "
+                         f"{imp['speed']:.4g} m/s closing speed a pair carries "
+                         f"{imp['energy_ratio']:.3g} x the energy the barrier absorbs before the "
+                         "centres meet (set run.force_dt = true to run anyway)")
+    if imp["dt"] < info["limit"]:
+        info["limit"], info["limited_by"] = imp["dt"], "impact"
     limit = info["limit"]
     if run.dt is None:
         if not math.isfinite(limit):

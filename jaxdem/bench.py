@@ -1,0 +1,386 @@
+"""``jaxdem bench``: the standard performance suite (docs/performance.md).
+
+Suites (N = the number of particles):
+
+- ``granular``: N monodisperse frictional spheres (d = 20 mm) settling under gravity in
+  a box (floor and four side walls), started on a loose jittered lattice.
+- ``bonded``: a cubic block (d = 20 mm, r_infl = 2d: 32 bonds per particle) on a
+  floor, struck by a steel cube of 4 x 4 x 4 particles at 5 m/s.
+- ``cutting`` / ``beam``: the paper's two scenes (``granular-cutting``,
+  ``beam-impact``) with the particle radius scaled so that they hold about N
+  particles.
+- ``terms``: the beam scene's step with and without terms it does not need
+  (friction, gravity, extra walls): an unused term must cost nothing.
+
+Each case runs in its own Python process (so that peak memory is the case's own):
+build, allocate, compile ``Model.run`` for a block of steps (compile time), then the
+best of ``repeats`` timed blocks. Reported: particle-steps/s, bond-steps/s (intact
+bonds x steps / s), contact pairs, compile time, peak resident memory (ru_maxrss of
+the case's process), neighbour-list rebuilds in the timed block. The growth of the
+cost with N is fitted as time/step ~ N^k.
+
+``--peer lammps`` runs the same granular and bonded systems in LAMMPS (the PyPI wheel,
+``pip install "jaxdem[peer]"``) in the same command on the same cores
+(:mod:`jaxdem.peer`) and prints the ratio jaxdem / LAMMPS.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+SUITES = ("granular", "bonded", "cutting", "beam")
+RADIUS = 0.01
+
+# ---------------------------------------------------------------- scenes
+
+
+def granular_params():
+    """Material and walls of the granular benchmark (shared with the LAMMPS input)."""
+    return dict(radius=RADIUS, density=2500.0, young=1.0e7, contact_area_factor=2 / math.pi,
+                damping_ratio=0.2, friction=0.5, viscosity_ratio=0.1, wall_young=1.0e7,
+                wall_friction=0.5, gravity=9.81, spacing=2.2, jitter=0.05, speed=0.1)
+
+
+def granular_layout(n: int, seed: int = 0):
+    """Centres (n, 3), velocities and the box (lo, hi) of the settling column: a
+    square column nx x nx x nz on a jittered lattice of spacing 2.2 R."""
+    g = granular_params()
+    R, s = g["radius"], g["spacing"] * g["radius"]
+    nx = max(2, int(round((n / 2.0) ** (1 / 3))))        # column twice as tall as wide
+    nz = int(math.ceil(n / (nx * nx)))
+    grid = np.stack(np.meshgrid(np.arange(nx), np.arange(nx), np.arange(nz), indexing="ij"), -1)
+    grid = grid.reshape(-1, 3)
+    grid = grid[np.lexsort((grid[:, 0], grid[:, 1], grid[:, 2]))][:n]
+    rng = np.random.default_rng(seed)
+    pos = (grid + 0.5) * s + rng.uniform(-1, 1, (n, 3)) * g["jitter"] * R
+    vel = rng.normal(0.0, g["speed"] / math.sqrt(3), (n, 3))
+    lo = np.zeros(3)
+    hi = np.array([nx * s, nx * s, nz * s])
+    return pos, vel, lo, hi
+
+
+def granular_scene(n: int, precision: str = "float32", *, friction=True, gravity=True):
+    import jaxdem as jd
+    g = granular_params()
+    pos, vel, lo, hi = granular_layout(n)
+    mu = g["friction"] if friction else 0.0
+    mat = jd.Material("grain", density=g["density"], young=g["young"],
+                      contact_area_factor=g["contact_area_factor"], damping_ratio=g["damping_ratio"],
+                      friction=mu, friction_viscosity_ratio=g["viscosity_ratio"])
+    body = jd.Body("grains", "grain", lattice="explicit", positions=pos, radius=g["radius"],
+                   velocity=(0.0, 0.0, 0.0))
+    walls = []
+    for name, point, normal in (("floor", lo, (0, 0, 1)), ("x0", lo, (1, 0, 0)), ("x1", hi, (-1, 0, 0)),
+                                ("y0", lo, (0, 1, 0)), ("y1", hi, (0, -1, 0))):
+        walls.append(jd.Plane(name, point=list(map(float, point)), normal=list(map(float, normal)),
+                              young=g["wall_young"], friction=g["wall_friction"] if friction else 0.0))
+    run = jd.Run(t_end=1.0, gravity=(0.0, 0.0, -g["gravity"] if gravity else 0.0), precision=precision)
+    scene = jd.Scene([mat], [body], walls, run=run, name=f"bench-granular-{n}")
+    return scene, vel
+
+
+def bonded_params():
+    return dict(radius=RADIUS, density=2300.0, young=30.0e9, area_factor=0.344314415282877,
+                tensile_strength=2.7e6, r_infl=4.0, damping_ratio=0.2, friction=0.3,
+                steel_density=8000.0, steel_young=200.0e9, steel_area_factor=0.14056292853770985,
+                impactor=4, speed=5.0, gap=1.0e-4)
+
+
+def bonded_layout(n: int):
+    """Block edge counts (nx, ny, nz) with nx * ny * nz + 64 ~ n; block 4:2:1."""
+    m = max(n - 64, 8)
+    nz = max(2, int(round((m / 8.0) ** (1 / 3))))
+    ny = 2 * nz
+    nx = max(2, int(round(m / (ny * nz))))
+    return nx, ny, nz
+
+
+def bonded_scene(n: int, precision: str = "float32"):
+    import jaxdem as jd
+    b = bonded_params()
+    R, d = b["radius"], 2 * b["radius"]
+    nx, ny, nz = bonded_layout(n)
+    k = b["impactor"]
+    conc = jd.Material("concrete", density=b["density"], young=b["young"], area_factor=b["area_factor"],
+                       tensile_strength=b["tensile_strength"], r_infl=b["r_infl"],
+                       damping_ratio=b["damping_ratio"], friction=b["friction"])
+    steel = jd.Material("steel", density=b["steel_density"], young=b["steel_young"],
+                        area_factor=b["steel_area_factor"], tensile_strength=math.inf,
+                        r_infl=b["r_infl"], damping_ratio=b["damping_ratio"], friction=b["friction"])
+    cx, cy = 0.5 * nx * d, 0.5 * ny * d
+    z0 = nz * d + b["gap"]
+    bodies = [jd.Body("block", "concrete", lo=[0, 0, 0], hi=[nx * d, ny * d, nz * d], radius=R),
+              jd.Body("impactor", "steel", lo=[cx - k * R, cy - k * R, z0],
+                      hi=[cx + k * R, cy + k * R, z0 + k * d], radius=R,
+                      velocity=(0.0, 0.0, -b["speed"]))]
+    floor = jd.Plane("floor", point=[0, 0, 0], normal=[0, 0, 1], young=b["steel_young"])
+    run = jd.Run(t_end=1.0, precision=precision)
+    return jd.Scene([conc, steel], bodies, [floor], run=run, name=f"bench-bonded-{n}"), None
+
+
+def paper_scene(name: str, n: int | None, precision: str = "float32"):
+    """A paper scene with its radius scaled so that it holds about ``n`` particles."""
+    import jaxdem as jd
+    scene = jd.load_scene(name)
+    if n is not None:
+        mats = scene.material_map()
+        n0 = sum(len(b.particles(mats[b.material])["radius"]) for b in scene.bodies)
+        f = (n0 / n) ** (1 / 3)
+        bodies = [dataclasses.replace(b, radius=b.radius * f) for b in scene.bodies]
+        scene = dataclasses.replace(scene, bodies=bodies)
+    run = dataclasses.replace(scene.run, precision=precision, dt=None)
+    return dataclasses.replace(scene, run=run), None
+
+
+def beam_variant(variant: str, precision: str = "float32"):
+    """The beam-impact scene with terms it does not use added (item 5)."""
+    import jaxdem as jd
+    scene, _ = paper_scene("beam-impact", None, precision)
+    run = scene.run
+    if variant in ("no-friction", "bare"):
+        mats = [dataclasses.replace(m, friction=0.0) for m in scene.materials]
+        scene = dataclasses.replace(scene, materials=mats)
+    if variant in ("gravity", "all-extra"):
+        run = dataclasses.replace(run, gravity=(0.0, 0.0, -9.81))
+    if variant in ("walls", "all-extra"):
+        far = [jd.Plane(f"far{k}", point=[0, 0, -10.0 - k], normal=[0, 0, 1], young=200e9)
+               for k in range(3)]
+        scene = dataclasses.replace(scene, boundaries=list(scene.boundaries) + far)
+    return dataclasses.replace(scene, run=run), None
+
+
+def make_scene(suite: str, n: int, precision: str):
+    if suite == "granular":
+        return granular_scene(n, precision)
+    if suite == "bonded":
+        return bonded_scene(n, precision)
+    if suite == "cutting":
+        return paper_scene("granular-cutting", n, precision)
+    if suite == "beam":
+        return paper_scene("beam-impact", n, precision)
+    if suite.startswith("beam:"):
+        return beam_variant(suite.split(":", 1)[1], precision)
+    raise ValueError(suite)
+
+
+# ---------------------------------------------------------------- one case
+
+
+def steps_for(n: int, quick: bool) -> int:
+    """Steps of a timed block: about 2e6 particle-steps (at least 20 steps)."""
+    target = 5e5 if quick else 2e6
+    return int(min(500, max(20, target // max(n, 1))))
+
+
+def run_case(suite: str, n: int, precision: str, steps: int, repeats: int) -> dict:
+    """Time one case in this process (call through :func:`case_in_subprocess`)."""
+    import resource
+
+    import jax
+    import jaxdem as jd
+
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with jax.enable_x64(precision == "float64"):
+        t0 = time.perf_counter()
+        scene, vel = make_scene(suite, n, precision)
+        model = jd.build(scene)
+        params = model.params()
+        cap = None
+        if model.features.contacts:
+            cap = max(model.n, int(model.contact_list.count_pairs(model.a["position"])
+                                   * model.contact_list.capacity_multiplier))
+        state = model.init_state(params, velocity=vel, neighbor_capacity=cap)
+        jax.block_until_ready(state)
+        t_build = time.perf_counter() - t0
+        fn = jax.jit(model.run, static_argnums=2)
+        t0 = time.perf_counter()
+        compiled = fn.lower(params, state, steps).compile()
+        t_compile = time.perf_counter() - t0
+        best, best_cpu, rebuilds, grow = math.inf, math.inf, 0, 0
+        s = state
+        for _ in range(repeats + 1):           # the first block warms up
+            t0, c0 = time.perf_counter(), time.process_time()
+            new = jax.block_until_ready(compiled(params, s))
+            el, cpu = time.perf_counter() - t0, time.process_time() - c0
+            if model.features.contacts and bool(new.nbrs.did_buffer_overflow):
+                grow += 1
+                if grow > 5:
+                    raise RuntimeError("neighbour list kept overflowing")
+                s = dataclasses.replace(s, nbrs=model.contact_list.grow(s.nbrs))
+                compiled = fn.lower(params, s, steps).compile()   # a new list shape
+                continue
+            if model.features.contacts:
+                rebuilds = int(np.sum(np.any(np.asarray(new.nbrs.reference_position)
+                                             != np.asarray(s.nbrs.reference_position), axis=1)) > 0)
+            if el < best:
+                best, best_cpu = el, cpu
+            s = new
+        x = np.asarray(s.x)
+        finite = bool(np.all(np.isfinite(x)))
+        intact = int(np.asarray(s.intact).sum()) if model.n_bonds else 0
+        pairs = int(np.sum(np.asarray(s.nbrs.idx[0]) < model.n)) if model.features.contacts else 0
+        room = int(s.nbrs.idx.shape[1]) if model.features.contacts else 0
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    per_step = best / steps
+    return dict(suite=suite, n=model.n, requested_n=n, precision=precision, steps=steps,
+                bonds=model.n_bonds, intact_bonds=intact, contact_pairs=pairs, contact_room=room,
+                dt=model.dt, build_s=t_build, compile_s=t_compile, time_per_step_s=per_step,
+                particle_steps_per_s=model.n / per_step,
+                cpu_s_per_step=best_cpu / steps,   # all threads of the process
+                particle_steps_per_cpu_s=model.n * steps / max(best_cpu, 1e-12),
+                bond_steps_per_s=(model.n_bonds / per_step) if model.n_bonds else 0.0,
+                peak_rss_mb=rss / 1024.0, rss_after_import_mb=rss0 / 1024.0,
+                finite=finite, list_overflows=grow, rebuilt_last_block=bool(rebuilds),
+                backend=jax.default_backend())
+
+
+def case_in_subprocess(suite, n, precision, steps, repeats, timeout=900) -> dict:
+    code = ("import json,sys; from jaxdem.bench import run_case; "
+            f"print('@@'+json.dumps(run_case({suite!r},{n},{precision!r},{steps},{repeats})))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout)
+    for line in p.stdout.splitlines():
+        if line.startswith("@@"):
+            return json.loads(line[2:])
+    return dict(suite=suite, requested_n=n, precision=precision, error=(p.stderr or p.stdout)[-2000:])
+
+
+# ---------------------------------------------------------------- the suite
+
+
+def scaling(rows) -> dict:
+    """Fit time/step = c N^k per (suite, precision) over the cases that ran."""
+    out = {}
+    keys = {(r["suite"], r["precision"]) for r in rows if "error" not in r}
+    for key in sorted(keys):
+        rs = sorted((r for r in rows if (r["suite"], r["precision"]) == key and "error" not in r),
+                    key=lambda r: r["n"])
+        if len(rs) < 2:
+            continue
+        lx = np.log([r["n"] for r in rs])
+        ly = np.log([r["time_per_step_s"] for r in rs])
+        k = float(np.polyfit(lx, ly, 1)[0])
+        out[f"{key[0]}/{key[1]}"] = {"exponent": k, "n": [r["n"] for r in rs]}
+        if all("cpu_s_per_step" in r for r in rs):
+            lc = np.log([r["cpu_s_per_step"] for r in rs])
+            out[f"{key[0]}/{key[1]}"]["exponent_cpu"] = float(np.polyfit(lx, lc, 1)[0])
+    return out
+
+
+def machine() -> dict:
+    import jax
+    return dict(platform=platform.platform(), processor=platform.processor(),
+                cpus=os.cpu_count(), python=platform.python_version(), jax=jax.__version__,
+                backend=jax.default_backend(),
+                devices=[str(d) for d in jax.devices()])
+
+
+def markdown(res: dict) -> str:
+    lines = [f"Machine: {res['machine']['platform']}, {res['machine']['cpus']} CPUs, "
+             f"jax {res['machine']['jax']} ({res['machine']['backend']}); {res['date']}.", "",
+             "| suite | precision | N | bonds | contact pairs | steps | particle-steps/s | "
+             "particle-steps per CPU-s | bond-steps/s | compile [s] | peak RSS [MB] |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in res["cases"]:
+        if "error" in r:
+            lines.append(f"| {r['suite']} | {r['precision']} | {r['requested_n']} | failed: "
+                         f"{r['error'].strip().splitlines()[-1][:80]} | | | | | | |")
+            continue
+        lines.append(f"| {r['suite']} | {r['precision']} | {r['n']} | {r['bonds']} | {r['contact_pairs']} | "
+                     f"{r['steps']} | {r['particle_steps_per_s']:.3g} | "
+                     f"{r.get('particle_steps_per_cpu_s', float('nan')):.3g} | "
+                     f"{r['bond_steps_per_s']:.3g} | {r['compile_s']:.1f} | {r['peak_rss_mb']:.0f} |")
+    if res.get("scaling"):
+        lines += ["", "Growth of the cost with N (time per step ~ N^k, least squares over the N run; "
+                  "k from wall-clock and from CPU time):", "",
+                  "| suite/precision | k (wall) | k (CPU) | N |", "|---|---:|---:|---|"]
+        for k, v in res["scaling"].items():
+            kc = f"{v['exponent_cpu']:.2f}" if "exponent_cpu" in v else ""
+            lines.append(f"| {k} | {v['exponent']:.2f} | {kc} | {', '.join(map(str, v['n']))} |")
+    if res.get("terms"):
+        lines += ["", "Beam-impact scene (float32): the step with and without terms it does not use "
+                  "(bare: no friction; base: the scene as shipped; gravity; walls: three extra planes "
+                  "no particle reaches; all-extra: gravity and the planes):", "",
+                  "| variant | ms/step | CPU-ms/step | compile [s] |", "|---|---:|---:|---:|"]
+        for r in res["terms"]:
+            if "error" in r:
+                lines.append(f"| {r['suite']} | failed | | |")
+                continue
+            lines.append(f"| {r['suite'].split(':', 1)[1]} | {r['time_per_step_s'] * 1e3:.3f} | "
+                         f"{r['cpu_s_per_step'] * 1e3:.3f} | {r['compile_s']:.1f} |")
+    if res.get("peer"):
+        lines += ["", "Peer run (same machine, same command; LAMMPS on one MPI rank):", "",
+                  "| benchmark | N | jaxdem particle-steps/s | LAMMPS particle-steps/s | jaxdem / LAMMPS |",
+                  "|---|---:|---:|---:|---:|"]
+        for p in res["peer"]:
+            lines.append(f"| {p['suite']} | {p['n']} | {p['jaxdem']:.3g} | {p['lammps']:.3g} | {p['ratio']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
+
+
+def write_markdown(res: dict, path: Path) -> None:
+    """Put the table between the bench markers of ``path`` (the rest is kept)."""
+    table = BEGIN + "\n" + markdown(res) + END
+    text = path.read_text() if path.exists() else "# Performance\n\n" + BEGIN + "\n" + END + "\n"
+    if BEGIN in text and END in text:
+        a, b = text.index(BEGIN), text.index(END) + len(END)
+        text = text[:a] + table + text[b:]
+    else:
+        text = text.rstrip() + "\n\n" + table + "\n"
+    path.write_text(text)
+
+
+def bench(suites=("granular", "bonded", "cutting", "beam"), ns=(1000, 10000, 100000),
+          precisions=("float32", "float64"), quick=False, repeats=2, peer=None,
+          out="bench.json", markdown_path=None, terms=True, log=print) -> dict:
+    """Run the suite; returns the results (also written as JSON to ``out``)."""
+    from datetime import datetime, timezone
+    rows = []
+    for suite in suites:
+        for prec in precisions:
+            for n in ns:
+                steps = steps_for(n, quick)
+                r = case_in_subprocess(suite, n, prec, steps, repeats)
+                rows.append(r)
+                log(_line(r))
+    if terms:
+        for v in ("bare", "base", "gravity", "walls", "all-extra"):
+            r = case_in_subprocess(f"beam:{v}", 0, "float32", 400 if not quick else 200, repeats)
+            rows.append(r)
+            log(_line(r))
+    res = dict(date=datetime.now(timezone.utc).isoformat(timespec="seconds"), machine=machine(),
+               quick=quick, cases=[r for r in rows if not r.get("suite", "").startswith("beam:")],
+               terms=[r for r in rows if r.get("suite", "").startswith("beam:")])
+    res["scaling"] = scaling(res["cases"])
+    for k, v in res["scaling"].items():
+        log(f"scaling {k}: time/step ~ N^{v['exponent']:.2f}")
+    if peer == "lammps":
+        from .peer import peer_compare
+        res["peer"] = peer_compare([n for n in ns if n <= 100000], quick=quick, log=log)
+    if out:
+        Path(out).write_text(json.dumps(res, indent=1))
+        log(f"wrote {out}")
+    if markdown_path:
+        write_markdown(res, Path(markdown_path))
+        log(f"wrote the table into {markdown_path}")
+    return res
+
+
+def _line(r: dict) -> str:
+    if "error" in r:
+        return f"{r['suite']:>16} {r['precision']} N={r['requested_n']}: FAILED {r['error'].strip().splitlines()[-1]}"
+    s = (f"{r['suite']:>16} {r['precision']} N={r['n']:>7} steps={r['steps']:>4} "
+         f"{r['particle_steps_per_s']:.3g} particle-steps/s")
+    if r["bonds"]:
+        s += f", {r['bond_steps_per_s']:.3g} bond-steps/s"
+    return s + f", {r['time_per_step_s'] * 1e3:.3g} ms/step, compile {r['compile_s']:.1f} s, peak {r['peak_rss_mb']:.0f} MB"

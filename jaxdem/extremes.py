@@ -1,0 +1,160 @@
+"""Limits at the extremes (docs/performance.md, "Stability at the extremes").
+
+* :func:`impact_limit`: the time step an impact needs. The elastic estimate of
+  :mod:`jaxdem.timestep` leaves the no-penetration barrier out; a fast head-on impact
+  drives a pair deep into it, where it is far stiffer. With the largest relative
+  speed of the scene at t = 0 (2 max |v_i| between particles, max |v_i| + |V_b| at a
+  boundary), the kinetic energy of a pair, KE = m_eff v^2 / 2, is absorbed by the
+  barrier (the bar's share is ignored: conservative) at the gap s* with
+  Phi_b(s*) = KE; the step must resolve the stiffness there,
+  dt <= 2 / sqrt(Phi_b''(s*) / m_eff), and no pair may close more than half the
+  barrier's reach in one step, v dt <= (r_ref - delta) / 2. Past s_m = s_b / 100 the
+  barrier is linear (a constant force F_m), so it absorbs at most
+  Phi_b(s_m) + F_m (s_m + r_0) before the centres meet: an impact with more energy
+  than that would pass through whatever the step, and is refused.
+* :func:`check_scales`: particles so small or light that their mass, volume,
+  stiffness or k/m is not a normal number of the working precision with room to
+  spare (near-zero radii and masses) are refused with a :class:`SceneError`.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .errors import SceneError
+from .potential import BARRIER_LINEAR_FRACTION
+
+
+def _series(e1, e2):
+    return 2.0 * e1 * e2 / (e1 + e2)
+
+
+def barrier_absorption(v_rel, m_eff, R, alpha, ae):
+    """(gap s*, stiffness there, capacity) of a head-on pair of equal radius R closing
+    at v_rel with the contact's A E' = ``ae`` (see the module docstring)."""
+    rbar = R
+    delta = alpha * rbar
+    s_b = delta
+    k_b = 0.5 * s_b * ae / (2.0 * rbar)
+    s_m = BARRIER_LINEAR_FRACTION * s_b
+    phi_m = k_b * (s_b - s_m) ** 2 / s_m
+    f_m = k_b * (s_b * s_b - s_m * s_m) / (s_m * s_m)
+    r0 = 2.0 * rbar - 2.0 * delta
+    capacity = phi_m + f_m * (s_m + r0)
+    ke = 0.5 * m_eff * v_rel * v_rel
+    if ke <= 0:
+        return s_b, 0.0, capacity
+    if ke < phi_m:
+        b = 2.0 * k_b * s_b + ke
+        s = (b - math.sqrt(max(b * b - 4.0 * k_b * k_b * s_b * s_b, 0.0))) / (2.0 * k_b)
+        s = max(s, s_m)
+    else:
+        s = s_m
+    stiff = 2.0 * k_b * s_b * s_b / s ** 3
+    return s, stiff, capacity
+
+
+def impact_limit(mass, radius, material, velocity, mat_table, walls, alpha) -> dict:
+    """Time-step limit of the fastest impact the initial state allows, and the
+    largest impact energy ratio KE / capacity (>= 1: the barrier cannot hold)."""
+    m = np.asarray(mass, np.float64)
+    R = np.asarray(radius, np.float64)
+    mat = np.asarray(material)
+    speed = np.linalg.norm(np.asarray(velocity, np.float64), axis=1)
+    out = {"dt": math.inf, "energy_ratio": 0.0, "speed": 0.0}
+    ep = np.asarray(mat_table["e_prime"], np.float64)
+    ac = np.asarray(mat_table["contact_area_factor"], np.float64)
+    vmax = float(speed.max()) if len(speed) else 0.0
+    cases = []   # (v_rel, m_eff, R, alpha, ae)
+    if len(m) > 1 and vmax > 0:
+        for a in np.unique(mat):
+            for b in np.unique(mat):
+                sa, sb = mat == a, mat == b
+                r = float(min(R[sa].min(), R[sb].min()))
+                me = float(min(m[sa].min(), m[sb].min())) / 2.0
+                e = _series(ep[a], ep[b])
+                ae = 0.5 * (ac[a] + ac[b]) * math.pi * (4 * r) ** 2 / 8 * e
+                al = 0.5 * (alpha[a] + alpha[b])
+                cases.append((2.0 * vmax, me, r, al, ae))
+    for w in walls:
+        vw = float(np.linalg.norm(w["velocity"]))
+        if vmax + vw <= 0:
+            continue
+        for a in np.unique(mat):
+            sa = mat == a
+            r = float(R[sa].min())
+            e = _series(ep[a], w["young"])
+            # the wall is the mirror image: a pair of radius R and mass 2m closing at 2v
+            ae = ac[a] * math.pi * (4 * r) ** 2 / 8 * e
+            cases.append((2.0 * (vmax + vw), float(m[sa].min()), r, float(alpha[a]), ae))
+    for v, me, r, al, ae in cases:
+        s, k, cap = barrier_absorption(v, me, r, al, ae)
+        ke = 0.5 * me * v * v
+        out["energy_ratio"] = max(out["energy_ratio"], ke / cap)
+        reach = 2.0 * r - al * r
+        dt = 0.5 * reach / v
+        if k > 0:
+            dt = min(dt, 2.0 / math.sqrt(k / me))
+        if dt < out["dt"]:
+            out["dt"], out["speed"] = dt, v
+    return out
+
+
+def check_scales(scene, radius, mass, body, mat_table, dtype_name: str) -> None:
+    """Refuse particles whose scales are not normal numbers of the working precision
+    (with a margin of 2^20 on both sides): R^3, m, 1/m, k = A E' / 2R and k / m."""
+    fi = np.finfo(np.float32 if dtype_name == "float32" else np.float64)
+    lo, hi = float(fi.tiny) * 2.0 ** 20, float(fi.max) * 2.0 ** -20
+    R = np.asarray(radius, np.float64)
+    m = np.asarray(mass, np.float64)
+    e_max = float(np.max(mat_table["e_prime"]))
+    k = math.pi * (4 * R) ** 2 / 8 * e_max / (2 * R)
+    checks = {"R^3": R ** 3, "m": m, "1/m": 1.0 / m, "k": k, "k/m": k / m}
+    for name, q in checks.items():
+        bad = np.flatnonzero(~((q > lo) & (q < hi)))
+        if len(bad):
+            i = int(bad[0])
+            b = int(body[i])
+            first = int(np.flatnonzero(np.asarray(body) == b)[0])
+            field = f"bodies[{b}].radius" if scene.bodies[b].lattice != "explicit" or \
+                scene.bodies[b].radii is None else f"bodies[{b}].radii[{i - first}]"
+            raise SceneError(field, float(R[i]),
+                             f"a particle large and heavy enough for {dtype_name}: its {name} = "
+                             f"{float(q[i]):.3g} (radius {R[i]:.3g} m, mass {m[i]:.3g} kg) is outside "
+                             f"[{lo:.3g}, {hi:.3g}]; use SI units of a sensible scale or float64")
+
+
+def recentre(scene, origin=None):
+    """The remedy for coordinates far from the origin in float32: the same scene
+    translated by -origin (default: the centre of its particles' bounding box,
+    computed in float64), and the origin to add back to output positions.
+
+    float32 holds a coordinate x to within half its ulp, |x| 2^-24 (6 um at 100 m,
+    0.6 mm at 10 km, 6 mm at 100 km): jaxdem keeps positions as x0 + u, so the
+    differences that strain bonds and contacts are exact once x0 is rounded, but the
+    rounding of x0 itself moves every particle by up to that much at t = 0, which
+    distorts a scene whose gaps or overlaps are not much larger."""
+    import dataclasses
+    from .scene import Box, Plane
+    mats = scene.material_map()
+    if origin is None:
+        pts = np.concatenate([b.particles(mats[b.material])["position"] for b in scene.bodies])
+        origin = 0.5 * (pts.min(0) + pts.max(0))
+    o = np.asarray(origin, np.float64)
+    bodies = []
+    for b in scene.bodies:
+        if b.lattice == "explicit":
+            bodies.append(dataclasses.replace(b, positions=np.asarray(b.positions, np.float64) - o))
+        else:
+            bodies.append(dataclasses.replace(b, lo=list(np.asarray(b.lo, float) - o),
+                                              hi=list(np.asarray(b.hi, float) - o)))
+    walls = []
+    for w in scene.boundaries:
+        if isinstance(w, Plane):
+            walls.append(dataclasses.replace(w, point=list(np.asarray(w.point, float) - o)))
+        elif isinstance(w, Box):
+            walls.append(dataclasses.replace(w, center=list(np.asarray(w.center, float) - o)))
+        else:
+            walls.append(w)
+    return dataclasses.replace(scene, bodies=bodies, boundaries=walls), o
