@@ -80,7 +80,7 @@ def scene_from_dict(d: dict) -> Scene:
             raise SceneError(path, t, "a table")
         t = dict(t)
         kind = t.pop("type", None)
-        if kind not in _BOUNDARY:
+        if not isinstance(kind, str) or kind not in _BOUNDARY:
             raise SceneError(f"{path}.type", kind, "'plane' or 'box'")
         boundaries.append(_BOUNDARY[kind](**_make(_BOUNDARY[kind], t, path)))
     loads = [Load(**_make(Load, t, f"loads[{k}]")) for k, t in enumerate(_list(d, "loads"))]

@@ -11,9 +11,17 @@ external_work,fracture}``; ``total_energy`` below gives their balance.
 Frame datasets grow along their first axis and the file is flushed after every
 chunk, so a run that stops keeps every frame it had written. An XDMF file beside it
 (:mod:`jaxdem.xdmf`) opens the frames in ParaView.
+
+Format 2 adds ``/checkpoint/{0,1}``: the full state after the latest chunk (two
+alternating slots; a slot's ``valid`` attribute is cleared before it is rewritten and
+set, with its sequence number, only after its data are flushed, so a kill at any
+moment leaves the previous checkpoint usable) and the root attribute ``complete``.
+``jaxdem run --resume`` continues from it (:mod:`jaxdem.runner`). Format 1 files
+(no checkpoint) are read as they are and cannot be resumed.
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import h5py
@@ -21,7 +29,8 @@ import numpy as np
 
 from .xdmf import add_frame_views, write_xdmf
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_FORMATS = (1, 2)   # 1: the same layout without /checkpoint and `complete`
 FRAME_KEYS = ("time", "position", "velocity", "displacement", "stress", "broken_bonds", "bond_intact")
 ENERGY_KEYS = ("kinetic", "kinetic_leapfrog", "elastic", "gravity", "dissipated", "boundary_work",
                "external_work", "fracture")
@@ -43,6 +52,7 @@ class ResultWriter:
         for k, v in attrs.items():
             self.f.attrs[k] = v
         self.f.attrs["format_version"] = FORMAT_VERSION
+        self.f.attrs["complete"] = False
         g = self.f.create_group("particles")
         for k, v in particles.items():
             g.create_dataset(k, data=v)
@@ -89,7 +99,97 @@ class ResultWriter:
         if stop > start:
             write_xdmf(self.f, self.path)
 
+    @classmethod
+    def reopen(cls, path, n_frames: int, n_reactions: int, boundary_names) -> "ResultWriter":
+        """Open an interrupted result to append to, cut back to ``n_frames`` frames and
+        ``n_reactions`` reaction samples (what its checkpoint had written)."""
+        self = cls.__new__(cls)
+        self.path = Path(path)
+        self.f = h5py.File(self.path, "r+")
+        self.boundary_names = list(boundary_names)
+        for group, count in (("frames", n_frames), ("energy", n_frames)):
+            for name in list(self.f[group]):
+                if self.f[group][name].shape[0] > count:
+                    self.f[group][name].resize(count, axis=0)
+        for name in self.boundary_names:
+            g = self.f[f"boundaries/{name}"]
+            for k in list(g):
+                if g[k].shape[0] > n_reactions:
+                    g[k].resize(n_reactions, axis=0)
+        if "xdmf" in self.f:
+            for field in list(self.f["xdmf"]):
+                g = self.f["xdmf"][field]
+                if isinstance(g, h5py.Group):
+                    for k in [k for k in g if int(k) >= n_frames]:
+                        del g[k]
+        self.f.attrs["complete"] = False
+        self.f.flush()
+        if "time" in self.f["frames"]:
+            write_xdmf(self.f, self.path)
+        return self
+
+    def write_checkpoint(self, arrays: dict, meta: dict) -> None:
+        """Store the state after a chunk in the slot not holding the latest checkpoint:
+        clear its ``valid`` flag, write and flush the arrays, then set ``seq`` and
+        ``valid``: a kill at any moment leaves one complete checkpoint."""
+        ck = self.f.require_group("checkpoint")
+        latest = read_checkpoint(self.f, arrays=False)
+        seq = 0 if latest is None else latest["meta"]["seq"] + 1
+        slot = "1" if latest is not None and latest["slot"] == "0" else "0"
+        g = ck.require_group(slot)
+        g.attrs["valid"] = False
+        self.f.flush()
+        for k, v in arrays.items():
+            v = np.asarray(v)
+            if k in g and (g[k].shape != v.shape or g[k].dtype != v.dtype):
+                del g[k]
+            if k in g:
+                g[k][...] = v
+            else:
+                g.create_dataset(k, data=v)
+        for k, v in meta.items():
+            g.attrs[k] = v
+        self.f.flush()
+        g.attrs["seq"] = seq
+        g.attrs["valid"] = True
+        self.f.flush()
+
+    def abandon(self) -> None:
+        """Close after a failed write without writing anything more: HDF5 would
+        flush its metadata cache half way again (tested: that makes the file
+        unreadable), so its descriptor is first pointed at a read-only /dev/null."""
+        try:
+            fd = self.f.id.get_vfd_handle()
+            nul = os.open(os.devnull, os.O_RDONLY)
+            os.dup2(nul, fd)
+            os.close(nul)
+        except Exception:  # noqa: BLE001 - best effort: the write error is reported anyway
+            pass
+        try:
+            self.f.close()
+        except Exception:  # noqa: BLE001
+            pass
+
     def close(self, **attrs):
         for k, v in attrs.items():
             self.f.attrs[k] = v
         self.f.close()
+
+
+def read_checkpoint(f: h5py.File, arrays: bool = True):
+    """The latest valid checkpoint of an open result, or None: {"slot", "meta",
+    "arrays"} (arrays as NumPy, bit for bit what was written)."""
+    best = None
+    ck = f.get("checkpoint")
+    for slot, g in (ck.items() if isinstance(ck, h5py.Group) else ()):
+        if isinstance(g, h5py.Group) and bool(g.attrs.get("valid", False)) and "seq" in g.attrs:
+            if best is None or int(g.attrs["seq"]) > int(best[1].attrs["seq"]):
+                best = (slot, g)
+    if best is None:
+        return None
+    slot, g = best
+    meta = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()}
+    out = {"slot": slot, "meta": meta}
+    if arrays:
+        out["arrays"] = {k: g[k][()] for k in g}
+    return out

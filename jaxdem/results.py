@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 
 from .errors import SceneError
-from .io import ENERGY_KEYS, FORMAT_VERSION, total_energy
+from .io import ENERGY_KEYS, FORMAT_VERSION, READABLE_FORMATS, total_energy
 
 
 def open_result(path) -> h5py.File:
@@ -23,11 +23,22 @@ def open_result(path) -> h5py.File:
     version = f.attrs.get("format_version")
     if "jaxdem_version" not in f.attrs or version is None:
         f.close()
-        raise SceneError("result", str(path), "a file written by jaxdem (no jaxdem_version attribute)")
-    if int(version) > FORMAT_VERSION:
+        raise SceneError("result", str(path), "a file written by jaxdem (no jaxdem_version "
+                         "or format_version attribute)")
+    if isinstance(version, bytes):
+        version = version.decode(errors="replace")
+    if isinstance(version, (bool, np.bool_)) or not isinstance(version, (int, np.integer)):
         f.close()
-        raise SceneError("result.format_version", int(version),
+        raise SceneError("result.format_version", version, "an integer format version")
+    version = int(version)
+    if version > FORMAT_VERSION:
+        f.close()
+        raise SceneError("result.format_version", version,
                          f"<= {FORMAT_VERSION}; the file was written by a newer jaxdem")
+    if version not in READABLE_FORMATS:
+        f.close()
+        raise SceneError("result.format_version", version,
+                         "one of " + ", ".join(map(str, READABLE_FORMATS)) + " (formats this jaxdem reads)")
     return f
 
 
@@ -53,6 +64,9 @@ def summary(res: dict) -> str:
              f"format {a['format_version']}, {a['precision']}, units {a['units']}",
              f"particles {n}, bonds {nb}, boundaries {len(res['boundaries'])}",
              f"dt {a['dt']:.4g} s (stability limit {a['dt_limit']:.4g} s, {a.get('dt_limited_by', '?')})"]
+    if "complete" in a and not bool(a["complete"]):
+        lines.append(f"incomplete run (stopped or killed): continue it with "
+                     f"`jaxdem run --resume {res['path']}`")
     t = fr.get("time", np.zeros(0))
     if len(t):
         steps = int(round(t[-1] / a["dt"]))

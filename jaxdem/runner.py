@@ -5,30 +5,51 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import re
+import shutil
 import sys
 import time
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+import h5py
 import jax
+import jax.numpy as jnp
 
 from . import __version__
-from .config import scene_to_toml
-from .io import ENERGY_KEYS, ResultWriter
-from .model import Model, build
+from .checks import check_memory
+from .config import scene_from_dict, scene_to_dict, scene_to_toml
+from .errors import SceneError
+from .io import ENERGY_KEYS, FRAME_KEYS, ResultWriter, read_checkpoint
+from .model import Model, State, build
 from .scene import Scene
 
 
 class SimulationError(RuntimeError):
-    """A run that could not go on (non-finite state, an overflow that kept growing)."""
+    """A run that could not go on (non-finite state, an overflow that kept growing).
+    ``step``, ``particle`` and ``body`` name where a non-finite state appeared;
+    ``frames_kept`` counts the good frames kept (in memory and in the file)."""
+
+    def __init__(self, message, *, step=None, particle=None, body=None, frames_kept=None):
+        super().__init__(message)
+        self.step, self.particle, self.body, self.frames_kept = step, particle, body, frames_kept
+
+
+class OutputError(SimulationError):
+    """The result file could not be written (disk full, file too large, file gone):
+    every frame written before stays in it, and so does the last checkpoint."""
 
 
 @dataclass
 class Result:
     """What :func:`simulate` returns: the frames and reactions in memory (NumPy), the
-    model, the final state, and timings."""
+    model, the final state, and timings. ``complete`` is False for a run stopped by
+    ``max_chunks`` (its file can be resumed); ``resumed_from`` is the number of frames
+    a resumed run found in its file."""
 
     model: Model
     frames: dict
@@ -39,6 +60,8 @@ class Result:
     wall_time: float = 0.0
     first_chunk_time: float = 0.0
     reallocations: int = 0
+    complete: bool = True
+    resumed_from: int = 0
 
     @property
     def energy(self) -> dict:
@@ -58,58 +81,280 @@ def _plan(model: Model) -> dict:
     return dict(n_steps=n_blocks * spf, spf=spf, spr=spr, n_blocks=n_blocks, per_chunk=per_chunk)
 
 
+MAX_STEPS = 2 ** 31 - 1   # the step counter is int32
+
+
 def simulate(scene: Scene, out: str | Path | None = None, *, precision: str | None = None,
              progress: bool | None = None, params=None, max_reallocations: int = 20,
-             neighbor_capacity: int | None = None) -> Result:
+             neighbor_capacity: int | None = None, resume: bool = False, overwrite: bool = True,
+             max_chunks: int | None = None) -> Result:
     """Run ``scene`` to ``scene.run.t_end``.
 
     Frames are recorded every ``run.frame_interval`` and boundary reactions every
     ``run.reaction_interval`` (averaged over the interval); with ``out`` they are
-    written to HDF5 after every chunk of ``run.chunk_steps`` steps. After each chunk
+    written to HDF5 after every chunk of ``run.chunk_steps`` steps, followed by a
+    checkpoint of the whole state. After each chunk
     the contact neighbour list is checked for overflow; on overflow it is reallocated
     with more room and the chunk is redone from its saved start, so no interaction is
     dropped. ``params`` (a :class:`~jaxdem.model.Params`) replaces the scene's
     parameters; ``precision`` overrides ``run.precision``; ``neighbor_capacity`` sets
     the initial room of the contact list in pairs (default: capacity_multiplier x the
     pairs found at the start, and at least one per particle).
+
+    ``resume``: continue the interrupted run in ``out`` from its last checkpoint (the
+    scene must be the one stored in it; :func:`resume` reads it from the file); the
+    continued run is bit for bit the uninterrupted one on the same device and
+    precision. ``overwrite=False`` refuses an existing ``out`` (the CLI's default).
+    ``max_chunks`` stops after that many chunks, leaving a file to resume.
+    A non-finite state stops the run with a :class:`SimulationError` naming the step
+    and the first bad particle; a failed write raises :class:`OutputError`. Both keep
+    every good frame.
     """
     if precision is not None:
         scene = dataclasses.replace(scene, run=dataclasses.replace(scene.run, precision=precision))
     scene.validate()
+    if max_chunks is not None and (isinstance(max_chunks, bool) or not isinstance(max_chunks, int)
+                                   or max_chunks < 1):
+        raise SceneError("max_chunks", max_chunks, "an integer >= 1")
+    if out is not None:
+        _check_out(scene, Path(out), resume, overwrite)
+    elif resume:
+        raise SceneError("resume", True, "a result file to resume (out)")
     with jax.enable_x64(scene.run.precision == "float64"):
         model = build(scene)
-        return _simulate(model, out, progress, params, max_reallocations, neighbor_capacity)
+        plan = _plan(model)
+        if plan["n_steps"] > MAX_STEPS:
+            raise SceneError("run.t_end", scene.run.t_end,
+                             f"at most {MAX_STEPS} steps of dt = {model.dt:.4g} s "
+                             f"({MAX_STEPS * model.dt:.4g} s)")
+        check_memory(scene, n_frames=plan["n_blocks"] + 1,
+                     frames_per_chunk=min(plan["per_chunk"], plan["n_blocks"]))
+        return _simulate(model, out, progress, params, max_reallocations, neighbor_capacity,
+                         resume, max_chunks)
 
 
-def _simulate(model: Model, out, progress, params, max_reallocations, capacity) -> Result:
+def resume(path, **kw) -> Result:
+    """Continue the interrupted run stored in ``path`` (the scene is the one in the
+    file); keywords as :func:`simulate`."""
+    return simulate(stored_scene(path), path, resume=True, **kw)
+
+
+def stored_scene(path) -> Scene:
+    """The scene a result file was written from."""
+    from .results import open_result
+    with open_result(path) as f:
+        text = f.attrs["scene"]
+    return scene_from_dict(tomllib.loads(text))
+
+
+def _first_difference(a, b, path=""):
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            d = _first_difference(a.get(k), b.get(k), f"{path}.{k}" if path else k)
+            if d:
+                return d
+        return None
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for k, (x, y) in enumerate(zip(a, b)):
+            d = _first_difference(x, y, f"{path}[{k}]")
+            if d:
+                return d
+        return None
+    return None if a == b else (path, a, b)
+
+
+def _check_out(scene: Scene, out: Path, resume: bool, overwrite: bool) -> None:
+    """Refuse, before anything is built, an output path that cannot be used."""
+    from .results import open_result
+    if resume:
+        with open_result(out) as f:
+            version = int(f.attrs["format_version"])
+            if version < 2:
+                raise SceneError("--resume", str(out), f"a result with a checkpoint (format 2 or "
+                                 f"later); this one is format {version}, written before checkpoints")
+            if bool(f.attrs.get("complete", False)):
+                raise SceneError("--resume", str(out), "an interrupted run; this one is complete")
+            if read_checkpoint(f, arrays=False) is None:
+                raise SceneError("--resume", str(out), "a result with a checkpoint (the run "
+                                 "stopped before its first chunk was written; start it again)")
+            stored = tomllib.loads(f.attrs["scene"])
+        diff = _first_difference(stored, scene_to_dict(scene))
+        if diff:
+            raise SceneError("--resume", str(out), f"a result of the same scene: {diff[0]} is "
+                             f"{diff[1]!r} in the file, {diff[2]!r} here")
+        if not os.access(out, os.W_OK):
+            raise SceneError("--resume", str(out), "a result file jaxdem may write (permission denied)")
+        return
+    if out.is_dir():
+        raise SceneError("out", str(out), "a file path, not a folder")
+    if out.exists() and not overwrite:
+        raise SceneError("out", str(out), "a path with no result yet: pass --overwrite "
+                         "(overwrite=True) to replace it, or --resume to continue it")
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise SceneError("out", str(out), f"a path in an existing folder ({parent} does not exist)")
+    if not os.access(parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
+        raise SceneError("out", str(out), "a path jaxdem may write (permission denied)")
+
+
+def _state_arrays(state) -> tuple[dict, dict]:
+    """The state as NumPy arrays (the checkpoint), and the list's static sizes."""
+    arrays, meta = {}, {}
+    for f in dataclasses.fields(state):
+        v = getattr(state, f.name)
+        if f.name == "nbrs" or v is None:
+            continue
+        arrays[f.name] = np.asarray(v)
+    nb = state.nbrs
+    if nb is not None:
+        arrays["nbrs_idx"] = np.asarray(nb.idx)
+        arrays["nbrs_reference_position"] = np.asarray(nb.reference_position)
+        arrays["nbrs_error"] = np.asarray(nb.error.code)
+        meta["nbrs_max_occupancy"] = int(nb.max_occupancy)
+        meta["nbrs_cell_list_capacity"] = -1 if nb.cell_list_capacity is None else int(nb.cell_list_capacity)
+    return arrays, meta
+
+
+def _restore_state(model: Model, arrays: dict, meta: dict) -> State:
+    """The checkpointed state, bit for bit, with a neighbour list of the saved room."""
+    kw = {f.name: (jnp.asarray(arrays[f.name]) if f.name in arrays else None)
+          for f in dataclasses.fields(State) if f.name != "nbrs"}
+    nbrs = None
+    if model.features.contacts:
+        from jax_md import partition
+        base = model.contact_list.allocate(jnp.asarray(model.a["position"], model.dtype))
+        cap = int(meta["nbrs_cell_list_capacity"])
+        nbrs = dataclasses.replace(
+            base, idx=jnp.asarray(arrays["nbrs_idx"]),
+            reference_position=jnp.asarray(arrays["nbrs_reference_position"]),
+            error=partition.PartitionError(jnp.asarray(arrays["nbrs_error"])),
+            cell_list_capacity=None if cap < 0 else cap,
+            max_occupancy=int(meta["nbrs_max_occupancy"]))
+    return State(nbrs=nbrs, **kw)
+
+
+def _read_frames(path: Path, n_frames: int, n_reac: int, boundary_names) -> tuple:
+    with h5py.File(path, "r") as f:
+        frames = {k: f["frames"][k][:n_frames] for k in FRAME_KEYS if k in f["frames"]}
+        frames.update({k: f["energy"][k][:n_frames] for k in ENERGY_KEYS if k in f["energy"]})
+        nb = len(boundary_names)
+        reac = np.zeros((n_reac, nb, 3), np.float64)
+        reac_t = np.zeros(n_reac)
+        for b, name in enumerate(boundary_names):
+            g = f[f"boundaries/{name}"]
+            if "force" in g:
+                reac = reac.astype(g["force"].dtype)
+                reac[:, b] = g["force"][:n_reac]
+                reac_t = g["time"][:n_reac]
+    return frames, reac, reac_t
+
+
+def _nonfinite(x, v):
+    x, v = np.asarray(x), np.asarray(v)
+    return ~(np.all(np.isfinite(x), axis=-1) & np.all(np.isfinite(v), axis=-1))
+
+
+def _locate_nonfinite(model: Model, params, state, n_steps: int):
+    """Step from ``state`` one step at a time to find the first step whose state is
+    not finite and its first bad particle: (step, particle, x, v) or None."""
+    bad = _nonfinite(state.x, state.v)
+    if bad.any():
+        i = int(np.argmax(bad))
+        return int(state.step), i, np.asarray(state.x)[i], np.asarray(state.v)[i]
+    step = jax.jit(lambda p, s: model.step(p, model.derived(p), s)[0])
+    s = state
+    for _ in range(n_steps):
+        s = step(params, s)
+        bad = _nonfinite(s.x, s.v)
+        if bad.any():
+            i = int(np.argmax(bad))
+            return int(s.step), i, np.asarray(s.x)[i], np.asarray(s.v)[i]
+    return None
+
+
+def _nonfinite_error(model, where, frames_kept, out, fallback_step, frame_step=None) -> SimulationError:
+    dt = model.dt
+    kept = f"{frames_kept} good frames kept" + (f" in {out}" if out is not None else "")
+    if frame_step is not None and (where is None or frame_step < where[0]):
+        kept += (f" (the frames from step {frame_step} on hold non-finite values already, "
+                 "e.g. a velocity past the float range)")
+    if where is None:
+        s = fallback_step
+        return SimulationError(f"non-finite state in the chunk from step {s} (t = {s * dt:.6g} s); "
+                               f"{kept}", step=s, frames_kept=frames_kept)
+    s, i, x, v = where
+    b = int(model.a["body"][i])
+    name = model.scene.bodies[b].name
+    local = i - int(np.argmax(model.a["body"] == b))
+    vec = lambda a: "[" + ", ".join(f"{c:.4g}" for c in a) + "]"
+    return SimulationError(
+        f"non-finite state at step {s} (t = {s * dt:.6g} s): first bad particle {i} "
+        f"(particle {local} of body {name!r}) has position {vec(x)} m and velocity {vec(v)} m/s; "
+        f"{kept} (check run.dt, the materials and the loads)",
+        step=s, particle=i, body=name, frames_kept=frames_kept)
+
+
+def _simulate(model: Model, out, progress, params, max_reallocations, capacity, resume=False,
+              max_chunks=None) -> Result:
     t0 = time.perf_counter()
     plan = _plan(model)
     params = model.params() if params is None else params
-    if capacity is None and model.features.contacts:
-        capacity = max(model.n, int(model.contact_list.count_pairs(model.a["position"])
-                                    * model.contact_list.capacity_multiplier))
-    state = model.init_state(params, neighbor_capacity=capacity)
+    out = Path(out) if out is not None else None
+    frames_all, reac_all, reac_t_all = [], [], []
+    done, reallocs, first_chunk, resumed_from = 0, 0, 0.0, 0
+    writer = None
+    if resume:
+        with h5py.File(out, "r") as f:
+            ck = read_checkpoint(f)
+        meta = ck["meta"]
+        for k in ("spf", "spr", "n_blocks"):
+            if int(meta.get(k, -1)) != plan[k]:
+                raise SceneError("--resume", str(out), f"a checkpoint of this run ({k} is "
+                                 f"{meta.get(k)} in the file, {plan[k]} here: another device or jaxdem?)")
+        state = _restore_state(model, ck["arrays"], meta)
+        done, reallocs = int(meta["blocks_done"]), int(meta["reallocations"])
+        n_fr, n_re = int(meta["n_frames"]), int(meta["n_reactions"])
+        old = _read_frames(out, n_fr, n_re, model.boundary_names)
+        frames_all, reac_all, reac_t_all = [old[0]], [old[1]], [old[2]]
+        resumed_from = n_fr
+        writer = _open_writer(out, lambda: ResultWriter.reopen(out, n_fr, n_re, model.boundary_names))
+    else:
+        if out is not None:
+            writer = _open_writer(out, lambda: ResultWriter(
+                out, attrs=_attrs(model), particles=_particles(model, params),
+                bonds={"pairs": model.a["pairs"], "r_e": model.a["r_e"]},
+                boundary_names=model.boundary_names))
+        if capacity is None and model.features.contacts:
+            capacity = max(model.n, int(model.contact_list.count_pairs(model.a["position"])
+                                        * model.contact_list.capacity_multiplier))
+        state = model.init_state(params, neighbor_capacity=capacity)
     chunk_fn = jax.jit(model.chunk, static_argnums=(2, 3, 4))
     observe_fn = jax.jit(lambda p, s: model.observe(p, model.derived(p), s))
-    writer = None
-    if out is not None:
-        writer = ResultWriter(out, attrs=_attrs(model), particles=_particles(model, params),
-                              bonds={"pairs": model.a["pairs"], "r_e": model.a["r_e"]},
-                              boundary_names=model.boundary_names)
-    frames_all, reac_all, reac_t_all = [], [], []
     show = progress if progress is not None else (sys.stderr.isatty() and plan["n_steps"] >= 20000)
     bar = None
     if show:
         from tqdm import tqdm
-        bar = tqdm(total=plan["n_steps"], unit="step", desc=model.scene.name, file=sys.stderr)
-    done, reallocs, first_chunk = 0, 0, 0.0
+        bar = tqdm(total=plan["n_steps"], initial=done * plan["spf"], unit="step",
+                   desc=model.scene.name, file=sys.stderr)
     dt = model.dt
+    n_sub = plan["spf"] // plan["spr"]
+    complete, chunks, finished, redone = False, 0, False, -1
+    counts = lambda: (sum(len(f["time"]) for f in frames_all), sum(len(r) for r in reac_t_all))
     try:
+        if not resume and _nonfinite(state.x, state.v).any():
+            raise _nonfinite_error(model, _locate_nonfinite(model, params, state, 0), 0, out, 0)
         while done < plan["n_blocks"]:
+            if max_chunks is not None and chunks >= max_chunks:
+                break
             k = min(plan["per_chunk"], plan["n_blocks"] - done)
             tc = time.perf_counter()
             new_state, frames, reac = chunk_fn(params, state, k, plan["spf"], plan["spr"])
-            if model.features.contacts and bool(new_state.nbrs.did_buffer_overflow):
+            blown = bool(_nonfinite(new_state.x, new_state.v).any())
+            # a state gone non-finite overflows the list too: redo once with more room,
+            # then report the non-finite state rather than grow the list for ever
+            if (model.features.contacts and bool(new_state.nbrs.did_buffer_overflow)
+                    and not (blown and redone == done)):
+                redone = done
                 reallocs += 1
                 if reallocs > max_reallocations:
                     raise SimulationError(f"the contact list overflowed {reallocs} times; "
@@ -128,35 +373,108 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity) 
                 first_chunk = time.perf_counter() - tc
             s0 = done * plan["spf"]
             reac_t = (s0 + np.arange(len(reac)) * plan["spr"] + 0.5 * (plan["spr"] - 1)) * dt
-            bad = ~np.all(np.isfinite(frames["position"]), axis=(1, 2))
-            if bad.any() or not np.all(np.isfinite(np.asarray(new_state.x))):
+            bad = np.any(_nonfinite(frames["position"], frames["velocity"]), axis=1)
+            if bad.any() or blown:
                 keep = int(np.argmax(bad)) if bad.any() else len(bad)
                 good = jax.tree_util.tree_map(lambda a: a[:keep], frames)
-                _store(writer, frames_all, reac_all, reac_t_all, good, reac[:0], reac_t[:0])
-                raise SimulationError(
-                    f"non-finite positions in the chunk starting at step {s0} "
-                    f"(t = {s0 * dt:.6g} s); {sum(len(f['time']) for f in frames_all)} good frames kept")
+                r = reac[:keep * n_sub]
+                fin = np.all(np.isfinite(r), axis=(1, 2))
+                nr = int(np.argmin(fin)) if not fin.all() else len(r)
+                _store(writer, frames_all, reac_all, reac_t_all, good, r[:nr], reac_t[:nr])
+                where = _locate_nonfinite(model, params, state, k * plan["spf"])
+                raise _nonfinite_error(model, where, counts()[0], out, s0,
+                                       s0 + keep * plan["spf"] if bad.any() else None)
+            if writer is not None:
+                arrays, meta = _state_arrays(new_state)
+                _check_space(writer, counts()[0], frames, reac, arrays)
             _store(writer, frames_all, reac_all, reac_t_all, frames, reac, reac_t)
             state = new_state
             done += k
+            chunks += 1
+            if writer is not None:
+                n_fr, n_re = counts()
+                meta.update(blocks_done=done, reallocations=reallocs, n_frames=n_fr, n_reactions=n_re,
+                            spf=plan["spf"], spr=plan["spr"], n_blocks=plan["n_blocks"])
+                _guard(writer, n_fr, lambda: writer.write_checkpoint(arrays, meta))
             if bar is not None:
                 bar.update(k * plan["spf"])
-        last = jax.tree_util.tree_map(lambda a: np.asarray(a)[None], observe_fn(params, state))
-        nb = len(model.boundary_names)
-        _store(writer, frames_all, reac_all, reac_t_all, last, np.zeros((0, nb, 3)), np.zeros(0))
+        if done >= plan["n_blocks"]:
+            last = jax.tree_util.tree_map(lambda a: np.asarray(a)[None], observe_fn(params, state))
+            nb = len(model.boundary_names)
+            _store(writer, frames_all, reac_all, reac_t_all, last, np.zeros((0, nb, 3)), np.zeros(0))
+            complete = True
+        finished = True
     finally:
         if bar is not None:
             bar.close()
-        if writer is not None:
-            writer.close(wall_time=time.perf_counter() - t0, reallocations=reallocs)
-    frames = {k: np.concatenate([f[k] for f in frames_all]) for k in frames_all[0]}
+        if writer is not None and getattr(writer, "failed", False):
+            writer.abandon()
+        elif writer is not None:
+            try:
+                writer.close(wall_time=time.perf_counter() - t0, reallocations=reallocs,
+                             complete=complete)
+            except (OSError, RuntimeError):
+                if finished:   # the file failed only now: report it (else the first error stands)
+                    raise OutputError(f"cannot finish writing {out}; its frames and checkpoint "
+                                      "are kept") from None
+    keys = [k for k in frames_all[0] if all(k in f for f in frames_all)]
+    frames = {k: np.concatenate([f[k] for f in frames_all]) for k in keys}
     reac = np.concatenate(reac_all) if reac_all else np.zeros((0, len(model.boundary_names), 3))
     reac_t = np.concatenate(reac_t_all) if reac_t_all else np.zeros(0)
     reactions = {name: {"time": reac_t, "force": reac[:, b]} for b, name in enumerate(model.boundary_names)}
     return Result(model=model, frames=frames, reactions=reactions, state=state,
-                  path=Path(out) if out is not None else None, n_steps=plan["n_steps"],
+                  path=out, n_steps=plan["n_steps"],
                   wall_time=time.perf_counter() - t0, first_chunk_time=first_chunk,
-                  reallocations=reallocs)
+                  reallocations=reallocs, complete=complete, resumed_from=resumed_from)
+
+
+def _open_writer(out: Path, make):
+    try:
+        return make()
+    except OSError as e:
+        raise SceneError("out", str(out), f"a path jaxdem can write ({_reason(e)})") from None
+
+
+def _reason(e: Exception) -> str:
+    """The operating system's words for a failed write (h5py wraps them in HDF5's)."""
+    text = getattr(e, "strerror", None) or str(e)
+    m = re.search(r"errno = (\d+), error message = '([^']*)'", str(e))
+    if m:
+        return f"{m.group(2)} [errno {m.group(1)}]"
+    errno = getattr(e, "errno", None)
+    return f"{text} [errno {errno}]" if errno else text
+
+
+SPACE_RESERVE = 1 << 20   # bytes left free on the disk after a chunk's write
+
+
+def _check_space(writer, n_frames, frames, reac, arrays) -> None:
+    """Stop before a write the disk cannot hold: HDF5 updates its metadata in place,
+    and a write that fails half way (ENOSPC) can leave the file unreadable. Twice the
+    chunk's bytes plus the checkpoint, the XDMF views and SPACE_RESERVE must be free."""
+    need = (2 * (sum(np.asarray(v).nbytes for v in frames.values()) + np.asarray(reac).nbytes
+                 + sum(v.nbytes for v in arrays.values()))
+            + 4096 * len(next(iter(frames.values()))) + SPACE_RESERVE)
+    try:
+        free = shutil.disk_usage(writer.path.resolve().parent).free
+    except OSError:
+        return
+    if free < need:
+        raise OutputError(f"cannot write {writer.path}: No space left on device ({free} bytes free, "
+                          f"the next chunk needs about {need}); the {n_frames} frames and the "
+                          f"checkpoint written before are kept in it (free space, then "
+                          f"`jaxdem run --resume {writer.path}`)")
+
+
+def _guard(writer, n, fn):
+    """Run a write; an OSError becomes an OutputError that says what is kept (n frames)."""
+    try:
+        fn()
+    except (OSError, RuntimeError) as e:    # h5py raises RuntimeError when a flush fails
+        writer.failed = True     # closed without more writes (ResultWriter.abandon)
+        raise OutputError(f"cannot write {writer.path}: {_reason(e)}; the {n} frames and the "
+                          f"checkpoint written before are kept in it (free space, then "
+                          f"`jaxdem run --resume {writer.path}`)") from None
 
 
 def _store(writer, frames_all, reac_all, reac_t_all, frames, reac, reac_t):
@@ -164,7 +482,8 @@ def _store(writer, frames_all, reac_all, reac_t_all, frames, reac, reac_t):
     reac_all.append(reac)
     reac_t_all.append(reac_t)
     if writer is not None:
-        writer.append(frames, reac_t, reac)
+        n = sum(len(f["time"]) for f in frames_all[:-1])
+        _guard(writer, n, lambda: writer.append(frames, reac_t, reac))
 
 
 def _attrs(model: Model) -> dict:

@@ -46,6 +46,23 @@ def _vec3(path, v, *, unit=False):
     return out
 
 
+def _array(path, v, expected):
+    """``v`` as a float64 array; anything that is not numbers is a SceneError."""
+    if isinstance(v, (str, bytes, dict)) or v is None:
+        raise SceneError(path, v, expected)
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise SceneError(path, v, expected) from None
+    try:
+        boolean = np.asarray(v).dtype.kind == "b"
+    except (TypeError, ValueError):
+        boolean = False
+    if boolean:
+        raise SceneError(path, v, expected)
+    return a
+
+
 def _choice(path, v, options):
     if v not in options:
         raise SceneError(path, v, "one of " + ", ".join(repr(o) for o in options))
@@ -71,6 +88,9 @@ class Material:
         * pi (d_i + d_j)^2 / 8 (docs/calibration.md); it sets the weight of the far
         neighbour shells and so the reachable Poisson ratio. 0 (default) is the paper's
         A_ij = a A0_ij.
+    multibody_shear: g of the optional non-central term (:mod:`jaxdem.multibody`): each
+        bonded particle adds the deviatoric energy V G |dev E|^2 with G = g E', which
+        lowers nu below the central-force 1/4. 0 (default): off, not compiled.
     contact_area_factor: a of unbonded contacts (the paper's granular a ~ 1).
     tensile_strength: f_t [Pa]; 0 makes no bonds (granular matter).
     r_infl: influence radius in units of the particle radius R, the paper's
@@ -90,6 +110,7 @@ class Material:
     bar_modulus: float | None = None
     area_factor: float = 1.0
     area_exponent: float = 0.0
+    multibody_shear: float = 0.0
     contact_area_factor: float = 1.0
     tensile_strength: float = 0.0
     r_infl: float = 2.0
@@ -106,6 +127,7 @@ class Material:
             _num(f"{path}.bar_modulus", self.bar_modulus, lo=0, lo_open=True)
         _num(f"{path}.area_factor", self.area_factor, lo=0, lo_open=True)
         _num(f"{path}.area_exponent", self.area_exponent, lo=-20.0, hi=20.0)
+        _num(f"{path}.multibody_shear", self.multibody_shear, lo=0.0, hi=100.0)
         _num(f"{path}.contact_area_factor", self.contact_area_factor, lo=0, lo_open=True)
         _num(f"{path}.tensile_strength", self.tensile_strength, lo=0, allow_inf=True)
         _num(f"{path}.r_infl", self.r_infl, lo=2.0)
@@ -144,7 +166,7 @@ class Body:
 
     def validate(self, path: str, materials: dict[str, Material]) -> None:
         _name(f"{path}.name", self.name)
-        if self.material not in materials:
+        if not isinstance(self.material, str) or self.material not in materials:
             raise SceneError(f"{path}.material", self.material,
                              "the name of a material in the scene: " + ", ".join(sorted(materials)))
         _choice(f"{path}.lattice", self.lattice, ("cubic", "fcc", "explicit"))
@@ -153,7 +175,7 @@ class Body:
         if self.lattice == "explicit":
             if self.positions is None:
                 raise SceneError(f"{path}.positions", None, "an (n, 3) array of particle centres")
-            pos = np.asarray(self.positions, dtype=np.float64)
+            pos = _array(f"{path}.positions", self.positions, "a non-empty (n, 3) array of numbers")
             if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] == 0:
                 raise SceneError(f"{path}.positions", self.positions, "a non-empty (n, 3) array")
             bad = np.argwhere(~np.isfinite(pos))
@@ -163,8 +185,9 @@ class Body:
             rad = self.radii if self.radii is not None else self.radius
             if rad is None:
                 raise SceneError(f"{path}.radii", None, "a radius or an (n,) array of radii")
-            rad = np.broadcast_to(np.asarray(rad, dtype=np.float64), (pos.shape[0],)) \
-                if np.ndim(rad) == 0 else np.asarray(rad, dtype=np.float64)
+            field = f"{path}.radii" if self.radii is not None else f"{path}.radius"
+            rad = _array(field, rad, "a radius or an (n,) array of radii")
+            rad = np.broadcast_to(rad, (pos.shape[0],)) if rad.ndim == 0 else rad
             if rad.shape != (pos.shape[0],):
                 raise SceneError(f"{path}.radii", self.radii, f"{pos.shape[0]} radii, one per particle")
             for i, r in enumerate(rad):
@@ -296,6 +319,8 @@ class Run:
     neighbor_capacity_multiplier: room allocated in the list per pair found.
     bond_tolerance: relative tolerance of the influence-radius test.
     chunk_steps: steps per compiled chunk between overflow checks and file writes.
+    max_memory: bytes the run may use (default: the memory available); a scene whose
+    estimated need is larger is refused before anything is allocated (jaxdem.checks).
     """
 
     t_end: float = 0.01
@@ -312,6 +337,7 @@ class Run:
     bond_tolerance: float = 1e-6
     chunk_steps: int = 2000
     precision: str = "float32"
+    max_memory: float | None = None
 
     def validate(self, path="run"):
         _num(f"{path}.t_end", self.t_end, lo=0, lo_open=True)
@@ -332,6 +358,8 @@ class Run:
                 raise SceneError(f"{path}.{k}", v, f"an integer >= {lo}")
         _num(f"{path}.bond_tolerance", self.bond_tolerance, lo=0, hi=0.1)
         _choice(f"{path}.precision", self.precision, ("float32", "float64"))
+        if self.max_memory is not None:
+            _num(f"{path}.max_memory", self.max_memory, lo=0, lo_open=True)
 
 
 @dataclass
@@ -355,6 +383,18 @@ class Scene:
             raise SceneError("materials", self.materials, "at least one material")
         if not isinstance(self.bodies, list) or not self.bodies:
             raise SceneError("bodies", self.bodies, "at least one body")
+        for key, cls in (("materials", Material), ("bodies", Body)):
+            for k, x in enumerate(getattr(self, key)):
+                if not isinstance(x, cls):
+                    raise SceneError(f"{key}[{k}]", x, f"a {cls.__name__}")
+        if not isinstance(self.boundaries, list):
+            raise SceneError("boundaries", self.boundaries, "a list of Plane and Box")
+        if not isinstance(self.loads, list) or not all(isinstance(x, Load) for x in self.loads):
+            raise SceneError("loads", self.loads, "a list of Load")
+        if not isinstance(self.run, Run):
+            raise SceneError("run", self.run, "a Run")
+        if not isinstance(self.name, str):
+            raise SceneError("name", self.name, "a string")
         seen = set()
         for k, m in enumerate(self.materials):
             m.validate(f"materials.{getattr(m, 'name', k)}")
@@ -383,8 +423,14 @@ class Scene:
             if b.lattice == "explicit" and b.mass_model == "cell":
                 raise SceneError(f"bodies[{k}].mass_model", "cell",
                                  "'sphere' or 'auto' for an explicit body (it has no lattice cell)")
-            if len(b.particles(mats[b.material])["radius"]) == 0:
+        # counted, not made: a scene too large for memory is refused before allocation
+        from .checks import check_geometry, check_memory, particle_counts
+        counts = particle_counts(self)
+        for k, b in enumerate(self.bodies):
+            if counts[k] == 0:
                 raise SceneError(f"bodies[{k}]", b.name, "a body with at least one particle")
+        check_memory(self, counts, n_frames=1, frames_per_chunk=1)   # frames: after build
+        check_geometry(self, [b.particles(mats[b.material]) for b in self.bodies])
 
     def replace(self, **kw) -> "Scene":
         return dataclasses.replace(self, **kw)

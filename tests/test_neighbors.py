@@ -15,9 +15,16 @@ from jaxdem import potential as P
 
 
 def random_grains(n=300, seed=1, box=0.08):
+    """n grains placed at random, each kept only if it overlaps no earlier one by more
+    than 10 % of the radii sum (build() refuses co-penetration past the limit alpha)."""
     rng = np.random.default_rng(seed)
-    pos = rng.uniform(0, box, size=(n, 3))
-    rad = rng.uniform(0.004, 0.006, size=n)
+    pos, rad = [], []
+    while len(pos) < n:
+        x, r = rng.uniform(0, box, size=3), rng.uniform(0.004, 0.006)
+        if not pos or np.all(np.linalg.norm(np.array(pos) - x, axis=1) >= 0.9 * (np.array(rad) + r)):
+            pos.append(x)
+            rad.append(r)
+    pos, rad = np.array(pos), np.array(rad)
     mat = jd.Material("g", density=2500.0, young=1e7)
     body = jd.Body("g", "g", lattice="explicit", positions=pos, radii=rad)
     return jd.Scene([mat], [body], run=jd.Run(precision="float64", dt=1e-6)), pos, rad
