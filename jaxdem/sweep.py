@@ -1,0 +1,701 @@
+"""Batched sweeps: many scenes that differ in array-valued parameters, run as one
+vmapped, compiled program, sharded over every JAX device (and process).
+
+    res = jaxdem.sweep(scene, {"hammer.velocity": [2, 4, 6, 8]}, "sweep.h5")
+    res.reactions["support_left"]["force"]          # [S, k, 3], one row per scenario
+
+A sweep is the Cartesian product of the value lists given (the parameter table is
+``res.parameters``). Only parameters that are arrays of the compiled model may vary
+(:data:`SWEEPABLE`): material constants (``<material>.young``, ``.tensile_strength``,
+``.friction``, ``.damping_ratio``, ...), a body's initial velocity (``hammer.velocity``;
+it lives in the initial state), a boundary's stiffness, friction, damping, velocity and
+motion times, ``run.gravity`` and ``run.global_damping``. Keys that change the
+structure (particle counts, r_infl, the bond list, the neighbour grid, the time step)
+are refused with a :class:`~jaxdem.errors.SceneError` naming the key. Where a
+parameter switches a force term on for some members only (friction 0 -> 0.3), the
+program compiles the union of the members' terms; a term switched on with a zero
+coefficient adds exact zeros, so every member still equals its own single run.
+
+All members share one time step: the scene's ``run.dt`` when it is given, else the
+smallest of the members' estimated steps (then a member's single run, with its own
+estimate, is not the same computation: give ``run.dt`` to compare).
+
+Neighbour lists: every member has its own jax-md list, stacked along the scenario
+axis with one shared capacity. Inside the batch the rebuild test is taken over the
+members a device holds (all of them are rebuilt when one needs it; a rebuild only
+adds or drops pairs beyond the contact distance, whose forces are exact zeros), so
+the rebuild stays a real branch instead of the both-branches select that ``vmap``
+makes of a batched ``lax.cond``. After every chunk, if any member overflowed, all
+lists are reallocated with more room at their saved reference positions and the
+chunk is redone for all members (as :func:`jaxdem.simulate` does for one run).
+
+Sharding: the scenario axis is padded to a multiple of the device count and split
+over a 1-D :class:`jax.sharding.Mesh` of ``jax.devices()`` with ``shard_map``; no
+communication happens inside a chunk. Across processes started with
+``jax.distributed.initialize`` the mesh spans every process's devices, results are
+gathered with ``multihost_utils.process_allgather`` and process 0 writes the file.
+
+HDF5 layout (``kind = "sweep"``, ``format_version`` as :mod:`jaxdem.io`):
+``/parameters/<key>`` [S] or [S, 3] (values as given), attribute ``names``,
+``/parameters/scenes`` (each member's TOML); ``/particles/{radius,material,body,
+initial_position}`` [N] shared and ``/particles/mass`` [S, N]; ``/bonds``;
+``/frames/time`` [F] and ``/frames/<field>`` [S, F, ...]; ``/energy/time`` [F] and
+``/energy/<key>`` [S, F]; ``/boundaries/<name>/time`` [k] and ``force`` [S, k, 3].
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import itertools
+import sys
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+import h5py
+import numpy as np
+import tomli_w
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax_md import partition, space
+
+from . import __version__
+from .config import apply_override, scene_from_dict, scene_to_dict, scene_to_toml
+from .errors import SceneError
+from .io import ENERGY_KEYS, FORMAT_VERSION, FRAME_KEYS
+from .model import Features, Model, build
+from .neighbors import ContactList, canonical
+from .runner import SimulationError, _check_out, _plan
+from .scene import Scene
+
+#: fields that may vary within a sweep, by group of the scene
+SWEEPABLE = {
+    "materials": ("density", "young", "bar_modulus", "area_factor", "area_exponent",
+                  "contact_area_factor", "tensile_strength", "damping_ratio", "friction",
+                  "friction_viscosity_ratio", "penetration_fraction"),
+    "bodies": ("velocity",),
+    "boundaries": ("young", "friction", "damping_ratio", "friction_viscosity_ratio", "velocity",
+                   "motion_start", "motion_end"),
+    "plane": ("point", "normal"),
+    "run": ("gravity", "global_damping"),
+}
+_WHY = {
+    "materials": "r_infl sets the bond list",
+    "bodies": "the lattice, extent, radius, positions and material set the particles",
+    "boundaries": "a box's centre and size set the neighbour grid",
+    "run": "the run settings (t_end, dt, intervals, precision, neighbour list) are shared "
+           "by all members",
+}
+
+
+# ------------------------------------------------------------------------ keys
+def resolve_key(d: dict, key: str) -> str:
+    """The canonical form of a sweep key (``materials.<m>.<f>``, ``bodies.<b>.<f>``,
+    ``boundaries.<b>.<f>``, ``run.<f>``); ``<name>.<field>`` finds a body, boundary
+    or material of that name. Refuses keys that are not array-valued parameters."""
+    parts = key.strip().split(".")
+    groups = {"materials": list(d.get("materials", {})),
+              "bodies": [t.get("name") for t in d.get("bodies", [])],
+              "boundaries": [t.get("name") for t in d.get("boundaries", [])]}
+    if parts[0] == "run" and len(parts) == 2:
+        group, name, field = "run", None, parts[1]
+    elif parts[0] in groups and len(parts) == 3:
+        group, name, field = parts
+        if name not in groups[group]:
+            raise SceneError(key, name, f"a name of {group} in the scene: " + ", ".join(map(str, groups[group])))
+    elif len(parts) == 2:
+        name, field = parts
+        hits = [g for g in ("bodies", "boundaries", "materials") if name in groups[g]]
+        if not hits:
+            raise SceneError(key, name, "a body, boundary or material of the scene: "
+                             + ", ".join(str(n) for g in groups.values() for n in g))
+        group = hits[0]
+    else:
+        raise SceneError(key, key, "run.<field>, <name>.<field> or materials|bodies|boundaries.<name>.<field>")
+    allowed = SWEEPABLE[group]
+    if group == "boundaries":
+        t = next(t for t in d["boundaries"] if t.get("name") == name)
+        if t.get("type") == "plane":
+            allowed = allowed + SWEEPABLE["plane"]
+    if field not in allowed:
+        raise SceneError(key, field, f"an array-valued parameter that a sweep may vary ({', '.join(allowed)}); "
+                         f"'{field}' changes the structure or is shared ({_WHY[group]}): run separate sweeps")
+    return f"run.{field}" if group == "run" else f"{group}.{name}.{field}"
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if isinstance(v, (np.floating, np.integer)):
+        v = v.item()
+    return tomli_w.dumps({"v": v}).split("=", 1)[1].strip()
+
+
+def _check_values(key, values):
+    vals = list(values) if not isinstance(values, (str, bytes)) else None
+    if not vals:
+        raise SceneError(key, values, "a non-empty list of values")
+    out = []
+    for v in vals:
+        a = np.asarray(v, dtype=object)
+        ok = a.shape == () and isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+        ok = ok or (a.shape == (3,) and all(isinstance(x, (int, float, np.integer, np.floating)) for x in a))
+        if not ok:
+            raise SceneError(key, v, "a number or a vector [x, y, z]")
+        out.append(np.asarray(v, np.float64).tolist())
+    return out
+
+
+def member_scenes(scene: Scene, grid) -> tuple[list[str], list[tuple], list[Scene]]:
+    """(canonical keys, value combinations, member scenes) of a sweep over ``scene``:
+    ``grid`` = {key: [values]} gives the Cartesian product of the lists; a list of
+    dicts [{key: value, ...}, ...] (the same keys in each) gives those members."""
+    d0 = scene_to_dict(scene)
+    if isinstance(grid, dict) and grid:
+        keys, lists = [], []
+        for key, values in grid.items():
+            canon = resolve_key(d0, key)
+            if canon in keys:
+                raise SceneError(key, values, f"a parameter given once ({canon} is already swept)")
+            keys.append(canon)
+            lists.append(_check_values(key, values))
+        combos = list(itertools.product(*lists))
+    elif isinstance(grid, (list, tuple)) and grid and all(isinstance(g, dict) and g for g in grid):
+        raw = list(grid[0])
+        keys = [resolve_key(d0, k) for k in raw]
+        if len(set(keys)) < len(keys):
+            raise SceneError("sweep", raw, "each parameter named once")
+        combos = []
+        for k, member in enumerate(grid):
+            if set(member) != set(raw):
+                raise SceneError(f"sweep[{k}]", sorted(member), "the same keys as sweep[0]: " + ", ".join(raw))
+            combos.append(tuple(_check_values(key, [member[key]])[0] for key in raw))
+    else:
+        raise SceneError("sweep", grid, "a dict {parameter: [values, ...]} or a non-empty list of "
+                         "dicts {parameter: value}")
+    scenes = []
+    for combo in combos:
+        d = copy.deepcopy(d0)
+        for k, v in zip(keys, combo):
+            apply_override(d, f"{k}={_toml_value(v)}")
+        scenes.append(scene_from_dict(d))
+    return keys, combos, scenes
+
+
+# ------------------------------------------------------------------ batch model
+@jax.custom_batching.custom_vmap
+def _batch_any(flag):
+    """Identity for one member; under vmap, the OR over the batch (unbatched), so that
+    a ``lax.cond`` on it stays a branch for the whole batch."""
+    return flag
+
+
+@_batch_any.def_vmap
+def _batch_any_rule(axis_size, in_batched, flag):
+    return jnp.any(flag), False
+
+
+class BatchContactList(ContactList):
+    """The scene's contact list whose update, inside a vmapped batch, rebuilds every
+    member's list when one needs it (see the module docstring)."""
+
+    def __init__(self, base: ContactList):
+        self.__dict__.update(base.__dict__)
+        # the same list function with dr_threshold 0 rebuilds unconditionally; its
+        # cutoff is the full list cutoff (jax-md's cut-off is r_cutoff + dr_threshold)
+        self._rebuild = partition.neighbor_list(
+            space.free()[0], jnp.asarray(self.box), self.cutoff + self.skin, dr_threshold=0.0,
+            capacity_multiplier=self.capacity_multiplier,
+            format=partition.NeighborListFormat.OrderedSparse)
+
+    def update(self, x, nbrs):
+        xs = x - jnp.asarray(self.origin, x.dtype)
+        thr = jnp.asarray((self.skin / 2) ** 2, jnp.float32)
+        need = jnp.any(jnp.sum((xs - nbrs.reference_position) ** 2, axis=-1) > thr)
+        need = _batch_any(need)
+
+        def rebuild(nb):
+            new = self._rebuild.update(xs, nb)
+            return dataclasses.replace(new, idx=canonical(new.idx, len(x)), update_fn=nb.update_fn)
+        return lax.cond(need, rebuild, lambda nb: nb, nbrs)
+
+
+def _structure(m: Model) -> dict:
+    a = m.a
+    out = {k: a[k] for k in ("position", "radius", "volume", "material", "body", "pairs", "r_e", "load_body")}
+    if m.contact_list is not None:
+        cl = m.contact_list
+        out["contact_list"] = np.array([cl.cutoff, cl.skin, *cl.origin, *cl.box])
+    out["boundaries"] = np.array([hash(m.boundary_kinds)])
+    return out
+
+
+def batch_model(models: list[Model], keys, combos) -> Model:
+    """One model for all members: member 0's structure, the union of their force
+    terms, the shared time step and a batch-aware contact list. Refuses members whose
+    structure differs, naming the swept keys that changed it."""
+    base = _structure(models[0])
+    for k, m in enumerate(models[1:], 1):
+        s = _structure(m)
+        for name, arr in base.items():
+            if arr.shape != s[name].shape or not np.array_equal(arr, s[name]):
+                changed = [key for key, a, b in zip(keys, combos[0], combos[k]) if a != b] or keys
+                raise SceneError(changed[0], combos[k][keys.index(changed[0])],
+                                 f"a value that keeps the structure of the scene; it changes the "
+                                 f"{name.replace('_', ' ')} (e.g. tensile_strength 0 makes no bonds): "
+                                 "run separate sweeps")
+    f0 = models[0].features
+    union = {}
+    for fld in dataclasses.fields(Features):
+        vals = [getattr(m.features, fld.name) for m in models]
+        union[fld.name] = tuple(any(z) for z in zip(*vals)) if isinstance(vals[0], tuple) else any(vals)
+    feats = Features(**union)
+    dts = [m.dt for m in models]
+    dt = min(dts)
+    m0 = models[0]
+    cl = BatchContactList(m0.contact_list) if f0.contacts else None
+    info = min((m.dt_info for m in models), key=lambda i: i["limit"])
+    return Model(m0.scene, m0.a, feats, cl, info, dt)
+
+
+# ------------------------------------------------------------------ host <-> device
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
+
+
+def _pad(tree, s_pad):
+    def f(a):
+        a = np.asarray(a)
+        if len(a) == s_pad:
+            return a
+        return np.concatenate([a, np.repeat(a[:1], s_pad - len(a), axis=0)])
+    return jax.tree_util.tree_map(f, tree)
+
+
+def _to_device(tree, sharding):
+    """Host arrays with a leading scenario axis onto the mesh (every process gives the
+    same global arrays; each keeps its shards)."""
+    def f(a):
+        a = np.asarray(a)
+        return jax.make_array_from_callback(a.shape, sharding, lambda idx: a[idx])
+    return jax.tree_util.tree_map(f, tree)
+
+
+def _to_host(tree):
+    if jax.process_count() == 1:
+        return jax.tree_util.tree_map(np.asarray, tree)
+    from jax.experimental import multihost_utils
+    return multihost_utils.process_allgather(tree, tiled=True)
+
+
+# ------------------------------------------------------------------ results
+@dataclass
+class SweepResult:
+    """What :func:`sweep` returns: the parameter table, frames [S, F, ...] (``time``
+    [F]), reactions {name: {time [k], force [S, k, 3]}}, the member scenes, timings,
+    and ``overflows``: (first step of the redone chunk, scenarios that overflowed)."""
+
+    model: Model
+    names: list
+    values: list
+    scenes: list
+    frames: dict
+    reactions: dict
+    state: object
+    path: Path | None = None
+    n_steps: int = 0
+    wall_time: float = 0.0
+    first_chunk_time: float = 0.0
+    reallocations: int = 0
+    overflows: list = dataclasses.field(default_factory=list)
+    devices: int = 1
+    processes: int = 1
+
+    @property
+    def energy(self) -> dict:
+        return {k: self.frames[k] for k in ("time",) + ENERGY_KEYS}
+
+    def member(self, k: int) -> dict:
+        """Frames and reactions of scenario k, shaped as a single run's."""
+        fr = {key: (v if key == "time" else v[k]) for key, v in self.frames.items()}
+        re = {n: {"time": r["time"], "force": r["force"][k]} for n, r in self.reactions.items()}
+        return {"frames": fr, "reactions": re}
+
+
+class SweepWriter:
+    """Writer of one sweep's HDF5 file (layout in the module docstring); frame data
+    grows along axis 1 and the file is flushed after every chunk."""
+
+    def __init__(self, path, *, attrs, names, values, scenes, particles, bonds, boundary_names):
+        self.path = Path(path)
+        self.f = h5py.File(self.path, "w")
+        for k, v in attrs.items():
+            self.f.attrs[k] = v
+        self.f.attrs["format_version"] = FORMAT_VERSION
+        self.f.attrs["kind"] = "sweep"
+        self.f.attrs["n_scenarios"] = len(values)
+        g = self.f.create_group("parameters")
+        g.attrs["names"] = list(names)
+        for j, name in enumerate(names):
+            g.create_dataset(name, data=np.array([v[j] for v in values], np.float64))
+        if all(np.ndim(x) == 0 for v in values for x in v):   # a plain table when all are scalars
+            g.create_dataset("table", data=np.array(values, np.float64).reshape(len(values), len(names)))
+        g.create_dataset("scenes", data=np.array(scenes, dtype=h5py.string_dtype()))
+        for grp, data in (("particles", particles), ("bonds", bonds)):
+            h = self.f.create_group(grp)
+            for k, v in data.items():
+                h.create_dataset(k, data=v)
+        self.boundary_names = list(boundary_names)
+        for grp in ("frames", "energy", "boundaries"):
+            self.f.create_group(grp)
+        for name in self.boundary_names:
+            self.f["boundaries"].create_group(name)
+        self.f.flush()
+
+    def _append(self, group, name, data, axis):
+        data = np.asarray(data)
+        g = self.f[group]
+        if name not in g:
+            shape = data.shape
+            chunks = tuple(1 if a < axis else max(1, min(shape[a], 64)) if a == axis else max(1, shape[a])
+                           for a in range(len(shape)))
+            maxshape = tuple(None if a == axis or shape[a] == 0 else shape[a] for a in range(len(shape)))
+            g.create_dataset(name, data=data, maxshape=maxshape, chunks=chunks)
+        else:
+            ds = g[name]
+            n = ds.shape[axis]
+            ds.resize(n + data.shape[axis], axis=axis)
+            sl = [slice(None)] * data.ndim
+            sl[axis] = slice(n, None)
+            ds[tuple(sl)] = data
+
+    def append(self, frames, reaction_time, reactions):
+        """frames: {key: [S, k, ...]} with ``time`` [k]; reactions [S, k, B, 3]."""
+        self._append("frames", "time", frames["time"], 0)
+        self._append("energy", "time", frames["time"], 0)
+        for k in FRAME_KEYS[1:]:
+            self._append("frames", k, frames[k], 1)
+        for k in ENERGY_KEYS:
+            self._append("energy", k, frames[k], 1)
+        for b, name in enumerate(self.boundary_names):
+            self._append(f"boundaries/{name}", "time", reaction_time, 0)
+            self._append(f"boundaries/{name}", "force", reactions[:, :, b, :], 1)
+        self.f.flush()
+
+    def close(self, **attrs):
+        for k, v in attrs.items():
+            self.f.attrs[k] = v
+        self.f.close()
+
+
+def load_sweep(path) -> dict:
+    """A sweep file as NumPy arrays: attrs, names, values (one tuple per scenario),
+    parameters {key: [S] or [S, 3]}, scenes (TOML), particles, bonds, frames,
+    energy, boundaries (name -> {time [k], force [S, k, 3]})."""
+    from .results import open_result
+
+    with open_result(path) as f:
+        if f.attrs.get("kind") != "sweep":
+            raise SceneError("result", str(path), "a sweep file (kind = 'sweep'), written by jaxdem sweep")
+        out = {"attrs": dict(f.attrs), "path": Path(path)}
+        g = f["parameters"]
+        out["names"] = [str(n) for n in g.attrs["names"]]
+        out["parameters"] = {n: g[n][()] for n in out["names"]}
+        out["scenes"] = [s.decode() if isinstance(s, bytes) else str(s) for s in g["scenes"][()]]
+        for grp in ("particles", "bonds", "frames", "energy"):
+            out[grp] = {k: f[grp][k][()] for k in f[grp]}
+        out["boundaries"] = {n: {k: f["boundaries"][n][k][()] for k in f["boundaries"][n]}
+                             for n in f["boundaries"]}
+    S = int(out["attrs"]["n_scenarios"])
+    out["values"] = [tuple(out["parameters"][n][k].tolist() for n in out["names"]) for k in range(S)]
+    import tomllib
+    out["scene"] = tomllib.loads(out["attrs"]["scene"])
+    return out
+
+
+def is_sweep_file(path) -> bool:
+    try:
+        with h5py.File(path, "r") as f:
+            return f.attrs.get("kind") == "sweep"
+    except OSError:
+        return False
+
+
+# ------------------------------------------------------------------ the sweep
+def sweep(scene: Scene, grid, out: str | Path | None = None, *, precision: str | None = None,
+          progress: bool | None = None, devices=None, max_reallocations: int = 20,
+          neighbor_capacity: int | None = None, overwrite: bool = True) -> SweepResult:
+    """Run the Cartesian product of ``grid`` = {parameter: [values]} (or the members of
+    a list of {parameter: value} dicts) over ``scene`` as
+    one vmapped, compiled program sharded over ``devices`` (default: ``jax.devices()``,
+    every process's). Returns a :class:`SweepResult`; with ``out`` also writes one
+    HDF5 file (process 0). ``neighbor_capacity`` sets the initial room of the
+    contact lists (as in :func:`jaxdem.simulate`); ``overwrite=False`` refuses an
+    existing ``out``."""
+    if precision is not None:
+        scene = dataclasses.replace(scene, run=dataclasses.replace(scene.run, precision=precision))
+    scene.validate()
+    keys, combos, scenes = member_scenes(scene, grid)
+    if out is not None:
+        _check_out(scene, Path(out), False, overwrite)
+    with jax.enable_x64(scene.run.precision == "float64"):
+        models = [build(s) for s in scenes]
+        model = batch_model(models, keys, combos)
+        return _sweep(model, models, keys, combos, scenes, out, progress, devices,
+                      max_reallocations, neighbor_capacity)
+
+
+def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_reallocations, capacity):
+    t0 = time.perf_counter()
+    S = len(models)
+    devs = list(jax.devices() if devices is None else devices)
+    D = len(devs)
+    S_pad = -(-S // D) * D
+    mesh = Mesh(np.array(devs), ("s",))
+    sharding = NamedSharding(mesh, P("s"))
+    spec = P("s")
+    smap = lambda f: jax.shard_map(f, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    plan = _plan(model)
+    dtype = model.dtype
+
+    # parameters and initial velocities of the members, on the host, padded
+    params = []
+    for m in models:
+        p = m.params()
+        params.append(dataclasses.replace(p, dt=jnp.asarray(model.dt, dtype)))
+    params_h = _pad(_stack(params), S_pad)
+    vel_h = _pad(np.stack([np.asarray(m.a["velocity"], dtype) for m in models]), S_pad)
+    contacts = model.features.contacts
+    if contacts:
+        cl = model.contact_list
+        if capacity is None:
+            capacity = max(model.n, int(cl.count_pairs(model.a["position"]) * cl.capacity_multiplier))
+        nb0 = cl.allocate(jnp.asarray(model.a["position"], dtype), capacity=capacity)
+        nbrs_h = jax.tree_util.tree_map(lambda a: np.repeat(np.asarray(a)[None], S_pad, axis=0), nb0)
+    else:
+        nbrs_h = None
+    P_d = _to_device(params_h, sharding)
+
+    def init(p, v, nb):
+        return jax.vmap(lambda p1, v1, n1: model.init_state(p1, n1, velocity=v1))(p, v, nb)
+
+    init_fn = jax.jit(smap(init))
+
+    @partial(jax.jit, static_argnums=(2, 3, 4))
+    def chunk_fn(p, s, k, spf, spr):
+        return smap(jax.vmap(lambda p1, s1: model.chunk(p1, s1, k, spf, spr)))(p, s)
+
+    observe_fn = jax.jit(smap(jax.vmap(lambda p1, s1: model.observe(p1, model.derived(p1), s1))))
+    replicated = NamedSharding(mesh, P())
+    overflow_fn = jax.jit(lambda nb: jnp.any(nb.did_buffer_overflow), out_shardings=replicated)
+
+    def start(nbrs_host):
+        nb = _to_device(nbrs_host, sharding) if contacts else None
+        if contacts:
+            return init_fn(P_d, _to_device(vel_h, sharding), nb)
+        return init_fn(P_d, _to_device(vel_h, sharding), None)
+
+    state = start(nbrs_h)
+    writer = None
+    lead = jax.process_index() == 0
+    masses = np.stack([np.asarray(m.derived(p)["mass"]) for m, p in zip(models, params)])
+    if out is not None and lead:
+        writer = SweepWriter(out, attrs=_attrs(model, models), names=keys, values=combos,
+                             scenes=[scene_to_toml(s) for s in scenes],
+                             particles={"radius": model.a["radius"], "mass": masses,
+                                        "material": model.a["material"], "body": model.a["body"],
+                                        "initial_position": model.a["position"]},
+                             bonds={"pairs": model.a["pairs"], "r_e": model.a["r_e"]},
+                             boundary_names=model.boundary_names)
+    frames_all, reac_all, reac_t_all = [], [], []
+    show = progress if progress is not None else (sys.stderr.isatty() and plan["n_steps"] >= 20000)
+    show = show and lead
+    bar = None
+    if show:
+        from tqdm import tqdm
+        bar = tqdm(total=plan["n_steps"], unit="step", desc=f"{model.scene.name} x{S}", file=sys.stderr)
+    done, reallocs, first_chunk, overflows = 0, 0, 0.0, []
+    dt = model.dt
+    try:
+        while done < plan["n_blocks"]:
+            k = min(plan["per_chunk"], plan["n_blocks"] - done)
+            tc = time.perf_counter()
+            new_state, frames, reac = chunk_fn(P_d, state, k, plan["spf"], plan["spr"])
+            if contacts and bool(overflow_fn(new_state.nbrs)):
+                reallocs += 1
+                if reallocs > max_reallocations:
+                    raise SimulationError(f"the contact lists overflowed {reallocs} times; "
+                                          "the particles may have exploded (check run.dt)")
+                which = np.flatnonzero(_to_host(new_state.nbrs.did_buffer_overflow)[:S])
+                overflows.append((done * plan["spf"], which.tolist()))
+                saved = _to_host(state.nbrs)
+                grown = _grow(model.contact_list, saved)
+                if show:
+                    print(f"jaxdem: contact list overflow in the chunk from step {done * plan['spf']}: "
+                          f"room {saved.idx.shape[-1]} -> {grown.idx.shape[-1]} pairs; redoing the chunk",
+                          file=sys.stderr)
+                state = dataclasses.replace(state, nbrs=_to_device(grown, sharding))
+                continue
+            frames, reac = _to_host((frames, reac))
+            frames = jax.tree_util.tree_map(lambda a: a[:S], frames)
+            frames["time"] = frames["time"][0]
+            reac = reac[:S]
+            if first_chunk == 0.0:
+                first_chunk = time.perf_counter() - tc
+            s0 = done * plan["spf"]
+            reac_t = (s0 + np.arange(reac.shape[1]) * plan["spr"] + 0.5 * (plan["spr"] - 1)) * dt
+            bad = ~np.all(np.isfinite(frames["position"]), axis=(2, 3))
+            if bad.any():
+                m = int(np.argwhere(bad)[0][0])
+                raise SimulationError(f"non-finite positions in scenario {m} ({dict(zip(keys, combos[m]))}) "
+                                      f"in the chunk starting at step {s0} (t = {s0 * dt:.6g} s)")
+            _store(writer, frames_all, reac_all, reac_t_all, frames, reac, reac_t)
+            state = new_state
+            done += k
+            if bar is not None:
+                bar.update(k * plan["spf"])
+        last = _to_host(observe_fn(P_d, state))
+        last = jax.tree_util.tree_map(lambda a: a[:S, None], last)
+        last["time"] = last["time"][0]
+        nb = len(model.boundary_names)
+        _store(writer, frames_all, reac_all, reac_t_all, last, np.zeros((S, 0, nb, 3)), np.zeros(0))
+    finally:
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close(wall_time=time.perf_counter() - t0, reallocations=reallocs)
+    frames = {k: np.concatenate([f[k] for f in frames_all], axis=0 if k == "time" else 1)
+              for k in frames_all[0]}
+    reac = np.concatenate(reac_all, axis=1)
+    reac_t = np.concatenate(reac_t_all)
+    reactions = {name: {"time": reac_t, "force": reac[:, :, b]} for b, name in enumerate(model.boundary_names)}
+    return SweepResult(model=model, names=keys, values=combos, scenes=scenes, frames=frames,
+                       reactions=reactions, state=state, path=Path(out) if out is not None else None,
+                       n_steps=plan["n_steps"], wall_time=time.perf_counter() - t0,
+                       first_chunk_time=first_chunk, reallocations=reallocs, overflows=overflows, devices=D,
+                       processes=jax.process_count())
+
+
+def _store(writer, frames_all, reac_all, reac_t_all, frames, reac, reac_t):
+    frames_all.append(frames)
+    reac_all.append(reac)
+    reac_t_all.append(reac_t)
+    if writer is not None:
+        writer.append(frames, reac_t, reac)
+
+
+def _grow(cl: ContactList, saved, growth: float = 2.0):
+    """Larger lists for all members (host arrays, leading scenario axis), each built
+    at its saved reference positions as :meth:`ContactList.grow` does, with one
+    shared pair room and one shared cell room so that they stack."""
+    S = saved.idx.shape[0]
+    refs = [np.asarray(saved.reference_position[s]) + cl.origin for s in range(S)]
+    old = int(saved.idx.shape[-1])
+    cap = max([int(np.ceil(growth * old)), 16] + [int(np.ceil(1.5 * cl.count_pairs(r))) for r in refs])
+    extra = max(1, int(saved.cell_list_capacity or 0))
+    dtype = saved.reference_position.dtype
+    lists = [cl.allocate(jnp.asarray(r, dtype), extra_capacity=extra, capacity=cap) for r in refs]
+    cells = [nb.cell_list_capacity or 0 for nb in lists]
+    if len(set(cells)) > 1:   # cell room int(max filling x multiplier) + extra: even it out
+        top = max(cells)
+        lists = [cl.allocate(jnp.asarray(r, dtype), extra_capacity=extra + top - c, capacity=cap)
+                 for r, c in zip(refs, cells)]
+    # each allocation makes new (equivalent) cell-list closures, static in the pytree:
+    # give all members the first one's so that they stack
+    lists = [dataclasses.replace(nb, cell_list_fn=lists[0].cell_list_fn, update_fn=lists[0].update_fn)
+             for nb in lists]
+    return _stack(lists)
+
+
+def _attrs(model: Model, models) -> dict:
+    info = model.dt_info
+    return {"jaxdem_version": __version__, "scene": scene_to_toml(model.scene), "dt": model.dt,
+            "precision": model.precision, "units": "SI", "dt_limit": info["limit"],
+            "dt_limited_by": info["limited_by"],
+            "material_names": [m.name for m in model.scene.materials],
+            "body_names": [b.name for b in model.scene.bodies],
+            "boundary_names": list(model.boundary_names) or [""],
+            "devices": len(jax.devices()), "processes": jax.process_count()}
+
+
+def parse_param(item: str) -> tuple[str, list]:
+    """``key=v1,v2,...`` (each value read as TOML; vectors as [x, y, z]) of the CLI."""
+    import tomllib
+
+    if "=" not in item:
+        raise SceneError("--param", item, "key=v1,v2,...")
+    key, raw = item.split("=", 1)
+    parts, depth, cur = [], 0, ""
+    for ch in raw:
+        depth += ch == "["
+        depth -= ch == "]"
+        if ch == "," and depth == 0:
+            parts.append(cur)
+            cur = ""
+        else:
+            cur += ch
+    parts.append(cur)
+    vals = []
+    for p in parts:
+        try:
+            vals.append(tomllib.loads(f"v = {p.strip()}")["v"])
+        except tomllib.TOMLDecodeError:
+            raise SceneError(f"--param {key.strip()}", p.strip(), "a number or [x, y, z]") from None
+    return key.strip(), vals
+
+
+# ------------------------------------------------------------------ figures
+def _label(names, values) -> str:
+    short = [n.split(".", 1)[1] if n.startswith(("materials.", "bodies.", "boundaries.")) else n for n in names]
+    fmt = lambda v: f"{v:g}" if np.ndim(v) == 0 else "[" + ", ".join(f"{x:g}" for x in v) + "]"
+    return ", ".join(f"{s} = {fmt(v)}" for s, v in zip(short, values))
+
+
+def sweep_figures(res: dict, out_dir: Path) -> list[Path]:
+    """Figures of a loaded sweep file (``jaxdem plot sweep.h5``): the reaction of every
+    boundary against time, one curve per scenario (the paper's Fig. 5c for the beam
+    sweep over hammer.velocity), and the energy balance of every scenario."""
+    from .io import total_energy
+    from .plot import _mpl, _save
+
+    plt = _mpl()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stem = res["path"].stem
+    paths = []
+    names = [n for n, b in res["boundaries"].items() if b["force"].shape[1]]
+    labels = [_label(res["names"], v) for v in res["values"]]
+    if names:
+        fig, axes = plt.subplots(len(names), 1, figsize=(8, 3.2 * len(names)), squeeze=False,
+                                 layout="constrained")
+        for ax, name in zip(axes[:, 0], names):
+            bd = res["boundaries"][name]
+            F = bd["force"]                                     # [S, k, 3]
+            c = int(np.argmax(np.abs(F).max(axis=(0, 1))))      # the component that carries it
+            sign = -1.0 if -F[..., c].min() > F[..., c].max() else 1.0
+            peak = np.abs(F[..., c]).max()
+            scale, unit = (1e-3, "kN") if peak >= 1e3 else (1.0, "N")
+            t = bd["time"]
+            tscale, tunit = (1e3, "ms") if t[-1] < 1 else (1.0, "s")
+            for k, lab in enumerate(labels):
+                ax.plot(tscale * t, sign * scale * F[k, :, c], lw=0.9, label=lab)
+            ax.set_xlabel(f"t [{tunit}]")
+            ax.set_ylabel(f"{name}: {'-' if sign < 0 else ''}F_{'xyz'[c]} [{unit}]")
+            ax.legend(fontsize=8)
+        axes[0, 0].set_title(f"{res['scene'].get('name', '')}: boundary reactions, one curve per scenario"
+                             if "scene" in res else "boundary reactions")
+        paths.append(_save(fig, out_dir / f"{stem}_reactions.png", tight=False))
+    e = res["energy"]
+    fig, ax = plt.subplots(figsize=(8, 3.5), layout="constrained")
+    for k, lab in enumerate(labels):
+        tot = total_energy({key: v[k] for key, v in e.items() if key != "time"})
+        ax.plot(e["time"], tot, lw=0.9, label=lab)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("energy balance [J] (constant)")
+    ax.legend(fontsize=8)
+    paths.append(_save(fig, out_dir / f"{stem}_energy_balance.png", tight=False))
+    return paths
