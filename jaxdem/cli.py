@@ -11,16 +11,47 @@ from .errors import SceneError
 def _run(args) -> int:
     from .config import load_scene
     from .io import total_energy
-    from .runner import SimulationError, simulate
+    from .runner import OutputError, SimulationError, simulate, stored_scene
 
-    scene = load_scene(args.scene, args.set or [])
-    out = Path(args.out) if args.out else Path(f"{scene.name}.h5")
-    print(f"jaxdem: scene {scene.name!r} -> {out}", file=sys.stderr)
+    if args.resume:
+        if args.out and Path(args.out) != Path(args.resume):
+            raise SceneError("--out", args.out, f"no --out with --resume, or the same file {args.resume!r}")
+        if args.overwrite:
+            raise SceneError("--overwrite", True, "not with --resume (it appends to the file)")
+        if args.scene is None:
+            if args.set:
+                raise SceneError("--set", args.set, "no --set with --resume alone: the scene is the "
+                                 "one stored in the file (give the scene too to check it matches)")
+            scene = stored_scene(args.resume)
+        else:
+            scene = load_scene(args.scene, args.set or [])
+        out = Path(args.resume)
+    else:
+        if args.scene is None:
+            raise SceneError("scene", None, "a .toml file or a built-in scene (or --resume FILE.h5)")
+        scene = load_scene(args.scene, args.set or [])
+        out = Path(args.out) if args.out else Path(f"{scene.name}.h5")
+    if args.max_chunks is not None and args.max_chunks < 1:
+        raise SceneError("--max-chunks", args.max_chunks, "an integer >= 1")
+    verb = "resuming" if args.resume else "scene"
+    print(f"jaxdem: {verb} {scene.name!r} -> {out}", file=sys.stderr)
     try:
-        res = simulate(scene, out, precision=args.precision, progress=not args.quiet)
+        res = simulate(scene, out, precision=args.precision, progress=not args.quiet,
+                       resume=bool(args.resume), overwrite=args.overwrite, max_chunks=args.max_chunks)
+    except OutputError as e:
+        print(f"jaxdem: output error: {e}", file=sys.stderr)
+        return 4
     except SimulationError as e:
         print(f"jaxdem: run stopped: {e}", file=sys.stderr)
         return 3
+    except KeyboardInterrupt:
+        print(f"jaxdem: interrupted; continue with `jaxdem run --resume {out}`", file=sys.stderr)
+        return 130
+    if not res.complete:
+        print(f"jaxdem: stopped after {args.max_chunks} chunks ({len(res.frames['time'])} frames); "
+              f"continue with `jaxdem run --resume {out}`", file=sys.stderr)
+        print(f"wrote {out} (incomplete)")
+        return 0
     m = res.model
     e = res.energy
     broken = int(m.n_bonds - res.frames["bond_intact"][-1].sum()) if m.n_bonds else 0
@@ -45,11 +76,13 @@ def _calibrate(args) -> int:
 
     with jax.enable_x64(True):
         rec = calibrate(args.lattice, args.r_infl, args.young, args.poisson, args.tensile_strength,
-                        name=args.name, density=args.density, n=args.size, fit=args.fit)
+                        name=args.name, density=args.density, n=args.size, fit=args.fit,
+                        multibody=args.multibody)
     m, c = rec["material"], rec["calibration"]
     print(f"{args.name}: {args.lattice}, r_infl = {args.r_infl:g} R: a = {m['area_factor']:.6g}, "
-          f"area_exponent = {m['area_exponent']:.6g}, E' = {m['bar_modulus']:.6g} Pa "
-          f"({c['elastic_fit']['iterations']} iterations)")
+          f"area_exponent = {m['area_exponent']:.6g}, E' = {m['bar_modulus']:.6g} Pa"
+          + (f", multibody_shear = {m['multibody_shear']:.6g}" if "multibody_shear" in m else "")
+          + f" ({c['elastic_fit']['iterations']} iterations)")
     print(f"periodic: E = {c['periodic']['young']:.6g} Pa, nu = {c['periodic']['poisson']:.5f}, "
           f"Zener = {c['periodic']['zener']:.4f}; reachable nu {c['reachable_poisson'][0]:.4f}"
           f"..{c['reachable_poisson'][1]:.4f}")
@@ -73,7 +106,15 @@ def _info(args) -> int:
 def _plot(args) -> int:
     from .plot import animate, standard_figures
     from .results import load
+    from .sweep import is_sweep_file, load_sweep, sweep_figures
 
+    if is_sweep_file(args.result):   # a sweep: one curve per scenario (Fig. 5c for the beam)
+        res = load_sweep(args.result)
+        if args.animate:
+            raise SceneError("--animate", True, "a single-run result (this is a sweep file)")
+        for p in sweep_figures(res, Path(args.out_dir) if args.out_dir else res["path"].parent):
+            print(f"wrote {p}")
+        return 0
     res = load(args.result)
     out_dir = Path(args.out_dir) if args.out_dir else res["path"].parent
     if args.animate:
@@ -84,17 +125,88 @@ def _plot(args) -> int:
     return 0
 
 
+def _bench(args) -> int:
+    from .bench import bench
+
+    ns = [int(float(v)) for v in args.n.split(",")] if args.n else \
+        ([1000, 10000] if args.quick else [1000, 10000, 100000])
+    precisions = ("float32", "float64") if args.precision == "both" else (args.precision,)
+    suites = tuple(args.suite.split(",")) if args.suite else \
+        (("granular", "bonded") if args.quick else ("granular", "bonded", "cutting", "beam"))
+    bench(suites=suites, ns=ns, precisions=precisions, quick=args.quick, repeats=args.repeats,
+          peer=args.peer, out=args.out, markdown_path=args.markdown, terms=not args.no_terms,
+          log=lambda s: print(s, flush=True))
+    return 0
+
+
+def _sweep(args) -> int:
+    import numpy as np
+
+    from .config import load_scene
+    from .runner import SimulationError
+    from .sweep import parse_param, sweep
+
+    scene = load_scene(args.scene, args.set or [])
+    grid = dict(parse_param(item) for item in args.param)
+    out = Path(args.out) if args.out else Path(f"{scene.name}-sweep.h5")
+    print(f"jaxdem: sweep of scene {scene.name!r} over {', '.join(grid)} -> {out}", file=sys.stderr)
+    try:
+        res = sweep(scene, grid, out, precision=args.precision, progress=not args.quiet,
+                    overwrite=args.overwrite)
+    except SimulationError as e:
+        print(f"jaxdem: sweep stopped: {e}", file=sys.stderr)
+        return 3
+    m = res.model
+    print(f"scenarios {len(res.values)} on {res.devices} device(s), particles {m.n}, bonds {m.n_bonds}, "
+          f"steps {res.n_steps}, dt {m.dt:.3g} s, frames {len(res.frames['time'])}, "
+          f"reallocations {res.reallocations}, wall time {res.wall_time:.1f} s "
+          f"(first chunk, with compilation, {res.first_chunk_time:.1f} s)")
+    for k, v in enumerate(res.values):
+        peaks = ", ".join(f"{n} {np.linalg.norm(r['force'][k], axis=-1).max():.4g} N"
+                          for n, r in res.reactions.items() if r["force"].shape[1])
+        print(f"  [{k}] " + ", ".join(f"{n} = {x}" for n, x in zip(res.names, v)) + (f": peak reaction {peaks}" if peaks else ""))
+    print(f"wrote {out}")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="jaxdem", description="Differentiable particle simulator "
                                 "(Brighenti, Carpinteri & Corbari 2015) in JAX.")
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="run a scene (a .toml file or a built-in scene name)")
-    r.add_argument("scene")
+    r.add_argument("scene", nargs="?", help="omit with --resume to use the scene stored in the file")
     r.add_argument("--out", help="HDF5 result file (default: <scene name>.h5)")
+    r.add_argument("--overwrite", action="store_true", help="replace an existing result file")
+    r.add_argument("--resume", metavar="FILE.h5",
+                   help="continue an interrupted run from its last checkpoint (appends to FILE.h5)")
+    r.add_argument("--max-chunks", type=int, metavar="N",
+                   help="stop after N chunks, leaving a file to --resume (batch jobs with a time limit)")
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scene value, e.g. run.t_end=0.1 (repeatable)")
     r.add_argument("--precision", choices=("float32", "float64"))
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    sw = sub.add_parser("sweep", help="run many variants of a scene as one batched, sharded program")
+    sw.add_argument("scene")
+    sw.add_argument("--param", action="append", required=True, metavar="KEY=V1,V2,...",
+                    help="a swept parameter and its values, e.g. hammer.velocity=2,4,6,8 "
+                         "(repeatable: the sweep is the Cartesian product)")
+    sw.add_argument("--out", help="HDF5 sweep file (default: <scene name>-sweep.h5)")
+    sw.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a scene value for every member, e.g. run.t_end=0.01 (repeatable)")
+    sw.add_argument("--precision", choices=("float32", "float64"))
+    sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    sw.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    bn = sub.add_parser("bench", help="the performance suite (docs/performance.md)")
+    bn.add_argument("--n", help="comma-separated particle counts (default 1e3,1e4,1e5; quick: 1e3,1e4)")
+    bn.add_argument("--precision", choices=("float32", "float64", "both"), default="both")
+    bn.add_argument("--suite", help="comma-separated: granular,bonded,cutting,beam (default: all; quick: "
+                    "granular,bonded)")
+    bn.add_argument("--quick", action="store_true", help="fewer steps and cases (about a minute)")
+    bn.add_argument("--repeats", type=int, default=2, help="timed blocks per case (the best is kept)")
+    bn.add_argument("--peer", choices=("lammps",), help="also run the granular and bonded cases in LAMMPS")
+    bn.add_argument("--no-terms", action="store_true", help="skip the unused-terms cases of the beam scene")
+    bn.add_argument("--out", default="bench.json", help="JSON results (default bench.json)")
+    bn.add_argument("--markdown", help="write the table into this markdown file (e.g. docs/performance.md)")
     sub.add_parser("scenes", help="list the built-in scenes")
     i = sub.add_parser("info", help="summarise a result file")
     i.add_argument("result")
@@ -116,6 +228,8 @@ def main(argv=None) -> int:
     c.add_argument("--name", default="material", help="material name in the output")
     c.add_argument("--size", type=int, default=8, help="specimen edge in particles (virtual tests)")
     c.add_argument("--fit", choices=("area_factor", "bar_modulus"), default="area_factor")
+    c.add_argument("--multibody", action="store_true",
+                   help="fit the non-central multibody term (reaches nu below the central-bond value)")
     c.add_argument("--out", default="params.toml")
     args = p.parse_args(argv)
     try:
@@ -125,6 +239,10 @@ def main(argv=None) -> int:
             return _calibrate(args)
         if args.cmd == "info":
             return _info(args)
+        if args.cmd == "bench":
+            return _bench(args)
+        if args.cmd == "sweep":
+            return _sweep(args)
         if args.cmd == "plot":
             return _plot(args)
         if args.cmd == "scenes":
