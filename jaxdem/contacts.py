@@ -80,15 +80,21 @@ def contact_pairs(dx, dv, rbar, ae, alpha, c_coef, eta_coef, mu, mask, *, dampin
     return f, energy, f_diss
 
 
-def bond_pairs(dx, dv, r_e, rbar, ae, alpha, c_coef, mask, *, damping):
+def bond_pairs(dx, dv, r_e, rbar, ae, alpha, c_coef, mask, *, damping, soft=None):
     """Bonded pair: the potential of Eqs. 3-4 in tension and compression, plus the
-    dashpot of Eq. 10 on the normal relative velocity. Returns (force on i, energy,
-    dissipative part of the force)."""
+    dashpot of Eq. 10 on the normal relative velocity. ``soft`` = (eps_c, band) uses the
+    smooth damage surrogate (:func:`jaxdem.potential.soft_bond_force`). Returns (force
+    on i, energy, dissipative part of the force)."""
     r, ok = safe_norm(dx, mask)
     n = dx / jnp.where(ok, r, 1.0)[..., None]
     r_use = jnp.where(ok, r, r_e)
-    dphi = potential.bond_force(r_use, r_e, rbar, alpha, ae)
-    energy = jnp.where(ok, potential.bond_energy(r_use, r_e, rbar, alpha, ae), 0.0)
+    if soft is None:
+        dphi = potential.bond_force(r_use, r_e, rbar, alpha, ae)
+        energy = jnp.where(ok, potential.bond_energy(r_use, r_e, rbar, alpha, ae), 0.0)
+    else:
+        with jax.named_scope("damage_surrogate"):
+            dphi = potential.soft_bond_force(r_use, r_e, rbar, alpha, ae, *soft)
+            energy = jnp.where(ok, potential.soft_bond_energy(r_use, r_e, rbar, alpha, ae, *soft), 0.0)
     fmag = jnp.where(ok, -dphi, 0.0)
     fd = jnp.zeros_like(fmag)
     if damping:

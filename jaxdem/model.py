@@ -48,7 +48,8 @@ class Params:
 
     Per material [M]: density, young (E), e_prime (E'), area_factor (a of bonds),
     area_exponent (p: bond area a (r_e / 2 rbar)^p A0), multibody_shear (g of the
-    optional non-central term, :mod:`jaxdem.multibody`),
+    optional non-central term, :mod:`jaxdem.multibody`), damage_band (the smooth
+    damage surrogate's strain band, a fraction of eps_c),
     contact_area_factor, tensile_strength (f_t), damping_ratio (lambda_d), friction
     (mu_d), viscosity_ratio (eta / critical), alpha (co-penetration fraction).
     Per boundary [B]: wall_young, wall_friction, wall_damping and wall_viscosity
@@ -64,6 +65,7 @@ class Params:
     area_factor: Any
     area_exponent: Any
     multibody_shear: Any
+    damage_band: Any
     contact_area_factor: Any
     tensile_strength: Any
     damping_ratio: Any
@@ -116,6 +118,7 @@ class Features:
 
     bonds: bool
     multibody: bool
+    damage_band: bool
     contacts: bool
     pair_damping: bool
     pair_friction: bool
@@ -241,7 +244,8 @@ class Model:
                          # the contact's Eq. 5 coefficients, for the contact it replaces
                          "eta": 2 * d["mix"]["zt"][mi, mj] * jnp.sqrt(m_eff),
                          "mu": d["mix"]["mu"][mi, mj],
-                         "eps_c": eps_c}
+                         "eps_c": eps_c,
+                         "band": jnp.maximum(params.damage_band[mi], params.damage_band[mj])}
         return d
 
     def _contact_terms(self, d, x, u, v, i, j, mask):
@@ -317,8 +321,9 @@ class Model:
                 i, j = b["i"], b["j"]
                 on = jnp.ones(i.shape, bool)
                 dx, dv = _pair_vectors(x, u, v, i, j)
+                soft = (b["eps_c"], b["band"]) if ft.damage_band else None
                 f, e, fd = C.bond_pairs(dx, dv, b["r_e"], b["rbar"], b["ae"],
-                                        b["alpha"], b["c"], on, damping=ft.pair_damping)
+                                        b["alpha"], b["c"], on, damping=ft.pair_damping, soft=soft)
                 w = intact.astype(x.dtype)
                 if ft.contacts:  # an intact bond replaces the contact of its pair
                     # the contact law on the bond's own dx, dv and per-bond coefficients
@@ -455,7 +460,11 @@ class Model:
             dv = st.v[b["i"]] - st.v[b["j"]]                # v_{n-1/2}: x_n - x_{n-1} = dt v
             ddx = dx - params.dt * dv
             r_prev = jnp.sqrt(C.dot3(ddx, ddx))
-            dphi = potential.bond_force(r, b["r_e"], b["rbar"], b["alpha"], b["ae"])
+            if self.features.damage_band:   # zero at eps >= eps_c: no half-step correction
+                dphi = potential.soft_bond_force(r, b["r_e"], b["rbar"], b["alpha"], b["ae"],
+                                                 b["eps_c"], b["band"])
+            else:
+                dphi = potential.bond_force(r, b["r_e"], b["rbar"], b["alpha"], b["ae"])
             if self.features.contacts:
                 dphi = dphi - potential.contact_force(r, b["rbar"], b["alpha"], b["ae_c"])
             return jnp.sum(jnp.where(gone, energy - 0.5 * dphi * (r - r_prev), 0.0))
@@ -605,6 +614,7 @@ def build(scene: Scene) -> Model:
         "area_factor": [m.area_factor for m in scene.materials],
         "area_exponent": [m.area_exponent for m in scene.materials],
         "multibody_shear": [m.multibody_shear for m in scene.materials],
+        "damage_band": [m.damage_band for m in scene.materials],
         "contact_area_factor": [m.contact_area_factor for m in scene.materials],
         "tensile_strength": [m.tensile_strength for m in scene.materials],
         "damping_ratio": [m.damping_ratio for m in scene.materials],
@@ -642,6 +652,7 @@ def build(scene: Scene) -> Model:
     feats = Features(
         bonds=len(pairs) > 0,
         multibody=len(pairs) > 0 and bool(np.any(mt["multibody_shear"][a["material"][pairs[:, 0]]] > 0)),
+        damage_band=len(pairs) > 0 and bool(np.any(mt["damage_band"][a["material"][pairs[:, 0]]] > 0)),
         contacts=n > 1,
         pair_damping=any_damp,
         pair_friction=bool(np.any(mt["friction"] > 0)),

@@ -91,6 +91,56 @@ def bond_force(r, r_e, rbar, alpha, ae):
     return ae * bar_strain(r, r_e) + barrier_force(r, r_ref, rbar, alpha, ae)
 
 
+# ---- the optional smooth damage surrogate (Material.damage_band; issue 8) ----------
+# 5-point Gauss-Legendre on [-1, 1]: exact for polynomials of degree <= 9
+_GL_X = (-0.9061798459386640, -0.5384693101056831, 0.0, 0.5384693101056831, 0.9061798459386640)
+_GL_W = (0.2369268850561891, 0.4786286704993665, 0.5688888888888889, 0.4786286704993665,
+         0.2369268850561891)
+
+
+def softening(eps, eps_c, band):
+    """h(eps) of the damage surrogate: 1 up to eps_s = (1 - band) eps_c, 0 from eps_c on,
+    the C1 smoothstep 1 - (3t^2 - 2t^3), t = (eps - eps_s) / (band eps_c), between.
+    band = 0 is the sharp criterion (h = 1 below eps_c)."""
+    on = band > 0
+    t = (eps - (1.0 - band) * eps_c) / jnp.where(on, band * eps_c, 1.0)
+    t = jnp.clip(t, 0.0, 1.0)
+    return jnp.where(on, 1.0 - t * t * (3.0 - 2.0 * t), 1.0)
+
+
+def soft_bar_energy(r, r_e, ae, eps_c, band):
+    """Energy of the softened bar, the integral of its force ae eps h(eps) dr: Eq. 4's
+    energy up to eps_s, then the integral over the band, which is constant from eps_c
+    on (the energy a breaking bond takes with it). In u = (r - r_e) / r_e the band's
+    integrand r_e ae eps h is a polynomial of degree 8, integrated exactly by 5-point
+    Gauss-Legendre."""
+    u = (r - r_e) / r_e
+    u_s = jnp.sqrt(1.0 + 2.0 * (1.0 - band) * eps_c) - 1.0
+    u_c = jnp.sqrt(1.0 + 2.0 * eps_c) - 1.0
+    u0 = jnp.minimum(u, u_s)
+    base = ae * r_e * (0.5 * u0 * u0 + u0 * u0 * u0 / 6.0)
+    half = 0.5 * (jnp.clip(u, u_s, u_c) - u_s)
+    band_e = 0.0
+    for x, w in zip(_GL_X, _GL_W):
+        uu = u_s + half * (1.0 + x)
+        ee = uu + 0.5 * uu * uu
+        band_e = band_e + w * ee * softening(ee, eps_c, band)
+    return base + ae * r_e * half * band_e
+
+
+def soft_bond_energy(r, r_e, rbar, alpha, ae, eps_c, band):
+    """:func:`bond_energy` with the softened bar."""
+    r_ref = jnp.minimum(r_e, 2.0 * rbar)
+    return soft_bar_energy(r, r_e, ae, eps_c, band) + barrier_energy(r, r_ref, rbar, alpha, ae)
+
+
+def soft_bond_force(r, r_e, rbar, alpha, ae, eps_c, band):
+    """dPhi/dr of :func:`soft_bond_energy`: ae eps h(eps) plus the barrier."""
+    r_ref = jnp.minimum(r_e, 2.0 * rbar)
+    eps = bar_strain(r, r_e)
+    return ae * eps * softening(eps, eps_c, band) + barrier_force(r, r_ref, rbar, alpha, ae)
+
+
 def contact_energy(r, rbar, alpha, ae):
     """Energy of an unbonded (granular) pair: the bar of Eq. 4 with r_e = 2 rbar,
     active only in compression (r < 2 rbar), plus the barrier."""

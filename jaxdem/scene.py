@@ -91,6 +91,10 @@ class Material:
     multibody_shear: g of the optional non-central term (:mod:`jaxdem.multibody`): each
         bonded particle adds the deviatoric energy V G |dev E|^2 with G = g E', which
         lowers nu below the central-force 1/4. 0 (default): off, not compiled.
+    damage_band: the optional smooth damage surrogate (for gradients through fracture):
+        a bond's tensile force fades to zero over the strain band [(1 - band) eps_c,
+        eps_c] (jaxdem.potential.softening) instead of dropping at eps_c. 0 (default):
+        the sharp criterion, not compiled.
     contact_area_factor: a of unbonded contacts (the paper's granular a ~ 1).
     tensile_strength: f_t [Pa]; 0 makes no bonds (granular matter).
     r_infl: influence radius in units of the particle radius R, the paper's
@@ -111,6 +115,7 @@ class Material:
     area_factor: float = 1.0
     area_exponent: float = 0.0
     multibody_shear: float = 0.0
+    damage_band: float = 0.0
     contact_area_factor: float = 1.0
     tensile_strength: float = 0.0
     r_infl: float = 2.0
@@ -128,6 +133,7 @@ class Material:
         _num(f"{path}.area_factor", self.area_factor, lo=0, lo_open=True)
         _num(f"{path}.area_exponent", self.area_exponent, lo=-20.0, hi=20.0)
         _num(f"{path}.multibody_shear", self.multibody_shear, lo=0.0, hi=100.0)
+        _num(f"{path}.damage_band", self.damage_band, lo=0.0, hi=0.9)
         _num(f"{path}.contact_area_factor", self.contact_area_factor, lo=0, lo_open=True)
         _num(f"{path}.tensile_strength", self.tensile_strength, lo=0, allow_inf=True)
         _num(f"{path}.r_infl", self.r_infl, lo=2.0)

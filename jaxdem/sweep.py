@@ -75,7 +75,7 @@ from .scene import Scene
 #: fields that may vary within a sweep, by group of the scene
 SWEEPABLE = {
     "materials": ("density", "young", "bar_modulus", "area_factor", "area_exponent",
-                  "contact_area_factor", "tensile_strength", "damping_ratio", "friction",
+                  "multibody_shear", "damage_band", "contact_area_factor", "tensile_strength", "damping_ratio", "friction",
                   "friction_viscosity_ratio", "penetration_fraction"),
     "bodies": ("velocity",),
     "boundaries": ("young", "friction", "damping_ratio", "friction_viscosity_ratio", "velocity",
