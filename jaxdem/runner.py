@@ -45,16 +45,26 @@ class OutputError(SimulationError):
 
 
 @dataclass
-class Result:
-    """What :func:`simulate` returns: the frames and reactions in memory (NumPy), the
-    model, the final state, and timings. ``complete`` is False for a run stopped by
-    ``max_chunks`` (its file can be resumed); ``resumed_from`` is the number of frames
-    a resumed run found in its file."""
+class RunRecord:
+    """What a run returns, shared by :class:`Result` and :class:`jaxdem.sweep.SweepResult`:
+    the model, the frames and reactions in memory (NumPy), the final state."""
 
     model: Model
     frames: dict
     reactions: dict
     state: object
+
+    @property
+    def energy(self) -> dict:
+        return {k: self.frames[k] for k in ("time",) + ENERGY_KEYS}
+
+
+@dataclass
+class Result(RunRecord):
+    """What :func:`simulate` returns: a :class:`RunRecord` and timings. ``complete`` is
+    False for a run stopped by ``max_chunks`` (its file can be resumed);
+    ``resumed_from`` is the number of frames a resumed run found in its file."""
+
     path: Path | None = None
     n_steps: int = 0
     wall_time: float = 0.0
@@ -62,10 +72,6 @@ class Result:
     reallocations: int = 0
     complete: bool = True
     resumed_from: int = 0
-
-    @property
-    def energy(self) -> dict:
-        return {k: self.frames[k] for k in ("time",) + ENERGY_KEYS}
 
 
 def _plan(model: Model) -> dict:

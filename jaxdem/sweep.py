@@ -69,7 +69,7 @@ from .errors import SceneError
 from .io import ENERGY_KEYS, FORMAT_VERSION, FRAME_KEYS
 from .model import Features, Model, build
 from .neighbors import ContactList, canonical
-from .runner import SimulationError, _check_out, _plan
+from .runner import RunRecord, SimulationError, _check_out, _plan
 from .scene import Scene
 
 #: fields that may vary within a sweep, by group of the scene
@@ -294,18 +294,14 @@ def _to_host(tree):
 
 # ------------------------------------------------------------------ results
 @dataclass
-class SweepResult:
+class SweepResult(RunRecord):
     """What :func:`sweep` returns: the parameter table, frames [S, F, ...] (``time``
     [F]), reactions {name: {time [k], force [S, k, 3]}}, the member scenes, timings,
     and ``overflows``: (first step of the redone chunk, scenarios that overflowed)."""
 
-    model: Model
     names: list
     values: list
     scenes: list
-    frames: dict
-    reactions: dict
-    state: object
     path: Path | None = None
     n_steps: int = 0
     wall_time: float = 0.0
@@ -314,10 +310,6 @@ class SweepResult:
     overflows: list = dataclasses.field(default_factory=list)
     devices: int = 1
     processes: int = 1
-
-    @property
-    def energy(self) -> dict:
-        return {k: self.frames[k] for k in ("time",) + ENERGY_KEYS}
 
     def member(self, k: int) -> dict:
         """Frames and reactions of scenario k, shaped as a single run's."""
