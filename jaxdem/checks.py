@@ -148,10 +148,16 @@ def estimate_memory(scene, counts=None, *, n_frames: int | None = None,
         n_frames = int(min(math.ceil(run.t_end / fi) + 1, 2 ** 40))
     if frames_per_chunk is None:
         frames_per_chunk = min(n_frames, run.chunk_steps)
-    frame = n * FRAME_FLOATS * fb + bonds + 16 * fb
+    # the optional granular terms (jaxdem.granular): spins, and the springs of each
+    # contact slot and of each particle at each boundary (and their temporaries)
+    rolling = run.rotations and any(m.rolling_friction > 0 for m in scene.materials)
+    springs = (run.tangential == "history") + rolling
+    n_walls = len(scene.boundaries) if isinstance(scene.boundaries, list) else 0
+    granular = (n * 12 * run.rotations + springs * (pairs + n * n_walls) * 9) * fb
+    frame = n * (FRAME_FLOATS + 3 * run.rotations) * fb + bonds + 16 * fb
     device = (n * PER_PARTICLE_FLOATS * fb + bonds * PER_BOND_FLOATS * fb
               + pairs * PER_PAIR_FLOATS * fb + cand * PER_CANDIDATE_BYTES
-              + 2 * frames_per_chunk * frame)
+              + 2 * frames_per_chunk * frame + granular)
     host = n * 16 * 8 + bonds * 16 + n_frames * frame
     return {"particles": n_exact, "bonds": int(bonds), "pairs": int(pairs), "frames": n_frames,
             "frame_bytes": frame, "device": device, "host": host, "total": device + host}

@@ -31,7 +31,9 @@ from .xdmf import add_frame_views, write_xdmf
 
 FORMAT_VERSION = 2
 READABLE_FORMATS = (1, 2)   # 1: the same layout without /checkpoint and `complete`
-FRAME_KEYS = ("time", "position", "velocity", "displacement", "stress", "broken_bonds", "bond_intact")
+# angular_velocity: only in runs with run.rotations (a key a frame lacks is not written)
+FRAME_KEYS = ("time", "position", "velocity", "displacement", "stress", "broken_bonds", "bond_intact",
+              "angular_velocity")
 ENERGY_KEYS = ("kinetic", "kinetic_leapfrog", "elastic", "gravity", "dissipated", "boundary_work",
                "external_work", "fracture")
 
@@ -85,7 +87,8 @@ class ResultWriter:
         reaction samples ([k, B, 3]) and flush to disk."""
         start = self.f["frames/time"].shape[0] if "time" in self.f["frames"] else 0
         for k in FRAME_KEYS:
-            self._append("frames", k, frames[k])
+            if k in frames:
+                self._append("frames", k, frames[k])
         stop = self.f["frames/time"].shape[0]
         self._append("energy", "time", frames["time"])
         for k in ENERGY_KEYS:

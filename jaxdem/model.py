@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import contacts as C
+from . import granular as G
 from . import multibody as MB
 from . import potential
 from .boundaries import box_distance, plane_distance, wall_forces
@@ -51,7 +52,9 @@ class Params:
     optional non-central term, :mod:`jaxdem.multibody`), damage_band (the smooth
     damage surrogate's strain band, a fraction of eps_c),
     contact_area_factor, tensile_strength (f_t), damping_ratio (lambda_d), friction
-    (mu_d), viscosity_ratio (eta / critical), alpha (co-penetration fraction).
+    (mu_d), viscosity_ratio (eta / critical), alpha (co-penetration fraction),
+    tangential_stiffness (k_t / k_n), rolling_friction (mu_r), rolling_stiffness
+    (k_r / k_n) (:mod:`jaxdem.granular`).
     Per boundary [B]: wall_young, wall_friction, wall_damping and wall_viscosity
     (negative: the particle material's value), wall_velocity [B, 3], wall_origin
     [B, 3] (plane point or box centre at t = 0), wall_shape [B, 3] (plane normal or box
@@ -72,6 +75,9 @@ class Params:
     friction: Any
     viscosity_ratio: Any
     alpha: Any
+    tangential_stiffness: Any
+    rolling_friction: Any
+    rolling_stiffness: Any
     wall_young: Any
     wall_friction: Any
     wall_damping: Any
@@ -92,7 +98,15 @@ class State:
     displacement since, kept apart so that in float32 the small differences that
     strain a stiff bond are not lost to the rounding of large coordinates),
     v = v_{n-1/2} (leapfrog, Eq. 11), time, bond status, cumulative energies [J] and
-    the contact neighbour list."""
+    the contact neighbour list.
+
+    Optional (None unless the scene uses them, :mod:`jaxdem.granular`): the angular
+    velocities omega = w_{n-1/2} [rad/s] (``run.rotations``); the tangential and the
+    rolling spring displacements [m] of each contact-list slot (``contact_tangential``,
+    ``contact_rolling``, (capacity, 3), carried to a rebuilt list by particle pair)
+    and of each particle at each boundary (``wall_tangential``, ``wall_rolling``,
+    (B, N, 3)); ``contact_bond``, the bond of each slot (-1: none), where intact
+    bonds are taken out of the contact list."""
 
     x0: Any
     u: Any
@@ -105,6 +119,12 @@ class State:
     external_work: Any
     fracture: Any
     nbrs: Any
+    omega: Any = None
+    contact_tangential: Any = None
+    contact_rolling: Any = None
+    wall_tangential: Any = None
+    wall_rolling: Any = None
+    contact_bond: Any = None
 
     @property
     def x(self):
@@ -127,6 +147,21 @@ class Features:
     gravity: bool
     loads: bool
     global_damping: bool
+    history: bool = False
+    rotations: bool = False
+    rolling: bool = False
+
+    @property
+    def exclusive(self) -> bool:
+        """Intact bonds are taken out of the contact list (instead of the contact law
+        being subtracted on them): needed once contacts carry history or torques."""
+        return self.bonds and self.contacts and (self.history or self.rotations)
+
+    @property
+    def slots(self) -> bool:
+        """The state carries per-slot arrays of the contact list."""
+        return self.contacts and ((self.history and self.pair_friction) or self.rolling
+                                  or self.exclusive)
 
 
 class Model:
@@ -167,10 +202,10 @@ class Model:
         return Params(**{k: f(v) for k, v in self.a["params"].items()})
 
     def init_state(self, params: Params, nbrs=None, *, position=None, velocity=None,
-                   neighbor_capacity: int | None = None) -> State:
+                   omega=None, neighbor_capacity: int | None = None) -> State:
         """State at step 0: x_0 and v_{-1/2} = v_0 - dt/2 F_0 / m (leapfrog start).
 
-        ``position`` / ``velocity`` (N, 3) replace the scene's initial values (the bond
+        ``position`` / ``velocity`` / ``omega`` (N, 3) replace the scene's initial values (the bond
         list stays the one made from the scene's configuration); ``nbrs`` reuses an
         allocated neighbour list, which makes this function traceable;
         ``neighbor_capacity`` sets the room (pairs) of a newly allocated one."""
@@ -181,9 +216,28 @@ class Model:
             nbrs = self.contact_list.allocate(x, capacity=neighbor_capacity) \
                 if self.features.contacts else None
         zero = jnp.zeros((), self.dtype)
+        ft = self.features
+        gran = {}
+        z3 = lambda *s: jnp.zeros(s + (3,), self.dtype)
+        B = len(self.boundary_kinds)
+        if ft.rotations:
+            gran["omega"] = jnp.asarray(self.a["angular_velocity"], self.dtype) if omega is None \
+                else jnp.asarray(omega, self.dtype)
+        if ft.history and B:
+            gran["wall_tangential"] = z3(B, self.n)
+        if ft.rolling and B:
+            gran["wall_rolling"] = z3(B, self.n)
+        if ft.slots:
+            cap = nbrs.idx.shape[1]
+            if ft.history and ft.pair_friction:
+                gran["contact_tangential"] = z3(cap)
+            if ft.rolling:
+                gran["contact_rolling"] = z3(cap)
+            if ft.exclusive:
+                gran["contact_bond"] = self.slot_bonds(nbrs.idx)
         st = State(x0=x, u=jnp.zeros_like(x), v=v0, t=zero, step=jnp.zeros((), jnp.int32),
                    intact=jnp.ones(self.n_bonds, bool), dissipated=zero, boundary_work=zero,
-                   external_work=zero, fracture=zero, nbrs=nbrs)
+                   external_work=zero, fracture=zero, nbrs=nbrs, **gran)
         return _start_jit(self, params, st)
 
     # ---------------------------------------------------------------- physics
@@ -203,6 +257,16 @@ class Model:
             "mu": jnp.minimum(params.friction[:, None], params.friction[None, :]),
             "zt": 0.5 * (params.viscosity_ratio[:, None] + params.viscosity_ratio[None, :]),
         }
+        ft = self.features
+        if ft.history:
+            kt = params.tangential_stiffness
+            d["mix"]["kt"] = 0.5 * (kt[:, None] + kt[None, :])
+        if ft.rolling:
+            kr, mr = params.rolling_stiffness, params.rolling_friction
+            d["mix"]["kr"] = 0.5 * (kr[:, None] + kr[None, :])
+            d["mix"]["mur"] = jnp.minimum(mr[:, None], mr[None, :])
+        if ft.rotations:   # a solid sphere of the particle's mass: I = 2/5 m R^2
+            d["inv_inertia"] = 1.0 / (0.4 * mass * R * R)
         f_load = jnp.zeros((self.n, 3), dt_)
         if self.features.loads:
             lb = jnp.asarray(a["load_body"])
@@ -248,8 +312,10 @@ class Model:
                          "band": jnp.maximum(params.damage_band[mi], params.damage_band[mj])}
         return d
 
-    def _contact_terms(self, d, x, u, v, i, j, mask):
-        """Contact force, energy and dissipation for pair lists (i, j).
+    def _contact_terms(self, d, x, u, v, i, j, mask, g=None, dt=None):
+        """Contact force, energy and dissipation for pair lists (i, j), and with the
+        granular terms (``g``: omega and the slots' spring displacements) a dict of
+        torques on i and j, new spring displacements and their stored energy.
 
         The pair kernel gathers one packed (N, 9) block [x0, u, v] per side (one
         gather instead of six). A scene whose particles share one material and one
@@ -263,24 +329,65 @@ class Model:
             R, mass = d["radius"][0], d["mass"][0]
             rbar, a0, m_eff = R, potential.reference_area(2 * R, 2 * R), 0.5 * mass
             c = {k: t[m0, m0] for k, t in mix.items()}
+            Ri = Rj = R
         else:
             pm = jnp.stack([d["radius"], d["mass"]], axis=1)
             pi, pj = pm[i], pm[j]
             rbar = 0.5 * (pi[:, 0] + pj[:, 0])
             a0 = potential.reference_area(2 * pi[:, 0], 2 * pj[:, 0])
             m_eff = pi[:, 1] * pj[:, 1] / (pi[:, 1] + pj[:, 1])
+            Ri, Rj = pi[:, 0], pj[:, 0]
             nm = mix["e"].shape[0]
             mat = d["material"]
             t = mat[i] * nm + mat[j]
-            keys = ("e", "ac", "alpha", "lam", "mu", "zt")
+            keys = tuple(mix)
             tab = jnp.stack([mix[k].reshape(-1) for k in keys], axis=1)[t]
             c = {k: tab[:, n] for n, k in enumerate(keys)}
         sm = jnp.sqrt(m_eff)
-        return C.contact_pairs(dx, dv, rbar, c["ac"] * a0 * c["e"], c["alpha"], 2 * c["lam"] * sm,
-                               2 * c["zt"] * sm, c["mu"], mask,
-                               damping=ft.pair_damping, friction=ft.pair_friction)
+        ae = c["ac"] * a0 * c["e"]
+        if g is None:
+            return C.contact_pairs(dx, dv, rbar, ae, c["alpha"], 2 * c["lam"] * sm,
+                                   2 * c["zt"] * sm, c["mu"], mask,
+                                   damping=ft.pair_damping, friction=ft.pair_friction)
+        hist = ft.history and ft.pair_friction
+        r, ok = C.safe_norm(dx, mask)
+        nrm = dx / jnp.where(ok, r, 1.0)[..., None]
+        if ft.rotations:   # the slip of the contact points (jaxdem.granular)
+            wi, wj = g["omega"][i], g["omega"][j]
+            dv = G.slip_velocity(dv, nrm, wi, wj, Ri, Rj)
+        f, e, fd = C.contact_pairs(dx, dv, rbar, ae, c["alpha"], 2 * c["lam"] * sm,
+                                   2 * c["zt"] * sm, c["mu"], mask,
+                                   damping=ft.pair_damping, friction=ft.pair_friction and not hist)
+        out = {"spring_energy": jnp.zeros((), dx.dtype)}
+        active = ok & (r < 2.0 * rbar)
+        kn = ae / (2.0 * rbar)
+        p = C.dot3(f, nrm)      # the normal force (>= 0): the Coulomb limit's |F_n|
+        if hist:
+            with jax.named_scope("tangential_history"):
+                kt = c["kt"] * kn
+                ftan, s_t, es = G.spring_slider(g["ct"], nrm, G.tangential(dv, nrm), dt, kt,
+                                                2 * c["lam"] * jnp.sqrt(m_eff * kt), c["mu"] * p, active)
+                f, fd = f + ftan, fd + ftan
+                out["ct"] = s_t
+                out["spring_energy"] += jnp.sum(es)
+        if ft.rotations:
+            ti, tj = G.contact_torques(f, nrm, Ri, Rj)
+            if ft.rolling:
+                with jax.named_scope("rolling_resistance"):
+                    reff = Ri * Rj / (Ri + Rj)
+                    kr = c["kr"] * kn
+                    vr = G._col(reff) * G.cross(wi - wj, nrm)
+                    fr, s_r, er = G.spring_slider(g["cr"], nrm, vr, dt, kr,
+                                                  2 * c["lam"] * jnp.sqrt(m_eff * kr), c["mur"] * p, active)
+                    couple = G._col(reff) * G.cross(nrm, fr)
+                    ti, tj = ti + couple, tj - couple
+                    out["cr"] = s_r
+                    out["spring_energy"] += jnp.sum(er)
+            out["ti"], out["tj"] = ti, tj
+        return f, e, fd, out
 
-    def forces(self, params: Params, d: dict, x, v, t, intact, nbrs, *, stress: bool = False, u=None):
+    def forces(self, params: Params, d: dict, x, v, t, intact, nbrs, *, stress: bool = False, u=None,
+               granular: dict | None = None):
         """Total force on every particle (Eq. 10: F_i + F_d + F_e + F_b) and what the
         runner records: elastic energy, boundary reactions, the dissipative part of
         the force (dashpots, Eq. 5, global damping) and the rate of work of the
@@ -288,9 +395,19 @@ class Model:
         step passes the reference positions and the displacement, see
         :class:`State`). With ``stress`` aux also holds the virial
         sum W_i = -sum_j f_ij (x) r_ij / 2 - sum_walls f_iw (x) r_iw [N m] of
-        :func:`jaxdem.stress.particle_stress` (Eq. 9)."""
+        :func:`jaxdem.stress.particle_stress` (Eq. 9).
+
+        ``granular`` holds what the optional granular terms read (:mod:`jaxdem.granular`):
+        omega (w_{n-1/2}), the spring displacements of the last step (ct, cr of the
+        list's slots, wt, wr [B, N, 3] of the boundaries) and ``bond`` (the bond of
+        each slot); missing entries are zero (no spin, fresh contacts). aux then holds
+        the torques, the new spring displacements and their stored energy (in
+        ``elastic``; the runner books the rest of their work as dissipation)."""
         n, ft = self.n, self.features
         u = jnp.zeros_like(x) if u is None else u
+        gr = self._granular_inputs(x, nbrs, granular)
+        torque = jnp.zeros_like(x) if ft.rotations else None
+        spring = jnp.zeros((), x.dtype)
         F = d["f_ext"]
         F_diss = jnp.zeros_like(x)
         W = jnp.zeros((n, 3, 3), x.dtype) if stress else None
@@ -306,8 +423,19 @@ class Model:
             with jax.named_scope("contact_forces"):
                 i, j = nbrs.idx[0], nbrs.idx[1]
                 mask = i < n
+                if ft.exclusive:   # an intact bond replaces the contact of its pair
+                    sb = gr["bond"]
+                    mask = mask & ~((sb >= 0) & intact[jnp.maximum(sb, 0)])
                 ic, jc = jnp.where(mask, i, 0), jnp.where(mask, j, 0)
-                f, e, fd = self._contact_terms(d, x, u, v, ic, jc, mask)
+                if gr is None:
+                    f, e, fd = self._contact_terms(d, x, u, v, ic, jc, mask)
+                else:
+                    f, e, fd, go = self._contact_terms(d, x, u, v, ic, jc, mask, gr, params.dt)
+                    spring += go["spring_energy"]
+                    aux.update({k: go[k] for k in ("ct", "cr") if k in go})
+                    if ft.rotations:
+                        iw, jw = jnp.where(mask, i, n), jnp.where(mask, j, n)
+                        torque = torque.at[iw].add(go["ti"], mode="drop").at[jw].add(go["tj"], mode="drop")
                 if stress:
                     W = virial(W, jnp.where(mask, i, n), jnp.where(mask, j, n), f, _rel(x, u, ic, jc))
                 i, j = jnp.where(mask, i, n), jnp.where(mask, j, n)
@@ -325,7 +453,7 @@ class Model:
                 f, e, fd = C.bond_pairs(dx, dv, b["r_e"], b["rbar"], b["ae"],
                                         b["alpha"], b["c"], on, damping=ft.pair_damping, soft=soft)
                 w = intact.astype(x.dtype)
-                if ft.contacts:  # an intact bond replaces the contact of its pair
+                if ft.contacts and not ft.exclusive:  # an intact bond replaces the contact of its pair
                     # the contact law on the bond's own dx, dv and per-bond coefficients
                     # (what _contact_terms gives for (i, j), without its gathers)
                     fc, ec, fdc = C.contact_pairs(dx, dv, b["rbar"], b["ae_c"], b["alpha"], b["c"],
@@ -353,8 +481,15 @@ class Model:
         p_wall_diss = jnp.zeros((), x.dtype)
         for b, kind in enumerate(self.boundary_kinds):
             with jax.named_scope(f"boundary_{self.boundary_names[b]}"):
-                fw, ew, fdw, arm = self._wall(params, d, x, u, v, t, b, kind)
+                fw, ew, fdw, arm, gw = self._wall(params, d, x, u, v, t, b, kind, gr)
                 F = F + fw
+                if gw:
+                    spring += gw["spring_energy"]
+                    if ft.rotations:
+                        torque = torque + gw["torque"]
+                    for k in ("wt", "wr"):
+                        if k in gw:
+                            aux.setdefault(k, []).append(gw[k])
                 if stress:
                     W = W - fw[:, :, None] * arm[:, None, :]
                 F_diss = F_diss + fdw
@@ -370,6 +505,13 @@ class Model:
                 fg = -params.global_damping * d["mass"][:, None] * v
                 F = F + fg
                 F_diss = F_diss + fg
+        for k in ("wt", "wr"):
+            if k in aux:
+                aux[k] = jnp.stack(aux[k])
+        if ft.rotations:
+            aux["torque"] = torque
+        aux["spring_energy"] = spring
+        elastic += spring
         aux["elastic"] = elastic
         if stress:
             aux["virial"] = W
@@ -391,7 +533,38 @@ class Model:
         vel = jnp.where(moving, params.wall_velocity[b], 0.0)
         return vel, params.wall_velocity[b] * (jnp.clip(t, t0, t1) - t0)
 
-    def _wall(self, params, d, x, u, v, t, b, kind):
+    def _granular_inputs(self, x, nbrs, granular):
+        """What the granular terms read, zeros where ``granular`` does not give it
+        (None when the scene uses none of them)."""
+        ft = self.features
+        if not (ft.history or ft.rotations):
+            return None
+        g = dict(granular or {})
+        z3 = lambda *s: jnp.zeros(s + (3,), x.dtype)
+        B = len(self.boundary_kinds)
+        cap = nbrs.idx.shape[1] if ft.contacts else 0
+        if ft.rotations and g.get("omega") is None:
+            g["omega"] = z3(self.n)
+        if ft.history:
+            if ft.contacts and ft.pair_friction and g.get("ct") is None:
+                g["ct"] = z3(cap)
+            if g.get("wt") is None:
+                g["wt"] = z3(B, self.n)
+        if ft.rolling:
+            if ft.contacts and g.get("cr") is None:
+                g["cr"] = z3(cap)
+            if g.get("wr") is None:
+                g["wr"] = z3(B, self.n)
+        if ft.exclusive and g.get("bond") is None:
+            g["bond"] = self.slot_bonds(nbrs.idx)
+        return g
+
+    def slot_bonds(self, idx):
+        """The bond of each contact-list slot (pairs (2, capacity)), -1 where none."""
+        p = jnp.asarray(self.a["pairs"], idx.dtype)   # sorted by (i, j), i < j (find_bonds)
+        return G.lookup_pairs(p[:, 0], p[:, 1], idx[0], idx[1])
+
+    def _wall(self, params, d, x, u, v, t, b, kind, gr=None):
         mat, R, mass = d["material"], d["radius"], d["mass"]
         vel, shift = self._wall_motion(params, b, t)
         rel = (x - params.wall_origin[b]) + (u - shift)   # centre relative to the boundary
@@ -405,10 +578,49 @@ class Model:
         lam = jnp.where(params.wall_damping[b] < 0, params.damping_ratio[mat], params.wall_damping[b])
         zt = jnp.where(params.wall_viscosity[b] < 0, params.viscosity_ratio[mat], params.wall_viscosity[b])
         sm = jnp.sqrt(mass)
-        f, e, fd = wall_forces(h, nrm, v - vel, R, ae, params.alpha[mat], 2 * lam * sm, 2 * zt * sm,
-                               params.wall_friction[b], damping=self.features.wall_damping[b],
-                               friction=self.features.wall_friction[b])
-        return f, e, fd, h[:, None] * nrm
+        ft = self.features
+        dv = v - vel
+        if gr is None:
+            f, e, fd = wall_forces(h, nrm, dv, R, ae, params.alpha[mat], 2 * lam * sm, 2 * zt * sm,
+                                   params.wall_friction[b], damping=ft.wall_damping[b],
+                                   friction=ft.wall_friction[b])
+            return f, e, fd, h[:, None] * nrm, None
+        # the granular terms (jaxdem.granular): slip of the contact point, tangential
+        # history, torques and rolling resistance at the wall
+        hist = ft.history and ft.wall_friction[b]
+        if ft.rotations:
+            dv = G.wall_slip_velocity(dv, nrm, gr["omega"], R)
+        f, e, fd = wall_forces(h, nrm, dv, R, ae, params.alpha[mat], 2 * lam * sm, 2 * zt * sm,
+                               params.wall_friction[b], damping=ft.wall_damping[b],
+                               friction=ft.wall_friction[b] and not hist)
+        out = {"spring_energy": jnp.zeros((), x.dtype)}
+        active = h < R
+        kn = ae / R
+        p = C.dot3(f, nrm)
+        if ft.history:
+            out["wt"] = jnp.zeros_like(x)
+        if hist:
+            with jax.named_scope("tangential_history"):
+                kt = params.tangential_stiffness[mat] * kn
+                ftan, s_t, es = G.spring_slider(gr["wt"][b], nrm, G.tangential(dv, nrm), params.dt, kt,
+                                                2 * lam * jnp.sqrt(mass * kt), params.wall_friction[b] * p,
+                                                active)
+                f, fd = f + ftan, fd + ftan
+                out["wt"] = s_t
+                out["spring_energy"] += jnp.sum(es)
+        if ft.rotations:
+            out["torque"] = G.contact_torques(f, nrm, R, R)[0]
+        if ft.rolling:
+            with jax.named_scope("rolling_resistance"):
+                kr = params.rolling_stiffness[mat] * kn
+                vr = G._col(R) * G.cross(gr["omega"], nrm)
+                fr, s_r, er = G.spring_slider(gr["wr"][b], nrm, vr, params.dt, kr,
+                                              2 * lam * jnp.sqrt(mass * kr),
+                                              params.rolling_friction[mat] * p, active)
+                out["torque"] = out["torque"] + G._col(R) * G.cross(nrm, fr)
+                out["wr"] = s_r
+                out["spring_energy"] += jnp.sum(er)
+        return f, e, fd, h[:, None] * nrm, out
 
     # ---------------------------------------------------------------- stepping
     def step(self, params: Params, d: dict, st: State, *, stress: bool = False):
@@ -423,14 +635,26 @@ class Model:
         dt F_n . v_{n-1/2} / 2 that closes the sum. Returns (new state, aux) with the
         reactions, elastic energy and these "left" work rates in aux."""
         dt = params.dt
-        nbrs = self.contact_list.update(st.x, st.nbrs) if self.features.contacts else None
+        ft = self.features
+        nbrs = self.contact_list.update(st.x, st.nbrs) if ft.contacts else None
+        slots = self._slot_arrays(st)
+        if slots:   # a rebuilt list: the slots' springs follow their particle pairs
+            rebuilt = jnp.any(nbrs.reference_position != st.nbrs.reference_position)
+            slots = lax.cond(rebuilt, lambda s: self._carry_slots(st.nbrs.idx, nbrs.idx, s),
+                             lambda s: s, slots)
+        granular = None
+        if ft.history or ft.rotations:
+            granular = {"omega": st.omega, "wt": st.wall_tangential, "wr": st.wall_rolling,
+                        "ct": slots.get("contact_tangential"), "cr": slots.get("contact_rolling"),
+                        "bond": slots.get("contact_bond")}
         intact, fracture = st.intact, st.fracture
         if self.features.bonds:
             b = d["bond"]
             dx = _pair_vectors(st.x0, st.u, st.v, b["i"], b["j"])[0]   # shared with forces()
             r = jnp.sqrt(C.dot3(dx, dx))
             intact = break_bonds(st.intact, bar_strain(r, b["r_e"]), b["eps_c"])
-        F, aux = self.forces(params, d, st.x0, st.v, st.t, intact, nbrs, u=st.u, stress=stress)
+        F, aux = self.forces(params, d, st.x0, st.v, st.t, intact, nbrs, u=st.u, stress=stress,
+                             granular=granular)
         if self.features.bonds:
             fracture = fracture + self._released(params, d, st, intact, dx, r,
                                                  aux["bond_minus_contact_energy"])
@@ -438,15 +662,54 @@ class Model:
             fracture = fracture + self._released_multibody(params, d, st, intact, dx, aux)
         v_half = st.v + dt * F * d["inv_mass"][:, None]
         v_mid = 0.5 * (st.v + v_half)
-        full = self._work_rates(d, aux, v_mid)
-        aux["left_rates"] = self._work_rates(d, aux, st.v)
+        w_half = w_mid = None
+        if ft.rotations:   # Eq. 11 for the spins: w_{n+1/2} = w_{n-1/2} + dt T_n / I
+            w_half = st.omega + dt * aux["torque"] * d["inv_inertia"][:, None]
+            w_mid = 0.5 * (st.omega + w_half)
+        full = self._work_rates(d, aux, v_mid, w_mid)
+        aux["left_rates"] = self._work_rates(d, aux, st.v, st.omega)
         aux["v_half"], aux["intact"], aux["fracture"] = v_half, intact, fracture
+        aux["w_half"] = w_half
+        if "contact_tangential" in slots:
+            slots["contact_tangential"] = aux["ct"]
+        if "contact_rolling" in slots:
+            slots["contact_rolling"] = aux["cr"]
         new = State(x0=st.x0, u=st.u + dt * v_half, v=v_half, t=(st.step + 1) * dt,
                     step=st.step + 1, intact=intact,
                     dissipated=st.dissipated + dt * full[0],
                     boundary_work=st.boundary_work + dt * full[1],
-                    external_work=st.external_work + dt * full[2], fracture=fracture, nbrs=nbrs)
+                    external_work=st.external_work + dt * full[2], fracture=fracture, nbrs=nbrs,
+                    omega=w_half, wall_tangential=aux.get("wt"), wall_rolling=aux.get("wr"), **slots)
         return new, aux
+
+    def _slot_arrays(self, st: State) -> dict:
+        """The state's per-slot arrays of the contact list (empty: none)."""
+        if not self.features.slots:
+            return {}
+        return {k: getattr(st, k) for k in ("contact_tangential", "contact_rolling", "contact_bond")
+                if getattr(st, k) is not None}
+
+    def _carry_slots(self, old_idx, new_idx, slots: dict) -> dict:
+        """The per-slot arrays for the list ``new_idx``: a pair kept from ``old_idx``
+        keeps its springs (matched by particle pair, not by slot), a new pair starts
+        at zero; the bond of each slot is looked up again."""
+        at = G.lookup_pairs(old_idx[0], old_idx[1], new_idx[0], new_idx[1])
+        valid = (at >= 0) & (new_idx[0] < self.n)
+        out = {}
+        for k, a in slots.items():
+            if k == "contact_bond":
+                out[k] = self.slot_bonds(new_idx)
+            else:
+                out[k] = jnp.where(valid[:, None], a[jnp.maximum(at, 0)], 0.0)
+        return out
+
+    def with_neighbors(self, st: State, nbrs) -> State:
+        """``st`` with the contact list ``nbrs`` (a regrown one, :meth:`ContactList.grow`),
+        its per-slot springs carried over by particle pair."""
+        slots = self._slot_arrays(st)
+        if slots:
+            slots = _carry_jit(self, st.nbrs.idx, nbrs.idx, slots)
+        return dataclasses.replace(st, nbrs=nbrs, **slots)
 
     def _released(self, params, d, st, intact, dx, r, energy):
         """Energy bonds take with them when they break at x_n: their energy (less the
@@ -487,9 +750,13 @@ class Model:
         return lax.cond(jnp.any(st.intact & ~intact), released,
                         lambda _: jnp.zeros((), dx.dtype), None)
 
-    def _work_rates(self, d, aux, v):
-        """(dissipation, boundary, external) power with particle velocities ``v``."""
+    def _work_rates(self, d, aux, v, w=None):
+        """(dissipation, boundary, external) power with particle velocities ``v`` (and
+        angular velocities ``w``: every torque is booked as dissipative, the springs'
+        stored part is moved to the elastic energy by :meth:`observe`)."""
         diss = aux["p_wall_diss"] - jnp.sum(aux["f_diss"] * v)
+        if w is not None:
+            diss = diss - jnp.sum(aux["torque"] * w)
         ext = jnp.sum(d["f_load"] * v) if self.features.loads else jnp.zeros((), v.dtype)
         return diss, aux["p_boundary"], ext
 
@@ -514,13 +781,24 @@ class Model:
         half = [0.5 * params.dt * r for r in aux["left_rates"]]
         grav = -jnp.sum(m * st.x * params.gravity) if self.features.gravity else jnp.zeros((), st.x.dtype)
         v_n = 0.5 * (st.v + v_half)
+        kin = 0.5 * jnp.sum(m * v_n * v_n)
+        kin_lf = 0.5 * jnp.sum(m * st.v * v_half)
+        out = {}
+        if self.features.rotations:   # + sum I w^2 / 2, in both forms
+            inertia = 1.0 / d["inv_inertia"][:, None]
+            w_n = 0.5 * (st.omega + aux["w_half"])
+            kin = kin + 0.5 * jnp.sum(inertia * w_n * w_n)
+            kin_lf = kin_lf + 0.5 * jnp.sum(inertia * st.omega * aux["w_half"])
+            out["angular_velocity"] = w_n
+        # the springs' stored energy is in "elastic"; the step booked their whole work
+        # as dissipated, so it is taken out of that sum here
         return {"time": st.t, "position": st.x, "velocity": v_n, "displacement": st.u,
                 "stress": aux["virial"] / vol[:, None, None], "broken_bonds": broken,
-                "bond_intact": aux["intact"], "kinetic": 0.5 * jnp.sum(m * v_n * v_n),
-                "kinetic_leapfrog": 0.5 * jnp.sum(m * st.v * v_half),
-                "elastic": aux["elastic"], "gravity": grav, "dissipated": st.dissipated + half[0],
+                "bond_intact": aux["intact"], "kinetic": kin, "kinetic_leapfrog": kin_lf,
+                "elastic": aux["elastic"], "gravity": grav,
+                "dissipated": st.dissipated + half[0] - aux["spring_energy"],
                 "boundary_work": st.boundary_work + half[1], "external_work": st.external_work + half[2],
-                "fracture": aux["fracture"]}
+                "fracture": aux["fracture"], **out}
 
     def run(self, params: Params, state: State, n_steps: int) -> State:
         """``n_steps`` leapfrog steps in one ``lax.scan``: a pure function of
@@ -576,6 +854,8 @@ def _start(model: Model, params: Params, st: State) -> State:
     _, aux = model.step(params, d, st)
     # step() gave v_{+1/2} from v_0 passed as v_{-1/2}: dt F_0 / m = v_half - v_0
     st = dataclasses.replace(st, v=st.v - 0.5 * (aux["v_half"] - st.v))
+    if model.features.rotations:   # w_{-1/2} = w_0 - dt/2 T_0 / I likewise
+        st = dataclasses.replace(st, omega=st.omega - 0.5 * (aux["w_half"] - st.omega))
     # work accumulators start at -dt/2 F_0 . v_{-1/2}, so that they read 0 at step 0
     _, aux = model.step(params, d, st)
     w = [-0.5 * params.dt * r for r in aux["left_rates"]]
@@ -584,10 +864,29 @@ def _start(model: Model, params: Params, st: State) -> State:
 
 # compiled: op-by-op dispatch of two force evaluations costs seconds in a large scene
 _start_jit = jax.jit(_start, static_argnums=0)
+_carry_jit = jax.jit(lambda model, old, new, slots: model._carry_slots(old, new, slots), static_argnums=0)
 
 
 def _stack(items, fill):
     return np.array(items, np.float64) if items else np.zeros(fill)
+
+
+def _contact_factor(feats: Features, mt: dict) -> tuple[float, float]:
+    """(elastic, viscous) factors on the contact rows of the time-step estimate for
+    the granular terms. A tangential spring k_t = kappa k_n on a pair of spheres with
+    rotations has the rate k_t (1/m + R^2/I) = 3.5 k_t / m per grain (1 k_t / m
+    without rotations); a rolling spring at a wall 2.5 k_r / m (1.25 k_r / m on a
+    pair); the rows already hold k_n / m, so the elastic factor is the largest of 1 and
+    these ratios. Rotations raise the rate of Eq. 5's viscous branch by 3.5 likewise;
+    with the history model that branch is not used (its dashpot is lambda_d's, in the
+    damping ratio of the estimate)."""
+    rot = 3.5 if feats.rotations else 1.0
+    el = 1.0
+    if feats.history:
+        el = max(el, rot * float(np.max(mt["tangential_stiffness"])))
+    if feats.rolling:
+        el = max(el, 2.5 * float(np.max(mt["rolling_stiffness"])))
+    return el, 0.0 if feats.history else rot
 
 
 def build(scene: Scene) -> Model:
@@ -596,7 +895,8 @@ def build(scene: Scene) -> Model:
     run = scene.run
     mats = scene.material_map()
     mat_names = [m.name for m in scene.materials]
-    parts = {"position": [], "radius": [], "volume": [], "material": [], "body": [], "velocity": []}
+    parts = {"position": [], "radius": [], "volume": [], "material": [], "body": [], "velocity": [],
+             "angular_velocity": []}
     for b_id, body in enumerate(scene.bodies):
         p = body.particles(mats[body.material])
         k = len(p["radius"])
@@ -605,6 +905,7 @@ def build(scene: Scene) -> Model:
         parts["material"].append(np.full(k, mat_names.index(body.material)))
         parts["body"].append(np.full(k, b_id))
         parts["velocity"].append(np.tile(np.asarray(body.velocity, np.float64), (k, 1)))
+        parts["angular_velocity"].append(np.tile(np.asarray(body.angular_velocity, np.float64), (k, 1)))
     a = {k: np.concatenate(v) for k, v in parts.items()}
     n = len(a["radius"])
     mt = {
@@ -621,6 +922,9 @@ def build(scene: Scene) -> Model:
         "friction": [m.friction for m in scene.materials],
         "viscosity_ratio": [m.friction_viscosity_ratio for m in scene.materials],
         "alpha": [m.penetration_fraction for m in scene.materials],
+        "tangential_stiffness": [m.tangential_stiffness for m in scene.materials],
+        "rolling_friction": [m.rolling_friction for m in scene.materials],
+        "rolling_stiffness": [m.rolling_stiffness for m in scene.materials],
     }
     mt = {k: np.asarray(v, np.float64) for k, v in mt.items()}
     r_infl = np.array([m.r_infl for m in scene.materials])
@@ -661,6 +965,10 @@ def build(scene: Scene) -> Model:
         gravity=bool(np.any(np.asarray(run.gravity) != 0)),
         loads=len(scene.loads) > 0,
         global_damping=run.global_damping > 0,
+        history=run.tangential == "history" and bool(np.any(mt["friction"] > 0)
+                                                      or any(b.friction > 0 for b in B)),
+        rotations=bool(run.rotations),
+        rolling=bool(run.rotations) and bool(np.any(mt["rolling_friction"] > 0)),
     )
     walls = [{"young": b.young, "damping_ratio": b.damping_ratio, "friction": b.friction,
               "viscosity_ratio": b.friction_viscosity_ratio} for b in B]
@@ -673,7 +981,7 @@ def build(scene: Scene) -> Model:
     info = stable_dt(mass, a["radius"], a["material"], pairs, r_e, mt, walls,
                      contact_coordination=run.contact_coordination,
                      global_damping=run.global_damping, contacts=feats.contacts,
-                     extra_lambda=extra)
+                     extra_lambda=extra, contact_factor=_contact_factor(feats, mt))
     # the fastest impact of the initial state, and particles too small for the
     # working precision (jaxdem/extremes.py)
     check_scales(scene, a["radius"], mass, a["body"], mt, run.precision)

@@ -371,7 +371,7 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                           f"room {state.nbrs.idx.shape[1]} -> {nbrs.idx.shape[1]} pairs, "
                           f"cell room {state.nbrs.cell_list_capacity} -> {nbrs.cell_list_capacity}; "
                           "redoing the chunk", file=sys.stderr)
-                state = dataclasses.replace(state, nbrs=nbrs)
+                state = model.with_neighbors(state, nbrs)   # springs follow their pairs
                 continue
             frames = jax.tree_util.tree_map(np.asarray, frames)
             reac = np.asarray(reac)

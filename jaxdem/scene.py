@@ -106,6 +106,15 @@ class Material:
     friction_viscosity_ratio: eta of Eq. 5 as a fraction of the critical value,
         eta = 2 * ratio * sqrt(m_eff k).
     penetration_fraction: alpha, the maximum co-penetration delta = alpha * rbar.
+    tangential_stiffness: k_t / k_n of the tangential spring of ``run.tangential =
+        "history"`` (Cundall-Strack, :mod:`jaxdem.granular`), k_n = A E' / (2 rbar) the
+        contact's normal stiffness; 2/7 (default, LAMMPS gran/hooke/history's default)
+        gives equal normal and tangential periods of a sphere with rotations.
+    rolling_friction: mu_r of the optional rolling resistance (elastic-plastic
+        spring-dashpot-slider, LAMMPS granular ``rolling sds``): the rolling torque is
+        capped at mu_r R_eff |F_n|, R_eff = R_i R_j / (R_i + R_j) (R at a wall). 0
+        (default): off, not compiled. Needs ``run.rotations``.
+    rolling_stiffness: k_r / k_n of the rolling spring (default 2/7).
     """
 
     name: str
@@ -123,6 +132,9 @@ class Material:
     friction: float = 0.0
     friction_viscosity_ratio: float = 0.1
     penetration_fraction: float = 0.25
+    tangential_stiffness: float = 2.0 / 7.0
+    rolling_friction: float = 0.0
+    rolling_stiffness: float = 2.0 / 7.0
 
     def validate(self, path: str) -> None:
         _name(f"{path}.name", self.name)
@@ -141,6 +153,9 @@ class Material:
         _num(f"{path}.friction", self.friction, lo=0)
         _num(f"{path}.friction_viscosity_ratio", self.friction_viscosity_ratio, lo=0)
         _num(f"{path}.penetration_fraction", self.penetration_fraction, lo=0, lo_open=True, hi=0.9)
+        _num(f"{path}.tangential_stiffness", self.tangential_stiffness, lo=0, lo_open=True, hi=10.0)
+        _num(f"{path}.rolling_friction", self.rolling_friction, lo=0, hi=10.0)
+        _num(f"{path}.rolling_stiffness", self.rolling_stiffness, lo=0, lo_open=True, hi=10.0)
 
     @property
     def e_prime(self) -> float:
@@ -157,6 +172,8 @@ class Body:
         solids: the bulk density equals rho), "sphere" the mass of the sphere (grains);
         "auto" is "cell" for a bonded lattice body and "sphere" otherwise.
     velocity: initial velocity of every particle [m/s].
+    angular_velocity: initial angular velocity of every particle about its own centre
+        [rad/s] (its spin, not a rigid rotation of the body); needs ``run.rotations``.
     """
 
     name: str
@@ -169,6 +186,7 @@ class Body:
     radii: Any = None
     velocity: Any = (0.0, 0.0, 0.0)
     mass_model: str = "auto"
+    angular_velocity: Any = (0.0, 0.0, 0.0)
 
     def validate(self, path: str, materials: dict[str, Material]) -> None:
         _name(f"{path}.name", self.name)
@@ -178,6 +196,7 @@ class Body:
         _choice(f"{path}.lattice", self.lattice, ("cubic", "fcc", "explicit"))
         _choice(f"{path}.mass_model", self.mass_model, ("auto", "cell", "sphere"))
         _vec3(f"{path}.velocity", self.velocity)
+        _vec3(f"{path}.angular_velocity", self.angular_velocity)
         if self.lattice == "explicit":
             if self.positions is None:
                 raise SceneError(f"{path}.positions", None, "an (n, 3) array of particle centres")
@@ -327,6 +346,13 @@ class Run:
     chunk_steps: steps per compiled chunk between overflow checks and file writes.
     max_memory: bytes the run may use (default: the memory available); a scene whose
     estimated need is larger is refused before anything is allocated (jaxdem.checks).
+    tangential: the tangential contact force: "eq5" (default, the paper's Eq. 5, a
+    function of the sliding velocity only) or "history" (a Cundall-Strack spring whose
+    tangential displacement each contact remembers, capped at mu |F_n|: static
+    friction; :mod:`jaxdem.granular`).
+    rotations: give grains angular velocities (moment of inertia 2/5 m R^2) driven by
+    the torques of the tangential and rolling forces; default false (the paper's
+    particles do not rotate).
     """
 
     t_end: float = 0.01
@@ -344,6 +370,8 @@ class Run:
     chunk_steps: int = 2000
     precision: str = "float32"
     max_memory: float | None = None
+    tangential: str = "eq5"
+    rotations: bool = False
 
     def validate(self, path="run"):
         _num(f"{path}.t_end", self.t_end, lo=0, lo_open=True)
@@ -366,6 +394,9 @@ class Run:
         _choice(f"{path}.precision", self.precision, ("float32", "float64"))
         if self.max_memory is not None:
             _num(f"{path}.max_memory", self.max_memory, lo=0, lo_open=True)
+        _choice(f"{path}.tangential", self.tangential, ("eq5", "history"))
+        if not isinstance(self.rotations, bool):
+            raise SceneError(f"{path}.rotations", self.rotations, "true or false")
 
 
 @dataclass
@@ -425,6 +456,15 @@ class Scene:
         for k, ld in enumerate(self.loads):
             ld.validate(f"loads[{k}]", body_names)
         self.run.validate()
+        if not self.run.rotations:
+            for m in self.materials:
+                if m.rolling_friction > 0:
+                    raise SceneError(f"materials.{m.name}.rolling_friction", m.rolling_friction,
+                                     "0 unless run.rotations = true (a rolling torque needs rotating grains)")
+            for k, b in enumerate(self.bodies):
+                if np.any(np.asarray(b.angular_velocity, float) != 0):
+                    raise SceneError(f"bodies[{k}].angular_velocity", list(b.angular_velocity),
+                                     "(0, 0, 0) unless run.rotations = true")
         for k, b in enumerate(self.bodies):
             if b.lattice == "explicit" and b.mass_model == "cell":
                 raise SceneError(f"bodies[{k}].mass_model", "cell",

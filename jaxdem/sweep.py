@@ -76,7 +76,8 @@ from .scene import Scene
 SWEEPABLE = {
     "materials": ("density", "young", "bar_modulus", "area_factor", "area_exponent",
                   "multibody_shear", "damage_band", "contact_area_factor", "tensile_strength", "damping_ratio", "friction",
-                  "friction_viscosity_ratio", "penetration_fraction"),
+                  "friction_viscosity_ratio", "penetration_fraction", "tangential_stiffness",
+                  "rolling_friction", "rolling_stiffness"),
     "bodies": ("velocity",),
     "boundaries": ("young", "friction", "damping_ratio", "friction_viscosity_ratio", "velocity",
                    "motion_start", "motion_end"),
@@ -370,7 +371,8 @@ class SweepWriter:
         self._append("frames", "time", frames["time"], 0)
         self._append("energy", "time", frames["time"], 0)
         for k in FRAME_KEYS[1:]:
-            self._append("frames", k, frames[k], 1)
+            if k in frames:
+                self._append("frames", k, frames[k], 1)
         for k in ENERGY_KEYS:
             self._append("energy", k, frames[k], 1)
         for b, name in enumerate(self.boundary_names):
@@ -530,7 +532,10 @@ def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_real
                     print(f"jaxdem: contact list overflow in the chunk from step {done * plan['spf']}: "
                           f"room {saved.idx.shape[-1]} -> {grown.idx.shape[-1]} pairs; redoing the chunk",
                           file=sys.stderr)
-                state = dataclasses.replace(state, nbrs=_to_device(grown, sharding))
+                if model._slot_arrays(state):   # the springs follow their particle pairs
+                    state = _to_device(jax.vmap(model.with_neighbors)(_to_host(state), grown), sharding)
+                else:
+                    state = dataclasses.replace(state, nbrs=_to_device(grown, sharding))
                 continue
             frames, reac = _to_host((frames, reac))
             frames = jax.tree_util.tree_map(lambda a: a[:S], frames)

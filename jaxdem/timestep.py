@@ -65,14 +65,15 @@ def multibody_lambda(mass, pairs, dX, vg):
 
 def stable_dt(mass, radius, material, pairs, r_e, mat_table, walls, *,
               contact_coordination: int, global_damping: float, contacts: bool,
-              extra_lambda=None) -> dict:
+              extra_lambda=None, contact_factor=(1.0, 1.0)) -> dict:
     """Critical time step [s] of a scene and what limits it.
 
     ``mat_table`` holds per-material arrays (e_prime, area_factor,
     contact_area_factor, damping_ratio, friction, viscosity_ratio); ``walls`` is a
     list of dicts with young, damping_ratio, viscosity_ratio, friction (None: the
     material's value); ``extra_lambda`` adds rows of further terms
-    (:func:`multibody_lambda`).
+    (:func:`multibody_lambda`); ``contact_factor`` (elastic, viscous) scales the
+    contact and wall rows for the granular terms (jaxdem.model._contact_factor).
     """
     m = np.asarray(mass, np.float64)
     R = np.asarray(radius, np.float64)
@@ -102,18 +103,18 @@ def stable_dt(mass, radius, material, pairs, r_e, mat_table, walls, *,
         emax = np.max(series(ep[mat][:, None], ep[None, :]), axis=1)
         kc = np.max(ac) * area * emax / (2 * R)
         z = np.maximum(contact_coordination - nb, 0)
-        lam += z * kc * 2 / m
+        lam += z * kc * 2 / m * contact_factor[0]
         fric = mat_table["friction"][mat] > 0
         eta = 2 * mat_table["viscosity_ratio"][mat] * np.sqrt(0.5 * m * kc)
-        visc += np.where(fric, z * eta * 2 / m, 0.0)
+        visc += np.where(fric, z * eta * 2 / m * contact_factor[1], 0.0)
     wall_lam, wall_visc = [], []
     for w in walls:
         kw = ac[mat] * area * series(ep[mat], w["young"]) / R
-        wall_lam.append(kw / m)
+        wall_lam.append(kw / m * contact_factor[0])
         if w["damping_ratio"] is not None:
             zeta = max(zeta, w["damping_ratio"])
         zt = mat_table["viscosity_ratio"][mat] if w["viscosity_ratio"] is None else w["viscosity_ratio"]
-        wall_visc.append(2 * zt * np.sqrt(m * kw) / m if w["friction"] > 0 else np.zeros(n))
+        wall_visc.append(2 * zt * np.sqrt(m * kw) / m * contact_factor[1] if w["friction"] > 0 else np.zeros(n))
     if walls:  # a sphere touches at most three mutually orthogonal walls at once
         lam += np.sort(np.stack(wall_lam), axis=0)[-3:].sum(axis=0)
         visc += np.sort(np.stack(wall_visc), axis=0)[-3:].sum(axis=0)
