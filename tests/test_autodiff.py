@@ -50,13 +50,14 @@ def test_grad_jit_vmap_through_run(x64):
     assert float(st.x[-1, 2]) > z_free + 0.02     # the grain has hit the block and bounced
     g = jax.grad(f)(E)
     h = 1e-4 * E
-    fd = (f(E + h) - f(E - h)) / (2 * h)
+    fj = jax.jit(f)     # one compilation for every scalar evaluation below
+    fd = (fj(E + h) - fj(E - h)) / (2 * h)
     assert abs(float(g)) > 0
     assert float(g) == pytest.approx(float(fd), rel=1e-5)
-    assert float(jax.jit(f)(E)) == pytest.approx(float(f(E)), rel=1e-12)
+    assert float(fj(E)) == pytest.approx(float(f(E)), rel=1e-12)    # jit against eager
     Es = jnp.array([1.5e6, 2e6, 3e6])
     batch = jax.vmap(f)(Es)
-    np.testing.assert_allclose(batch, [float(f(e)) for e in Es], rtol=1e-12)
+    np.testing.assert_allclose(batch, [float(fj(e)) for e in Es], rtol=1e-12)
     gb = jax.vmap(jax.grad(f))(Es)
     assert float(gb[1]) == pytest.approx(float(g), rel=1e-10)
 

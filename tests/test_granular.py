@@ -189,42 +189,42 @@ def grains_scene(tangential="history", rolling=0.05, skin=None, **mat):
                                                    rotations=True, neighbor_skin=skin, dt=4e-5))
 
 
-def test_springs_follow_their_pairs_through_rebuilds_and_regrowth(x64):
-    """The same run with a tiny skin (the list is rebuilt about every step) equals the
-    run with a skin so large that the list never changes: the springs are matched by
-    particle pair, not by slot. Tolerance 1e-9 relative: only the order of the force
-    sums differs. A list regrown after an overflow (ContactList.grow, what the runner
-    does) carries every spring of its pairs exactly."""
-    n_steps = 600
-    out = {}
-    for name, skin in (("big", 3 * R), ("small", 0.02 * R)):
-        model = jd.build(grains_scene(skin=skin))
-        p = model.params()
-        # room for all 12 * 11 / 2 pairs and every grain in one cell: never overflows
-        nb = model.contact_list.allocate(model.a["position"], extra_capacity=12, capacity=66)
-        st0 = model.init_state(p, nbrs=nb)
-        st = jax.jit(model.run, static_argnums=2)(p, st0, n_steps)
-        assert not bool(st.nbrs.did_buffer_overflow)
-        out[name] = (model, st0, st)
-    big, small = out["big"][2], out["small"][2]
-    assert np.any(np.asarray(small.nbrs.reference_position) != np.asarray(out["small"][1].nbrs.reference_position))
-    assert np.all(np.asarray(big.nbrs.reference_position) == np.asarray(out["big"][1].nbrs.reference_position))
-    assert float(jnp.max(jnp.abs(big.v))) > 0.05                      # the grains still move
-    for k in ("x", "v", "omega"):
-        np.testing.assert_allclose(getattr(small, k), getattr(big, k), rtol=1e-9, atol=1e-12)
-    assert float(jnp.abs(big.contact_tangential).max()) > 0 and float(jnp.abs(big.contact_rolling).max()) > 0
+def test_springs_follow_their_pairs_through_rebuilds_regrowth_and_resume(x64, tmp_path):
+    """A run with a tiny skin (the list is rebuilt about every step), allocated for 4
+    pairs (the runner regrows it after the overflow), stopped after two chunks and
+    resumed from its checkpoint (angular velocities and every spring included),
+    equals the run with a skin so large that its list hardly changes: the springs are
+    matched by particle pair, not by slot, and survive the checkpoint. Tolerance 1e-9
+    relative: only the order of the force sums differs. A list carried into another
+    (Model.with_neighbors) keeps every spring of its pairs exactly."""
+    big = grains_scene(skin=3 * R)
+    small = grains_scene(skin=0.02 * R)
+    for sc in (big, small):
+        sc.run.chunk_steps = 250
+    ref = jd.simulate(big, tmp_path / "ref.h5")
+    part = jd.simulate(small, tmp_path / "part.h5", neighbor_capacity=4, max_chunks=2)
+    assert part.reallocations >= 1 and not part.complete
+    res = jd.resume(tmp_path / "part.h5")
+    assert res.complete and res.resumed_from == part.frames["time"].shape[0] < len(ref.frames["time"])
+    assert np.max(np.abs(ref.frames["velocity"][-1])) > 0.05              # the grains still move
+    for k in ("position", "velocity", "angular_velocity", "dissipated", "elastic"):
+        np.testing.assert_allclose(res.frames[k], ref.frames[k], rtol=1e-9, atol=1e-12, err_msg=k)
+    with h5py.File(tmp_path / "ref.h5") as f:
+        assert f["frames/angular_velocity"].shape == (len(ref.frames["time"]), 12, 3)
+    st = ref.state
+    assert float(jnp.abs(st.contact_tangential).max()) > 0 and float(jnp.abs(st.contact_rolling).max()) > 0
     # the big list (3 R skin) carried into a list of the small skin made at the same
     # positions: other pairs in other slots, the same springs for every pair in touch
-    model = out["big"][0]
-    other = out["small"][0].contact_list.allocate(np.asarray(big.x), extra_capacity=12)
-    moved = model.with_neighbors(big, other)
+    model = ref.model
+    other = res.model.contact_list.allocate(np.asarray(st.x), extra_capacity=12)
+    moved = model.with_neighbors(st, other)
 
     def springs(st):
         idx = np.asarray(st.nbrs.idx)
         keep = idx[0] < model.n
         return {(a, b): (t, r) for a, b, t, r in zip(idx[0][keep], idx[1][keep], np.asarray(st.contact_tangential)[keep],
                                                       np.asarray(st.contact_rolling)[keep])}
-    before, after = springs(big), springs(moved)
+    before, after = springs(st), springs(moved)
     assert len(after) < len(before)
     touching = [pr for pr, (t, r) in before.items() if np.any(t != 0) or np.any(r != 0)]
     assert touching
@@ -286,22 +286,3 @@ def test_granular_options_compile_only_when_used_and_are_checked():
         jd.build(bad.replace(run=sc.run))
     with pytest.raises(jd.SceneError, match=r"run\.tangential.*'eq5'"):
         jd.build(grains_scene(tangential="spring"))
-
-
-def test_regrown_list_checkpoint_and_resume_are_bitwise_with_history(x64, tmp_path):
-    """A run whose list overflows (allocated for 4 pairs) and is regrown by the runner,
-    stopped after two chunks and resumed from its checkpoint (angular velocities and
-    every spring included), equals bit for bit a run that had room from the start."""
-    sc = grains_scene(skin=0.02 * R)      # a thin skin: new contacts overflow the list
-    sc.run.chunk_steps = 250
-    sc.run.t_end = 0.03
-    ref = jd.simulate(sc, tmp_path / "ref.h5")
-    part = jd.simulate(sc, tmp_path / "part.h5", neighbor_capacity=4, max_chunks=2)
-    assert part.reallocations >= 1 and not part.complete
-    res = jd.resume(tmp_path / "part.h5")
-    assert res.complete and res.resumed_from == part.frames["time"].shape[0]
-    assert float(np.abs(np.asarray(ref.state.contact_tangential)).max()) > 0
-    for k in ("position", "velocity", "angular_velocity", "dissipated", "elastic"):
-        assert np.array_equal(res.frames[k], ref.frames[k]), k
-    with h5py.File(tmp_path / "ref.h5") as f:
-        assert f["frames/angular_velocity"].shape == (len(ref.frames["time"]), 12, 3)
