@@ -152,10 +152,18 @@ class Features:
     rolling: bool = False
 
     @property
+    def granular_terms(self) -> bool:
+        """The step carries the optional granular terms (jaxdem.granular)."""
+        return self.history or self.rotations
+
+    @property
     def exclusive(self) -> bool:
-        """Intact bonds are taken out of the contact list (instead of the contact law
-        being subtracted on them): needed once contacts carry history or torques."""
-        return self.bonds and self.contacts and (self.history or self.rotations)
+        """Intact bonds are taken out of the contact list: each list slot knows its
+        bond (looked up when the list is rebuilt) and is masked while the bond holds.
+        (Before, the contact law was computed on every bond and subtracted, a second
+        pair kernel on each bond: docs/performance.md.) Needed too once contacts carry
+        history or torques."""
+        return self.bonds and self.contacts
 
     @property
     def slots(self) -> bool:
@@ -427,7 +435,7 @@ class Model:
                     sb = gr["bond"]
                     mask = mask & ~((sb >= 0) & intact[jnp.maximum(sb, 0)])
                 ic, jc = jnp.where(mask, i, 0), jnp.where(mask, j, 0)
-                if gr is None:
+                if not ft.granular_terms:
                     f, e, fd = self._contact_terms(d, x, u, v, ic, jc, mask)
                 else:
                     f, e, fd, go = self._contact_terms(d, x, u, v, ic, jc, mask, gr, params.dt)
@@ -481,7 +489,8 @@ class Model:
         p_wall_diss = jnp.zeros((), x.dtype)
         for b, kind in enumerate(self.boundary_kinds):
             with jax.named_scope(f"boundary_{self.boundary_names[b]}"):
-                fw, ew, fdw, arm, gw = self._wall(params, d, x, u, v, t, b, kind, gr)
+                fw, ew, fdw, arm, gw = self._wall(params, d, x, u, v, t, b, kind,
+                                                  gr if ft.granular_terms else None)
                 F = F + fw
                 if gw:
                     spring += gw["spring_energy"]
@@ -537,7 +546,7 @@ class Model:
         """What the granular terms read, zeros where ``granular`` does not give it
         (None when the scene uses none of them)."""
         ft = self.features
-        if not (ft.history or ft.rotations):
+        if not (ft.granular_terms or ft.exclusive):
             return None
         g = dict(granular or {})
         z3 = lambda *s: jnp.zeros(s + (3,), x.dtype)
@@ -643,10 +652,12 @@ class Model:
             slots = lax.cond(rebuilt, lambda s: self._carry_slots(st.nbrs.idx, nbrs.idx, s),
                              lambda s: s, slots)
         granular = None
-        if ft.history or ft.rotations:
+        if ft.granular_terms:
             granular = {"omega": st.omega, "wt": st.wall_tangential, "wr": st.wall_rolling,
                         "ct": slots.get("contact_tangential"), "cr": slots.get("contact_rolling"),
                         "bond": slots.get("contact_bond")}
+        elif ft.exclusive:
+            granular = {"bond": slots.get("contact_bond")}
         intact, fracture = st.intact, st.fracture
         if self.features.bonds:
             b = d["bond"]
@@ -728,7 +739,7 @@ class Model:
                                                  b["eps_c"], b["band"])
             else:
                 dphi = potential.bond_force(r, b["r_e"], b["rbar"], b["alpha"], b["ae"])
-            if self.features.contacts:
+            if self.features.contacts and not self.features.exclusive:   # the net bond force
                 dphi = dphi - potential.contact_force(r, b["rbar"], b["alpha"], b["ae_c"])
             return jnp.sum(jnp.where(gone, energy - 0.5 * dphi * (r - r_prev), 0.0))
         # evaluated only in the steps where a bond breaks (most steps: none)
