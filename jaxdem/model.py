@@ -310,12 +310,8 @@ class Model:
             d["bond"] = {"i": i, "j": j, "r_e": r_e,
                          "rbar": 0.5 * (R[i] + R[j]),
                          "ae": af * a0 * d["mix"]["e"][mi, mj],
-                         "ae_c": d["mix"]["ac"][mi, mj] * a0 * d["mix"]["e"][mi, mj],
                          "alpha": d["mix"]["alpha"][mi, mj],
                          "c": 2 * d["mix"]["lam"][mi, mj] * jnp.sqrt(m_eff),
-                         # the contact's Eq. 5 coefficients, for the contact it replaces
-                         "eta": 2 * d["mix"]["zt"][mi, mj] * jnp.sqrt(m_eff),
-                         "mu": d["mix"]["mu"][mi, mj],
                          "eps_c": eps_c,
                          "band": jnp.maximum(params.damage_band[mi], params.damage_band[mj])}
         return d
@@ -460,21 +456,14 @@ class Model:
                 soft = (b["eps_c"], b["band"]) if ft.damage_band else None
                 f, e, fd = C.bond_pairs(dx, dv, b["r_e"], b["rbar"], b["ae"],
                                         b["alpha"], b["c"], on, damping=ft.pair_damping, soft=soft)
-                w = intact.astype(x.dtype)
-                if ft.contacts and not ft.exclusive:  # an intact bond replaces the contact of its pair
-                    # the contact law on the bond's own dx, dv and per-bond coefficients
-                    # (what _contact_terms gives for (i, j), without its gathers)
-                    fc, ec, fdc = C.contact_pairs(dx, dv, b["rbar"], b["ae_c"], b["alpha"], b["c"],
-                                                  b["eta"], b["mu"], on, damping=ft.pair_damping,
-                                                  friction=ft.pair_friction)
-                    f, e, fd = f - fc, e - ec, fd - fdc
+                w = intact.astype(x.dtype)   # (an intact bond's contact slot is masked above)
                 F = scatter(F, i, j, f * w[:, None])
                 if stress:
                     W = virial(W, i, j, f * w[:, None], dx)
                 if dissipative:
                     F_diss = scatter(F_diss, i, j, fd * w[:, None])
                 elastic += jnp.sum(e * w)
-                aux["bond_minus_contact_energy"] = e
+                aux["bond_energy"] = e
                 if ft.multibody:
                     with jax.named_scope("multibody"):
                         fm, wm = MB.terms(dx, d["multibody"]["dX"], i, j, w, d["multibody"], n)
@@ -645,10 +634,9 @@ class Model:
         reactions, elastic energy and these "left" work rates in aux."""
         dt = params.dt
         ft = self.features
-        nbrs = self.contact_list.update(st.x, st.nbrs) if ft.contacts else None
+        nbrs, rebuilt = self.contact_list.update(st.x, st.nbrs, flag=True) if ft.contacts else (None, None)
         slots = self._slot_arrays(st)
         if slots:   # a rebuilt list: the slots' springs follow their particle pairs
-            rebuilt = jnp.any(nbrs.reference_position != st.nbrs.reference_position)
             slots = lax.cond(rebuilt, lambda s: self._carry_slots(st.nbrs.idx, nbrs.idx, s),
                              lambda s: s, slots)
         granular = None
@@ -668,7 +656,7 @@ class Model:
                              granular=granular)
         if self.features.bonds:
             fracture = fracture + self._released(params, d, st, intact, dx, r,
-                                                 aux["bond_minus_contact_energy"])
+                                                 aux["bond_energy"])
         if self.features.multibody:
             fracture = fracture + self._released_multibody(params, d, st, intact, dx, aux)
         v_half = st.v + dt * F * d["inv_mass"][:, None]
@@ -723,8 +711,8 @@ class Model:
         return dataclasses.replace(st, nbrs=nbrs, **slots)
 
     def _released(self, params, d, st, intact, dx, r, energy):
-        """Energy bonds take with them when they break at x_n: their energy (less the
-        contact's that replaces them) minus half their work over the last step,
+        """Energy bonds take with them when they break at x_n: their energy (their
+        contact slot is masked while they hold) minus half their work over the last step,
         Phi(r_n) - Phi'(r_n) (r_n - r_{n-1}) / 2, of which the leapfrog kinetic energy
         has seen only half (the bond force is in F_{n-1}, not in F_n)."""
         b = d["bond"]
@@ -739,8 +727,6 @@ class Model:
                                                  b["eps_c"], b["band"])
             else:
                 dphi = potential.bond_force(r, b["r_e"], b["rbar"], b["alpha"], b["ae"])
-            if self.features.contacts and not self.features.exclusive:   # the net bond force
-                dphi = dphi - potential.contact_force(r, b["rbar"], b["alpha"], b["ae_c"])
             return jnp.sum(jnp.where(gone, energy - 0.5 * dphi * (r - r_prev), 0.0))
         # evaluated only in the steps where a bond breaks (most steps: none)
         return lax.cond(jnp.any(gone), released, lambda _: jnp.zeros((), r.dtype), None)

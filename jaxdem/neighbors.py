@@ -67,12 +67,14 @@ class ContactList:
             return dataclasses.replace(nb, idx=idx, max_occupancy=cap)
         return dataclasses.replace(nb, idx=idx)
 
-    def update(self, x, nbrs):
-        """Update inside jit; a rebuilt list is put in canonical order."""
+    def update(self, x, nbrs, *, flag: bool = False):
+        """Update inside jit; a rebuilt list is put in canonical order. With ``flag``
+        returns (list, whether it was rebuilt)."""
         new = nbrs.update(x - jnp.asarray(self.origin, x.dtype))
         rebuilt = jnp.any(new.reference_position != nbrs.reference_position)
         idx = lax.cond(rebuilt, lambda i: canonical(i, len(x)), lambda i: i, new.idx)
-        return dataclasses.replace(new, idx=idx)
+        new = dataclasses.replace(new, idx=idx)
+        return (new, rebuilt) if flag else new
 
     def count_pairs(self, x) -> int:
         """Exact number of pairs within cutoff + skin (k-d tree, host side)."""

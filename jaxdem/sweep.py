@@ -63,13 +63,13 @@ from jax import lax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from jax_md import partition, space
 
-from . import __version__
 from .config import apply_override, scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
 from .io import ENERGY_KEYS, FORMAT_VERSION, FRAME_KEYS
 from .model import Features, Model, build
 from .neighbors import ContactList, canonical
 from .runner import RunRecord, SimulationError, _check_out, _plan
+from .runner import _attrs as _run_attrs
 from .scene import Scene
 
 #: fields that may vary within a sweep, by group of the scene
@@ -213,7 +213,7 @@ class BatchContactList(ContactList):
             capacity_multiplier=self.capacity_multiplier,
             format=partition.NeighborListFormat.OrderedSparse)
 
-    def update(self, x, nbrs):
+    def update(self, x, nbrs, *, flag: bool = False):
         xs = x - jnp.asarray(self.origin, x.dtype)
         thr = jnp.asarray((self.skin / 2) ** 2, jnp.float32)
         need = jnp.any(jnp.sum((xs - nbrs.reference_position) ** 2, axis=-1) > thr)
@@ -222,7 +222,8 @@ class BatchContactList(ContactList):
         def rebuild(nb):
             new = self._rebuild.update(xs, nb)
             return dataclasses.replace(new, idx=canonical(new.idx, len(x)), update_fn=nb.update_fn)
-        return lax.cond(need, rebuild, lambda nb: nb, nbrs)
+        new = lax.cond(need, rebuild, lambda nb: nb, nbrs)
+        return (new, need) if flag else new
 
 
 def _structure(m: Model) -> dict:
@@ -609,14 +610,8 @@ def _grow(cl: ContactList, saved, growth: float = 2.0):
 
 
 def _attrs(model: Model, models) -> dict:
-    info = model.dt_info
-    return {"jaxdem_version": __version__, "scene": scene_to_toml(model.scene), "dt": model.dt,
-            "precision": model.precision, "units": "SI", "dt_limit": info["limit"],
-            "dt_limited_by": info["limited_by"],
-            "material_names": [m.name for m in model.scene.materials],
-            "body_names": [b.name for b in model.scene.bodies],
-            "boundary_names": list(model.boundary_names) or [""],
-            "devices": len(jax.devices()), "processes": jax.process_count()}
+    """A single run's attributes (runner._attrs) and the devices and processes."""
+    return {**_run_attrs(model), "devices": len(jax.devices()), "processes": jax.process_count()}
 
 
 def parse_param(item: str) -> tuple[str, list]:

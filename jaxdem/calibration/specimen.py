@@ -93,6 +93,11 @@ def _setup(model, strain, slab, margin):
     return x0, jnp.asarray(fixed), jnp.asarray(uc), gauge, in_slab
 
 
+def _slot_bonds(model, nbrs):
+    """The bond of each contact slot of the fixed specimen list (Model.slot_bonds)."""
+    return {"bond": model.slot_bonds(nbrs.idx)} if model.features.exclusive else None
+
+
 def solve(model, params, intact=None, *, strain=STRAIN, slab=0.5, margin=0.0, nbrs=None,
           tol=1e-12):
     """Equilibrium displacements u (N, 3) of the stretched specimen and the set-up."""
@@ -102,7 +107,8 @@ def solve(model, params, intact=None, *, strain=STRAIN, slab=0.5, margin=0.0, nb
     if nbrs is None and model.features.contacts:
         raise ValueError("solve: pass nbrs=specimen_neighbors(model) (allocated outside jit)")
     zero = jnp.zeros_like(x0)
-    force = lambda u: model.forces(params, d, x0, zero, 0.0, intact, nbrs, u=u)[0]
+    gran = _slot_bonds(model, nbrs)    # once, not in every product of the cg solve
+    force = lambda u: model.forces(params, d, x0, zero, 0.0, intact, nbrs, u=u, granular=gran)[0]
     K = lambda u: -jax.jvp(force, (zero,), (u,))[1]
     k_scale = jnp.max(d["bond"]["ae"] / d["bond"]["r_e"])
     free = ~fixed
@@ -120,7 +126,8 @@ def measure(model, params, u, setup, v_cell):
     """(sigma_zz, strain tensor eps) of the middle slab."""
     x0, in_slab, d, nbrs, intact = setup
     zero = jnp.zeros_like(x0)
-    _, aux = model.forces(params, d, x0, zero, 0.0, intact, nbrs, stress=True, u=u)
+    _, aux = model.forces(params, d, x0, zero, 0.0, intact, nbrs, stress=True, u=u,
+                          granular=_slot_bonds(model, nbrs))
     idx = np.nonzero(in_slab)[0]
     sig = jnp.sum(aux["virial"][idx], axis=0) / (len(idx) * v_cell)
     X = x0[idx] - jnp.mean(x0[idx], axis=0)
