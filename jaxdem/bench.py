@@ -240,13 +240,19 @@ def run_case(suite: str, n: int, precision: str, steps: int, repeats: int) -> di
                 bond_steps_per_s=(model.n_bonds / per_step) if model.n_bonds else 0.0,
                 peak_rss_mb=rss / 1024.0, rss_after_import_mb=rss0 / 1024.0,
                 finite=finite, list_overflows=grow, rebuilt_last_block=bool(rebuilds),
-                backend=jax.default_backend())
+                backend=jax.default_backend(), kernels="native" if model.native else "jax")
 
 
-def case_in_subprocess(suite, n, precision, steps, repeats, timeout=900) -> dict:
+def case_in_subprocess(suite, n, precision, steps, repeats, timeout=900, kernels="auto") -> dict:
+    """One case in a fresh process; ``kernels="jax"`` turns the fused CPU kernels off
+    (``JAXDEM_NATIVE=0``, :mod:`jaxdem.native`) to measure the pure-JAX step."""
     code = ("import json,sys; from jaxdem.bench import run_case; "
             f"print('@@'+json.dumps(run_case({suite!r},{n},{precision!r},{steps},{repeats})))")
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout)
+    env = dict(os.environ)
+    if kernels == "jax":
+        env["JAXDEM_NATIVE"] = "0"
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout,
+                       env=env)
     for line in p.stdout.splitlines():
         if line.startswith("@@"):
             return json.loads(line[2:])
@@ -286,15 +292,16 @@ def machine() -> dict:
 def markdown(res: dict) -> str:
     lines = [f"Machine: {res['machine']['platform']}, {res['machine']['cpus']} CPUs, "
              f"jax {res['machine']['jax']} ({res['machine']['backend']}); {res['date']}.", "",
-             "| suite | precision | N | bonds | contact pairs | steps | particle-steps/s | "
+             "| suite | precision | kernels | N | bonds | contact pairs | steps | particle-steps/s | "
              "particle-steps per CPU-s | bond-steps/s | compile [s] | peak RSS [MB] |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["cases"]:
         if "error" in r:
-            lines.append(f"| {r['suite']} | {r['precision']} | {r['requested_n']} | failed: "
+            lines.append(f"| {r['suite']} | {r['precision']} | | {r['requested_n']} | failed: "
                          f"{r['error'].strip().splitlines()[-1][:80]} | | | | | | |")
             continue
-        lines.append(f"| {r['suite']} | {r['precision']} | {r['n']} | {r['bonds']} | {r['contact_pairs']} | "
+        lines.append(f"| {r['suite']} | {r['precision']} | {r.get('kernels', 'jax')} | {r['n']} | "
+                     f"{r['bonds']} | {r['contact_pairs']} | "
                      f"{r['steps']} | {r['particle_steps_per_s']:.3g} | "
                      f"{r.get('particle_steps_per_cpu_s', float('nan')):.3g} | "
                      f"{r['bond_steps_per_s']:.3g} | {r['compile_s']:.1f} | {r['peak_rss_mb']:.0f} |")
@@ -342,17 +349,19 @@ def write_markdown(res: dict, path: Path) -> None:
 
 def bench(suites=("granular", "bonded", "cutting", "beam"), ns=(1000, 10000, 100000),
           precisions=("float32", "float64"), quick=False, repeats=2, peer=None,
-          out="bench.json", markdown_path=None, terms=True, log=print) -> dict:
-    """Run the suite; returns the results (also written as JSON to ``out``)."""
+          out="bench.json", markdown_path=None, terms=True, log=print, kernels="auto") -> dict:
+    """Run the suite; returns the results (also written as JSON to ``out``). ``kernels``:
+    "auto" (the fused CPU kernels where they apply), "jax" (pure JAX) or "both"."""
     from datetime import datetime, timezone
     rows = []
     for suite in suites:
         for prec in precisions:
             for n in ns:
                 steps = steps_for(n, quick)
-                r = case_in_subprocess(suite, n, prec, steps, repeats)
-                rows.append(r)
-                log(_line(r))
+                for kern in (("auto", "jax") if kernels == "both" else (kernels,)):
+                    r = case_in_subprocess(suite, n, prec, steps, repeats, kernels=kern)
+                    rows.append(r)
+                    log(_line(r))
     if terms:
         for v in ("bare", "base", "gravity", "walls", "all-extra"):
             r = case_in_subprocess(f"beam:{v}", 0, "float32", 400 if not quick else 200, repeats)
@@ -361,7 +370,7 @@ def bench(suites=("granular", "bonded", "cutting", "beam"), ns=(1000, 10000, 100
     res = dict(date=datetime.now(timezone.utc).isoformat(timespec="seconds"), machine=machine(),
                quick=quick, cases=[r for r in rows if not r.get("suite", "").startswith("beam:")],
                terms=[r for r in rows if r.get("suite", "").startswith("beam:")])
-    res["scaling"] = scaling(res["cases"])
+    res["scaling"] = scaling([r for r in res["cases"] if r.get("kernels") != "jax" or kernels == "jax"])
     for k, v in res["scaling"].items():
         log(f"scaling {k}: time/step ~ N^{v['exponent']:.2f}")
     if peer == "lammps":
@@ -379,7 +388,7 @@ def bench(suites=("granular", "bonded", "cutting", "beam"), ns=(1000, 10000, 100
 def _line(r: dict) -> str:
     if "error" in r:
         return f"{r['suite']:>16} {r['precision']} N={r['requested_n']}: FAILED {r['error'].strip().splitlines()[-1]}"
-    s = (f"{r['suite']:>16} {r['precision']} N={r['n']:>7} steps={r['steps']:>4} "
+    s = (f"{r['suite']:>16} {r['precision']} {r.get('kernels', 'jax'):>6} N={r['n']:>7} steps={r['steps']:>4} "
          f"{r['particle_steps_per_s']:.3g} particle-steps/s")
     if r["bonds"]:
         s += f", {r['bond_steps_per_s']:.3g} bond-steps/s"

@@ -135,7 +135,7 @@ def _bench(args) -> int:
         (("granular", "bonded") if args.quick else ("granular", "bonded", "cutting", "beam"))
     bench(suites=suites, ns=ns, precisions=precisions, quick=args.quick, repeats=args.repeats,
           peer=args.peer, out=args.out, markdown_path=args.markdown, terms=not args.no_terms,
-          log=lambda s: print(s, flush=True))
+          log=lambda s: print(s, flush=True), kernels=args.kernels)
     return 0
 
 
@@ -205,6 +205,9 @@ def main(argv=None) -> int:
     bn.add_argument("--repeats", type=int, default=2, help="timed blocks per case (the best is kept)")
     bn.add_argument("--peer", choices=("lammps",), help="also run the granular and bonded cases in LAMMPS")
     bn.add_argument("--no-terms", action="store_true", help="skip the unused-terms cases of the beam scene")
+    bn.add_argument("--kernels", choices=("auto", "jax", "both"), default="auto",
+                    help="the fused CPU pair kernels where they apply (auto), pure JAX, or both "
+                         "side by side")
     bn.add_argument("--out", default="bench.json", help="JSON results (default bench.json)")
     bn.add_argument("--markdown", help="write the table into this markdown file (e.g. docs/performance.md)")
     sub.add_parser("scenes", help="list the built-in scenes")

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import contacts as C
+from . import native as NV
 from . import granular as G
 from . import multibody as MB
 from . import potential
@@ -192,6 +193,9 @@ class Model:
         mat, rad, vol = arrays["material"], arrays["radius"], arrays["volume"]
         same = self.n > 0 and np.all(mat == mat[0]) and np.all(rad == rad[0]) and np.all(vol == vol[0])
         self.uniform = int(mat[0]) if same else None
+        # the fused CPU pair kernels (jaxdem.native) for the terms they cover; the
+        # pure-JAX path stays for autodiff (their jvp rule), stress and the rest
+        self.native = NV.available()
 
     # ---------------------------------------------------------------- set-up
     @property
@@ -314,6 +318,9 @@ class Model:
                          "c": 2 * d["mix"]["lam"][mi, mj] * jnp.sqrt(m_eff),
                          "eps_c": eps_c,
                          "band": jnp.maximum(params.damage_band[mi], params.damage_band[mj])}
+            if self.native:   # per-bond constants of the fused bond kernel, once per run
+                b = d["bond"]
+                b["inv_re"], b["kd"] = NV.bond_constants(b["r_e"], b["ae"], b["c"])
         return d
 
     def _contact_terms(self, d, x, u, v, i, j, mask, g=None, dt=None):
@@ -431,7 +438,10 @@ class Model:
                     sb = gr["bond"]
                     mask = mask & ~((sb >= 0) & intact[jnp.maximum(sb, 0)])
                 ic, jc = jnp.where(mask, i, 0), jnp.where(mask, j, 0)
-                if not ft.granular_terms:
+                if self.native and not (ft.granular_terms or stress):
+                    Fc, Fdc, e = self._native_contacts(d, x, u, v, nbrs.idx, intact, gr)
+                    F, F_diss, elastic = F + Fc, F_diss + Fdc, elastic + e
+                elif not ft.granular_terms:
                     f, e, fd = self._contact_terms(d, x, u, v, ic, jc, mask)
                 else:
                     f, e, fd, go = self._contact_terms(d, x, u, v, ic, jc, mask, gr, params.dt)
@@ -440,30 +450,39 @@ class Model:
                     if ft.rotations:
                         iw, jw = jnp.where(mask, i, n), jnp.where(mask, j, n)
                         torque = torque.at[iw].add(go["ti"], mode="drop").at[jw].add(go["tj"], mode="drop")
-                if stress:
-                    W = virial(W, jnp.where(mask, i, n), jnp.where(mask, j, n), f, _rel(x, u, ic, jc))
-                i, j = jnp.where(mask, i, n), jnp.where(mask, j, n)
-                F = scatter(F, i, j, f)
-                if dissipative:
-                    F_diss = scatter(F_diss, i, j, fd)
-                elastic += jnp.sum(e)
+                if not (self.native and not (ft.granular_terms or stress)):
+                    if stress:
+                        W = virial(W, jnp.where(mask, i, n), jnp.where(mask, j, n), f, _rel(x, u, ic, jc))
+                    i, j = jnp.where(mask, i, n), jnp.where(mask, j, n)
+                    F = scatter(F, i, j, f)
+                    if dissipative:
+                        F_diss = scatter(F_diss, i, j, fd)
+                    elastic += jnp.sum(e)
         if ft.bonds:
             with jax.named_scope("bond_forces"):
                 b = d["bond"]
                 i, j = b["i"], b["j"]
-                on = jnp.ones(i.shape, bool)
-                dx, dv = _pair_vectors(x, u, v, i, j)
-                soft = (b["eps_c"], b["band"]) if ft.damage_band else None
-                f, e, fd = C.bond_pairs(dx, dv, b["r_e"], b["rbar"], b["ae"],
-                                        b["alpha"], b["c"], on, damping=ft.pair_damping, soft=soft)
                 w = intact.astype(x.dtype)   # (an intact bond's contact slot is masked above)
-                F = scatter(F, i, j, f * w[:, None])
-                if stress:
-                    W = virial(W, i, j, f * w[:, None], dx)
-                if dissipative:
-                    F_diss = scatter(F_diss, i, j, fd * w[:, None])
-                elastic += jnp.sum(e * w)
-                aux["bond_energy"] = e
+                if self.native and not (stress or ft.damage_band):
+                    with NV.scopes(pair_damping=ft.pair_damping):
+                        Fb, Fdb, eb = NV.bonds(NV.DAMPING * ft.pair_damping, x, u, v, i, j, b["r_e"],
+                                               b["rbar"], b["ae"], b["alpha"], b["c"], w,
+                                               b["inv_re"], b["kd"])
+                    F, F_diss, elastic = F + Fb, F_diss + Fdb, elastic + eb
+                    if ft.multibody:
+                        dx = _rel(x, u, i, j)
+                else:
+                    on = jnp.ones(i.shape, bool)
+                    dx, dv = _pair_vectors(x, u, v, i, j)
+                    soft = (b["eps_c"], b["band"]) if ft.damage_band else None
+                    f, e, fd = C.bond_pairs(dx, dv, b["r_e"], b["rbar"], b["ae"],
+                                            b["alpha"], b["c"], on, damping=ft.pair_damping, soft=soft)
+                    F = scatter(F, i, j, f * w[:, None])
+                    if stress:
+                        W = virial(W, i, j, f * w[:, None], dx)
+                    if dissipative:
+                        F_diss = scatter(F_diss, i, j, fd * w[:, None])
+                    elastic += jnp.sum(e * w)
                 if ft.multibody:
                     with jax.named_scope("multibody"):
                         fm, wm = MB.terms(dx, d["multibody"]["dX"], i, j, w, d["multibody"], n)
@@ -518,6 +537,21 @@ class Model:
         aux["p_wall_diss"] = p_wall_diss
         aux["reaction"] = jnp.stack(reactions) if reactions else jnp.zeros((0, 3), x.dtype)
         return F, aux
+
+    def _native_contacts(self, d, x, u, v, idx, intact, gr):
+        """The contact block by the fused kernel (:func:`jaxdem.native.contacts`):
+        (force, its dissipative part, elastic energy)."""
+        ft, mix = self.features, d["mix"]
+        flags = NV.DAMPING * ft.pair_damping + NV.FRICTION * ft.pair_friction
+        tables = jnp.stack([mix[k].reshape(-1) for k in ("e", "ac", "alpha", "lam", "zt", "mu")])
+        if ft.exclusive:
+            flags += NV.EXCLUSIVE
+            slot, on = gr["bond"], intact
+        else:
+            slot, on = jnp.zeros((0,), jnp.int32), jnp.zeros((0,), bool)
+        with NV.scopes(pair_damping=ft.pair_damping, friction_eq5=ft.pair_friction):
+            return NV.contacts(flags, x, u, v, idx, d["radius"], d["mass"], d["material"], tables,
+                               slot, on)
 
     def wall_kinematics(self, params: Params, b: int, t):
         """Velocity and reference point of boundary b at time t: it moves with
@@ -649,15 +683,18 @@ class Model:
         intact, fracture = st.intact, st.fracture
         if self.features.bonds:
             b = d["bond"]
-            dx = _pair_vectors(st.x0, st.u, st.v, b["i"], b["j"])[0]   # shared with forces()
-            r = jnp.sqrt(C.dot3(dx, dx))
+            if self.native:
+                r = NV.bond_length(st.x0, st.u, b["i"], b["j"])
+            else:
+                dx = _pair_vectors(st.x0, st.u, st.v, b["i"], b["j"])[0]   # shared with forces()
+                r = jnp.sqrt(C.dot3(dx, dx))
             intact = break_bonds(st.intact, bar_strain(r, b["r_e"]), b["eps_c"])
         F, aux = self.forces(params, d, st.x0, st.v, st.t, intact, nbrs, u=st.u, stress=stress,
                              granular=granular)
         if self.features.bonds:
-            fracture = fracture + self._released(params, d, st, intact, dx, r,
-                                                 aux["bond_energy"])
+            fracture = fracture + self._released(params, d, st, intact, r)
         if self.features.multibody:
+            dx = _rel(st.x0, st.u, d["bond"]["i"], d["bond"]["j"])
             fracture = fracture + self._released_multibody(params, d, st, intact, dx, aux)
         v_half = st.v + dt * F * d["inv_mass"][:, None]
         v_mid = 0.5 * (st.v + v_half)
@@ -710,23 +747,31 @@ class Model:
             slots = _carry_jit(self, st.nbrs.idx, nbrs.idx, slots)
         return dataclasses.replace(st, nbrs=nbrs, **slots)
 
-    def _released(self, params, d, st, intact, dx, r, energy):
-        """Energy bonds take with them when they break at x_n: their energy (their
-        contact slot is masked while they hold) minus half their work over the last step,
-        Phi(r_n) - Phi'(r_n) (r_n - r_{n-1}) / 2, of which the leapfrog kinetic energy
-        has seen only half (the bond force is in F_{n-1}, not in F_n)."""
+    def _released(self, params, d, st, intact, r):
+        """Energy bonds take with them when they break at x_n (bond lengths ``r``):
+        their energy (their contact slot is masked while they hold) minus half their
+        work over the last step, Phi(r_n) - Phi'(r_n) (r_n - r_{n-1}) / 2, of which the
+        leapfrog kinetic energy has seen only half (the bond force is in F_{n-1}, not in
+        F_n)."""
         b = d["bond"]
         gone = st.intact & ~intact
 
         def released(_):
-            dv = st.v[b["i"]] - st.v[b["j"]]                # v_{n-1/2}: x_n - x_{n-1} = dt v
-            ddx = dx - params.dt * dv
+            i, j = b["i"], b["j"]
+            dx = _rel(st.x0, st.u, i, j)
+            ddx = dx - params.dt * (st.v[i] - st.v[j])   # v_{n-1/2}: x_n - x_{n-1} = dt v
             r_prev = jnp.sqrt(C.dot3(ddx, ddx))
+            ok = r > 0
+            r_use = jnp.where(ok, r, b["r_e"])   # the energy of contacts.bond_pairs
+            geo = (r_use, b["r_e"], b["rbar"], b["alpha"], b["ae"])
             if self.features.damage_band:   # zero at eps >= eps_c: no half-step correction
-                dphi = potential.soft_bond_force(r, b["r_e"], b["rbar"], b["alpha"], b["ae"],
-                                                 b["eps_c"], b["band"])
+                soft = (b["eps_c"], b["band"])
+                dphi = potential.soft_bond_force(r, *geo[1:], *soft)
+                energy = potential.soft_bond_energy(*geo, *soft)
             else:
-                dphi = potential.bond_force(r, b["r_e"], b["rbar"], b["alpha"], b["ae"])
+                dphi = potential.bond_force(r, *geo[1:])
+                energy = potential.bond_energy(*geo)
+            energy = jnp.where(ok, energy, 0.0)
             return jnp.sum(jnp.where(gone, energy - 0.5 * dphi * (r - r_prev), 0.0))
         # evaluated only in the steps where a bond breaks (most steps: none)
         return lax.cond(jnp.any(gone), released, lambda _: jnp.zeros((), r.dtype), None)

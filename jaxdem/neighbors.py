@@ -17,6 +17,8 @@ import jax.numpy as jnp
 from jax import lax
 from jax_md import partition, space
 
+from .contacts import dot3
+
 
 def canonical(idx, n):
     """Pairs as (min, max), sorted by (i, j), padding (n) last: the same pair set gives
@@ -48,6 +50,13 @@ class ContactList:
             displacement, jnp.asarray(self.box), self.cutoff, dr_threshold=self.skin,
             capacity_multiplier=self.capacity_multiplier,
             format=partition.NeighborListFormat.OrderedSparse)
+        # the same list without jax-md's own displacement check: update() makes the
+        # check and the canonical sort under one lax.cond (jax-md's cond, then a
+        # second one for the sort, cost ~0.3 ms a step at N = 1e4)
+        self._rebuild = partition.neighbor_list(
+            displacement, jnp.asarray(self.box), self.cutoff + self.skin, dr_threshold=0.0,
+            capacity_multiplier=self.capacity_multiplier,
+            format=partition.NeighborListFormat.OrderedSparse)
 
     def allocate(self, x, extra_capacity: int = 0, capacity: int | None = None):
         """A list at positions ``x``: room for capacity_multiplier x the pairs found
@@ -70,10 +79,14 @@ class ContactList:
     def update(self, x, nbrs, *, flag: bool = False):
         """Update inside jit; a rebuilt list is put in canonical order. With ``flag``
         returns (list, whether it was rebuilt)."""
-        new = nbrs.update(x - jnp.asarray(self.origin, x.dtype))
-        rebuilt = jnp.any(new.reference_position != nbrs.reference_position)
-        idx = lax.cond(rebuilt, lambda i: canonical(i, len(x)), lambda i: i, new.idx)
-        new = dataclasses.replace(new, idx=idx)
+        y = x - jnp.asarray(self.origin, x.dtype)
+        dy = y - nbrs.reference_position
+        rebuilt = jnp.any(dot3(dy, dy) > (0.5 * self.skin) ** 2)   # jax-md's rule
+
+        def rebuild(nb):
+            nb = self._rebuild.update(y, nb)
+            return dataclasses.replace(nb, idx=canonical(nb.idx, len(x)))
+        new = lax.cond(rebuilt, rebuild, lambda nb: nb, nbrs)
         return (new, rebuilt) if flag else new
 
     def count_pairs(self, x) -> int:

@@ -1,0 +1,226 @@
+"""Fused CPU pair kernels (XLA FFI custom calls), with the pure-JAX reference for
+autodiff.
+
+XLA on the CPU runs a pair force as three passes over the pair list (gather the two
+particles, evaluate the law, scatter-add to both), each with its (P, 3) temporaries;
+that is most of the gap to LAMMPS (docs/performance.md). ``kernels.cc`` does the
+same work in one loop per list. It is compiled with the system C++ compiler on first
+use (a few seconds; cached under ``$JAXDEM_CACHE_DIR`` or ``~/.cache/jaxdem``) and
+called from inside the compiled step through ``jax.ffi.ffi_call``.
+
+Differentiability is kept: every kernel is a ``jax.custom_jvp`` whose tangent rule
+is the jvp of its pure-JAX reference (the formulas of :mod:`jaxdem.contacts` and
+:mod:`jaxdem.potential`), so ``jvp``/``grad`` go through the reference, and
+``vmap`` calls the kernel once per batch member. The kernels are used only on the
+CPU backend and fall back to the reference where no compiler is found or when
+``JAXDEM_NATIVE=0``; tests compare the two.
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+import jax
+import jax.numpy as jnp
+
+from .. import contacts as C
+
+SOURCE = Path(__file__).with_name("kernels.cc")
+FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC"]
+DAMPING, FRICTION, EXCLUSIVE = 1, 2, 4
+_TARGETS = ("Contacts", "Bonds", "BondLength")
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("JAXDEM_CACHE_DIR") or Path.home() / ".cache" / "jaxdem")
+
+
+def _cpu_tag() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith(("model name", "flags")):
+                    return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _compile() -> Path:
+    cxx = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++") or shutil.which("clang++")
+    if cxx is None:
+        raise RuntimeError("no C++ compiler (g++, c++, clang++ or $CXX) found")
+    src = SOURCE.read_bytes()
+    key = hashlib.sha256(src + " ".join([cxx, *FLAGS, jax.__version__, _cpu_tag()]).encode()).hexdigest()[:16]
+    out = _cache_dir() / f"jaxdem_kernels_{key}.so"
+    if out.exists():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    os.close(fd)
+    cmd = [cxx, *FLAGS, "-w", "-I", jax.ffi.include_dir(), str(SOURCE), "-o", tmp]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        os.unlink(tmp)
+        raise RuntimeError(f"compiling {SOURCE.name} failed:\n{res.stderr[-2000:]}")
+    os.replace(tmp, out)   # atomic: parallel test workers may compile at once
+    return out
+
+
+@functools.cache
+def _load() -> str | None:
+    """Compile (once) and register the kernels; None when they cannot be used (the
+    reason is warned once)."""
+    if os.environ.get("JAXDEM_NATIVE", "1") == "0":
+        return None
+    try:
+        lib = ctypes.cdll.LoadLibrary(str(_compile()))
+        for name in _TARGETS:
+            for tag in ("F32", "F64"):
+                jax.ffi.register_ffi_target(f"jaxdem_{name}_{tag}",
+                                            jax.ffi.pycapsule(getattr(lib, f"Jaxdem{name}{tag}")),
+                                            platform="cpu")
+    except Exception as exc:   # no compiler, no headers: the pure-JAX path still works
+        warnings.warn(f"jaxdem native CPU kernels unavailable, using pure JAX ({exc})", RuntimeWarning)
+        return None
+    return "ok"
+
+
+def available() -> bool:
+    """Whether the fused kernels can be used here (CPU backend, compiled, not disabled)."""
+    return jax.default_backend() == "cpu" and _load() is not None
+
+
+def _tag(dtype) -> str:
+    return "F64" if jnp.dtype(dtype) == jnp.float64 else "F32"
+
+
+def _call(name, outs, *args, **attrs):
+    _load()
+    attrs = {k: np.int64(v) for k, v in attrs.items()}
+    return jax.ffi.ffi_call(f"jaxdem_{name}_{_tag(args[0].dtype)}", outs,
+                            vmap_method="sequential")(*args, **attrs)
+
+
+@contextlib.contextmanager
+def scopes(**terms):
+    """Named scopes for the terms a kernel call computes (those set True), so that the
+    lowered program shows which terms a step carries, as the pure-JAX path does."""
+    with contextlib.ExitStack() as stack:
+        for name, on in terms.items():
+            if on:
+                stack.enter_context(jax.named_scope(name))
+        yield
+
+
+def _scatter(n, i, j, f):
+    z = jnp.zeros((n, 3), f.dtype)
+    return z.at[i].add(f, mode="drop").at[j].add(-f, mode="drop")
+
+
+# ----------------------------------------------------------------- contacts
+def contacts_reference(flags, x0, u, v, idx, radius, mass, material, tables, slot, intact):
+    """Granular contacts over a contact list, in pure JAX (what the kernel computes):
+    (force (N, 3), its dissipative part (N, 3), elastic energy). ``tables`` (6, nm^2)
+    holds the pair-type coefficients e, ac, alpha, lam, zt, mu; with ``EXCLUSIVE`` a
+    slot whose bond (``slot``, -1 none) is intact is skipped."""
+    n = radius.shape[0]
+    i, j = idx[0], idx[1]
+    mask = (i < n) & (j < n)
+    if flags & EXCLUSIVE:
+        mask = mask & ~((slot >= 0) & (intact[jnp.maximum(slot, 0)] > 0))
+    ic, jc = jnp.where(mask, i, 0), jnp.where(mask, j, 0)
+    dx = (x0[ic] - x0[jc]) + (u[ic] - u[jc])
+    dv = v[ic] - v[jc]
+    nm = int(round(tables.shape[1] ** 0.5))
+    t = material[ic] * nm + material[jc]
+    e, ac, alpha, lam, zt, mu = (tables[k][t] for k in range(6))
+    Ri, Rj, mi, mj = radius[ic], radius[jc], mass[ic], mass[jc]
+    rbar = 0.5 * (Ri + Rj)
+    a0 = jnp.pi * (2 * Ri + 2 * Rj) ** 2 / 8.0
+    sm = jnp.sqrt(mi * mj / (mi + mj))
+    f, en, fd = C.contact_pairs(dx, dv, rbar, ac * a0 * e, alpha, 2 * lam * sm, 2 * zt * sm, mu, mask,
+                                damping=bool(flags & DAMPING), friction=bool(flags & FRICTION))
+    iw, jw = jnp.where(mask, i, n), jnp.where(mask, j, n)
+    return _scatter(n, iw, jw, f), _scatter(n, iw, jw, fd), jnp.sum(en)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def contacts(flags, x0, u, v, idx, radius, mass, material, tables, slot, intact):
+    """:func:`contacts_reference` by the fused kernel (same arguments and results)."""
+    n, dt = radius.shape[0], x0.dtype
+    outs = (jax.ShapeDtypeStruct((n, 3), dt), jax.ShapeDtypeStruct((n, 3), dt),
+            jax.ShapeDtypeStruct((1,), dt))
+    F, Fd, e = _call("Contacts", outs, x0, u, v, idx.astype(jnp.int32), radius, mass,
+                     material.astype(jnp.int32), tables, slot.astype(jnp.int32),
+                     intact.astype(jnp.uint8), flags=flags)
+    return F, Fd, e[0]
+
+
+@contacts.defjvp
+def _contacts_jvp(flags, primals, tangents):
+    return jax.jvp(functools.partial(contacts_reference, flags), primals, tangents)
+
+
+# -------------------------------------------------------------------- bonds
+def bond_constants(r_e, ae, c):
+    """(1 / r_e, c sqrt(ae / r_e)): what the bond kernel takes precomputed."""
+    return 1.0 / r_e, c * jnp.sqrt(ae / r_e)
+
+
+def bonds_reference(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, inv_re, kd):
+    """Bonds (sharp criterion) weighted by ``w`` (1 intact, 0 broken), in pure JAX:
+    (force (N, 3), dissipative part (N, 3), the weighted sum of the bond energies).
+    ``inv_re`` and ``kd`` (:func:`bond_constants`) are redundant copies that only
+    the kernel reads: derivatives flow through r_e, ae and c."""
+    n = x0.shape[0]
+    dx = (x0[i] - x0[j]) + (u[i] - u[j])
+    dv = v[i] - v[j]
+    on = jnp.ones(i.shape, bool)
+    f, e, fd = C.bond_pairs(dx, dv, r_e, rbar, ae, alpha, c, on, damping=bool(flags & DAMPING))
+    return _scatter(n, i, j, f * w[:, None]), _scatter(n, i, j, fd * w[:, None]), jnp.sum(e * w)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def bonds(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, inv_re, kd):
+    """:func:`bonds_reference` by the fused kernel."""
+    n, dt = x0.shape[0], x0.dtype
+    outs = (jax.ShapeDtypeStruct((n, 3), dt), jax.ShapeDtypeStruct((n, 3), dt),
+            jax.ShapeDtypeStruct((1,), dt))
+    F, Fd, e = _call("Bonds", outs, x0, u, v, i.astype(jnp.int32), j.astype(jnp.int32),
+                     r_e, rbar, ae, alpha, c, w, inv_re, kd, flags=flags)
+    return F, Fd, e[0]
+
+
+@bonds.defjvp
+def _bonds_jvp(flags, primals, tangents):
+    return jax.jvp(functools.partial(bonds_reference, flags), primals, tangents)
+
+
+def bond_length_reference(x0, u, i, j):
+    """|x_i - x_j| of every bond, with the arithmetic of the step's pair vectors."""
+    dx = (x0[i] - x0[j]) + (u[i] - u[j])
+    return jnp.sqrt(C.dot3(dx, dx))
+
+
+@jax.custom_jvp
+def bond_length(x0, u, i, j):
+    """:func:`bond_length_reference` by the fused kernel."""
+    return _call("BondLength", jax.ShapeDtypeStruct(i.shape, x0.dtype), x0, u,
+                 i.astype(jnp.int32), j.astype(jnp.int32))
+
+
+@bond_length.defjvp
+def _bond_length_jvp(primals, tangents):
+    return jax.jvp(bond_length_reference, primals, tangents)

@@ -1,0 +1,153 @@
+"""The fused CPU pair kernels (jaxdem.native) against their pure-JAX reference.
+
+Reference: the same pair laws in pure JAX (jaxdem.contacts, jaxdem.potential), the
+path autodiff and accelerators use. In float64 the two differ only by rounding: the
+kernel multiplies by 1/r_e where the reference divides, and sums the forces in the
+same pair order; 1e-12 of the largest force leaves room for that (the observed
+differences are ~1e-15). Whole runs are compared over a few hundred steps, where
+rounding differences grow but stay far below 1e-9 m.
+"""
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+import jax
+import jax.numpy as jnp
+
+import jaxdem as jd
+from jaxdem import native as NV
+
+pytestmark = pytest.mark.skipif(not NV.available(), reason="no C++ compiler: pure-JAX path only")
+
+
+def _cloud(n=600, seed=0, spacing=1.9):
+    """A jittered lattice of touching and overlapping grains of two materials."""
+    rng = np.random.default_rng(seed)
+    R = 0.01
+    k = int(np.ceil(n ** (1 / 3)))
+    g = np.stack(np.meshgrid(*[np.arange(k)] * 3, indexing="ij"), -1).reshape(-1, 3)[:n]
+    x = g * spacing * R + rng.uniform(-0.1, 0.1, (n, 3)) * R
+    pairs = cKDTree(x).query_pairs(3 * R, output_type="ndarray")
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    return x, pairs, rng
+
+
+def _contact_inputs(x, pairs, rng):
+    n, P = len(x), len(pairs)
+    cap = P + 40
+    idx = np.full((2, cap), n, np.int32)
+    idx[:, :P] = pairs.T
+    mat = rng.integers(0, 2, n).astype(np.int32)
+    R = np.where(mat == 0, 0.01, 0.0095)
+    mass = 2500 * 4 / 3 * np.pi * R ** 3 * (1 + mat)
+    tab = np.stack([np.array([[1e7, 2e7], [2e7, 5e7]]), np.full((2, 2), 0.6), np.full((2, 2), 0.25),
+                    np.full((2, 2), 0.2), np.full((2, 2), 0.1), np.array([[0.5, 0.3], [0.3, 0.4]])])
+    nb = P // 3
+    slot = np.where(np.arange(cap) < nb, np.arange(cap), -1).astype(np.int32)   # the first third bonded
+    intact = rng.integers(0, 2, nb).astype(bool)
+    u = rng.normal(0, 1e-4, (n, 3))
+    v = rng.normal(0, 0.1, (n, 3))
+    f = lambda a: jnp.asarray(a, jnp.float64)
+    return (f(x), f(u), f(v), jnp.asarray(idx), f(R), f(mass), jnp.asarray(mat), f(tab.reshape(6, 4)),
+            jnp.asarray(slot), jnp.asarray(intact))
+
+
+def _close(a, b, tol=1e-12):
+    a, b = np.asarray(a), np.asarray(b)
+    scale = max(float(np.max(np.abs(b))), 1e-300)
+    assert np.max(np.abs(a - b)) <= tol * scale, (np.max(np.abs(a - b)), scale)
+
+
+@pytest.mark.parametrize("flags", [0, NV.DAMPING, NV.DAMPING | NV.FRICTION,
+                                   NV.DAMPING | NV.FRICTION | NV.EXCLUSIVE])
+def test_contact_kernel_equals_reference(x64, flags):
+    """Contacts of Eqs. 3-5 and 10 (compression, barrier, dashpot, Eq. 5 friction,
+    bond-masked slots, padding): force, dissipative part and energy."""
+    args = _contact_inputs(*_cloud())
+    got = jax.jit(NV.contacts, static_argnums=0)(flags, *args)
+    ref = jax.jit(NV.contacts_reference, static_argnums=0)(flags, *args)
+    _close(got[0], ref[0])
+    if flags & (NV.DAMPING | NV.FRICTION):
+        _close(got[1], ref[1])
+    _close(got[2], ref[2])
+    assert float(ref[2]) > 0 and float(jnp.max(jnp.abs(ref[0]))) > 0   # the cloud overlaps
+
+
+def test_bond_kernel_equals_reference(x64):
+    """Bonds of Eqs. 3-4 with the dashpot, some broken (w = 0), strained both ways."""
+    x, pairs, rng = _cloud(spacing=2.0)
+    n = len(x)
+    i, j = jnp.asarray(pairs[:, 0], jnp.int32), jnp.asarray(pairs[:, 1], jnp.int32)
+    r_e = jnp.asarray(np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1))
+    nb = len(pairs)
+    one = jnp.ones(nb)
+    ae, c = 3e5 * one, 2e-3 * one
+    w = jnp.asarray(rng.integers(0, 2, nb), jnp.float64)
+    u = jnp.asarray(rng.normal(0, 2e-4, (n, 3)))
+    v = jnp.asarray(rng.normal(0, 0.1, (n, 3)))
+    args = (jnp.asarray(x), u, v, i, j, r_e, 0.01 * one, ae, 0.25 * one, c, w, *NV.bond_constants(r_e, ae, c))
+    for flags in (0, NV.DAMPING):
+        got = jax.jit(NV.bonds, static_argnums=0)(flags, *args)
+        ref = jax.jit(NV.bonds_reference, static_argnums=0)(flags, *args)
+        for a, b in zip(got, ref):
+            _close(a, b)
+    _close(jax.jit(NV.bond_length)(args[0], u, i, j), NV.bond_length_reference(args[0], u, i, j), 1e-15)
+
+
+def _scene(precision="float64"):
+    """A small bonded block falling onto grains on a floor: bonds, contacts (masked by
+    intact bonds), Eq. 5 friction, dashpots, gravity, a wall."""
+    grain = jd.Material("grain", density=2500.0, young=1e7, friction=0.5, damping_ratio=0.2)
+    rock = jd.Material("rock", density=2400.0, young=5e7, tensile_strength=2e4, friction=0.4,
+                       damping_ratio=0.1, r_infl=2.9)
+    bed = jd.Body("bed", "grain", lattice="cubic", lo=(0, 0, 0.0), hi=(0.1, 0.1, 0.04), radius=0.01)
+    block = jd.Body("block", "rock", lattice="cubic", lo=(0.02, 0.02, 0.0405), hi=(0.08, 0.08, 0.1005),
+                    radius=0.01, velocity=(0.0, 0.0, -5.0))
+    floor = jd.Plane("floor", point=(0, 0, -0.01), normal=(0, 0, 1), young=1e8)
+    return jd.Scene([grain, rock], [bed, block], [floor],
+                    run=jd.Run(precision=precision, gravity=(0, 0, -9.81)))
+
+
+def _pair(precision="float64"):
+    scene = _scene(precision)
+    fast, ref = jd.build(scene), jd.build(scene)
+    ref.native = False
+    assert fast.native
+    return fast, ref
+
+
+def test_run_with_kernels_equals_pure_jax(x64):
+    """The whole step (fracture test, bonds, masked contacts, walls, energy booking)
+    with the kernels against the pure-JAX step, 300 steps, bonds breaking."""
+    fast, ref = _pair()
+    p = fast.params()
+    s0 = fast.init_state(p)
+    a = jax.jit(fast.run, static_argnums=2)(p, s0, 300)
+    b = jax.jit(ref.run, static_argnums=2)(p, ref.init_state(p), 300)
+    assert int(jnp.sum(~a.intact)) > 0   # the impact broke bonds
+    np.testing.assert_array_equal(np.asarray(a.intact), np.asarray(b.intact))
+    assert float(jnp.max(jnp.abs(a.u - b.u))) < 1e-12
+    assert float(jnp.max(jnp.abs(a.v - b.v))) < 1e-9
+    for k in ("dissipated", "boundary_work", "fracture"):
+        assert abs(float(getattr(a, k)) - float(getattr(b, k))) <= 1e-9 * max(1.0, abs(float(getattr(b, k))))
+
+
+def test_gradient_and_vmap_through_kernels(x64):
+    """grad and jvp go through the kernels' jvp rule (their pure-JAX reference): the
+    gradient equals the pure-JAX model's; vmap calls the kernel per member."""
+    fast, ref = _pair()
+    p = fast.params()
+    s0 = fast.init_state(p)
+
+    def loss(model, e):
+        q = dataclasses.replace(p, e_prime=p.e_prime * e)
+        s = model.run(q, s0, 60)
+        return jnp.sum(s.u[:, 2] ** 2)
+    g_fast = jax.grad(lambda e: loss(fast, e))(1.0)
+    g_ref = jax.grad(lambda e: loss(ref, e))(1.0)
+    assert abs(float(g_fast) - float(g_ref)) <= 1e-8 * abs(float(g_ref)) and float(g_ref) != 0
+    batch = jax.jit(jax.vmap(lambda e: loss(fast, e)))(jnp.array([0.9, 1.1]))
+    one = [float(jax.jit(lambda e: loss(ref, e))(e)) for e in (0.9, 1.1)]
+    np.testing.assert_allclose(np.asarray(batch), one, rtol=1e-9)
