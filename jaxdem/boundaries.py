@@ -37,6 +37,24 @@ def box_distance(x, center, half_size):
     return jnp.where(is_out, h_out, h_in), jnp.where(is_out[..., None], n_out, n_in)
 
 
+def wall_geometry(kind, rel, shape):
+    """(h, n) of centres at ``rel`` (relative to the boundary's reference point) for a
+    "plane" (``shape`` its normal) or a "box" (``shape`` its half size)."""
+    zero = jnp.zeros(3, rel.dtype)
+    if kind == "plane":
+        return plane_distance(rel, zero, shape / jnp.linalg.norm(shape))
+    return box_distance(rel, zero, shape)
+
+
+def wall_coefficients(e_prime, area_factor, lam_m, zt_m, radius, young, damping, viscosity):
+    """(A E', lambda_d, zeta_t) of particles against a boundary: the series modulus of
+    E' and the wall's E, the area a pi (2 d)^2 / 8, and the wall's damping and Eq. 5
+    viscosity ratios where set (>= 0), else the particle material's."""
+    e = potential.series_modulus(e_prime, young)
+    ae = area_factor * potential.reference_area(2 * radius, 2 * radius) * e
+    return ae, jnp.where(damping < 0, lam_m, damping), jnp.where(viscosity < 0, zt_m, viscosity)
+
+
 def wall_forces(h, n, dv, radius, ae, alpha, c_coef, eta_coef, mu, *, damping, friction):
     """Force of one boundary on every particle, its elastic energy and the
     dissipative part of the force. ``dv`` is the particle velocity relative to the

@@ -30,7 +30,7 @@ from . import native as NV
 from . import granular as G
 from . import multibody as MB
 from . import potential
-from .boundaries import box_distance, plane_distance, wall_forces
+from .boundaries import wall_coefficients, wall_forces, wall_geometry
 from .bonds import break_bonds, find_bonds
 from .potential import bar_strain
 from .errors import SceneError
@@ -495,7 +495,12 @@ class Model:
         reactions = []
         p_bound = jnp.zeros((), x.dtype)
         p_wall_diss = jnp.zeros((), x.dtype)
-        for b, kind in enumerate(self.boundary_kinds):
+        native_walls = self.native and self.boundary_kinds and not (ft.granular_terms or stress)
+        if native_walls:   # every boundary in one pass of the fused kernel
+            Fw, Fdw, reactions, sc = self._native_walls(params, d, x, u, v, t)
+            F, F_diss, elastic = F + Fw, F_diss + Fdw, elastic + sc[0]
+            p_bound, p_wall_diss = sc[1], sc[2]
+        for b, kind in enumerate(() if native_walls else self.boundary_kinds):
             with jax.named_scope(f"boundary_{self.boundary_names[b]}"):
                 fw, ew, fdw, arm, gw = self._wall(params, d, x, u, v, t, b, kind,
                                                   gr if ft.granular_terms else None)
@@ -535,7 +540,7 @@ class Model:
         aux["f_diss"] = F_diss
         aux["p_boundary"] = p_bound
         aux["p_wall_diss"] = p_wall_diss
-        aux["reaction"] = jnp.stack(reactions) if reactions else jnp.zeros((0, 3), x.dtype)
+        aux["reaction"] = jnp.stack(reactions) if len(reactions) else jnp.zeros((0, 3), x.dtype)
         return F, aux
 
     def _native_contacts(self, d, x, u, v, idx, intact, gr):
@@ -552,6 +557,27 @@ class Model:
         with NV.scopes(pair_damping=ft.pair_damping, friction_eq5=ft.pair_friction):
             return NV.contacts(flags, x, u, v, idx, d["radius"], d["mass"], d["material"], tables,
                                slot, on)
+
+    def _native_walls(self, params, d, x, u, v, t):
+        """All boundaries by the fused kernel (:func:`jaxdem.native.walls`): force,
+        dissipative part, reactions [B, 3] and (energy, boundary power, its dissipative
+        part)."""
+        ft = self.features
+        rows = []
+        for b, kind in enumerate(self.boundary_kinds):
+            vel, shift = self._wall_motion(params, b, t)
+            shape = params.wall_shape[b]
+            if kind == "plane":
+                shape = shape / jnp.linalg.norm(shape)
+            rows.append(jnp.concatenate([params.wall_origin[b], shift, shape, vel, jnp.stack(
+                [params.wall_young[b], params.wall_damping[b], params.wall_viscosity[b],
+                 params.wall_friction[b]])]))
+        mp = jnp.stack([params.e_prime, params.contact_area_factor, params.alpha, params.damping_ratio,
+                        params.viscosity_ratio])
+        cfg = tuple((kind, bool(ft.wall_damping[b]), bool(ft.wall_friction[b]))
+                    for b, kind in enumerate(self.boundary_kinds))
+        with NV.scopes(**{f"boundary_{name}": True for name in self.boundary_names}):
+            return NV.walls(cfg, x, u, v, d["radius"], d["mass"], d["material"], mp, jnp.stack(rows))
 
     def wall_kinematics(self, params: Params, b: int, t):
         """Velocity and reference point of boundary b at time t: it moves with
@@ -600,15 +626,11 @@ class Model:
         mat, R, mass = d["material"], d["radius"], d["mass"]
         vel, shift = self._wall_motion(params, b, t)
         rel = (x - params.wall_origin[b]) + (u - shift)   # centre relative to the boundary
-        zero = jnp.zeros(3, x.dtype)
-        if kind == "plane":
-            h, nrm = plane_distance(rel, zero, params.wall_shape[b] / jnp.linalg.norm(params.wall_shape[b]))
-        else:
-            h, nrm = box_distance(rel, zero, params.wall_shape[b])
-        e = potential.series_modulus(params.e_prime[mat], params.wall_young[b])
-        ae = params.contact_area_factor[mat] * potential.reference_area(2 * R, 2 * R) * e
-        lam = jnp.where(params.wall_damping[b] < 0, params.damping_ratio[mat], params.wall_damping[b])
-        zt = jnp.where(params.wall_viscosity[b] < 0, params.viscosity_ratio[mat], params.wall_viscosity[b])
+        h, nrm = wall_geometry(kind, rel, params.wall_shape[b])
+        ae, lam, zt = wall_coefficients(params.e_prime[mat], params.contact_area_factor[mat],
+                                        params.damping_ratio[mat], params.viscosity_ratio[mat], R,
+                                        params.wall_young[b], params.wall_damping[b],
+                                        params.wall_viscosity[b])
         sm = jnp.sqrt(mass)
         ft = self.features
         dv = v - vel

@@ -97,16 +97,20 @@ def test_bond_kernel_equals_reference(x64):
 
 
 def _scene(precision="float64"):
-    """A small bonded block falling onto grains on a floor: bonds, contacts (masked by
-    intact bonds), Eq. 5 friction, dashpots, gravity, a wall."""
+    """A small bonded block falling onto grains on a floor, a moving box pushing the
+    grains: bonds, contacts (masked by intact bonds), Eq. 5 friction, dashpots,
+    gravity, planes with and without friction and dashpot, a moving box."""
     grain = jd.Material("grain", density=2500.0, young=1e7, friction=0.5, damping_ratio=0.2)
     rock = jd.Material("rock", density=2400.0, young=5e7, tensile_strength=2e4, friction=0.4,
                        damping_ratio=0.1, r_infl=2.9)
     bed = jd.Body("bed", "grain", lattice="cubic", lo=(0, 0, 0.0), hi=(0.1, 0.1, 0.04), radius=0.01)
     block = jd.Body("block", "rock", lattice="cubic", lo=(0.02, 0.02, 0.0405), hi=(0.08, 0.08, 0.1005),
                     radius=0.01, velocity=(0.0, 0.0, -5.0))
-    floor = jd.Plane("floor", point=(0, 0, -0.01), normal=(0, 0, 1), young=1e8)
-    return jd.Scene([grain, rock], [bed, block], [floor],
+    floor = jd.Plane("floor", point=(0, 0, -0.01), normal=(0, 0, 1), young=1e8, friction=0.3)
+    side = jd.Plane("side", point=(-0.001, 0, 0), normal=(1, 0.1, 0), young=1e8, damping_ratio=0.0)
+    blade = jd.Box("blade", center=(0.113, 0.05, 0.02), half_size=(0.01, 0.06, 0.03), young=1e9,
+                   friction=0.2, velocity=(-2.0, 0.0, 0.0))
+    return jd.Scene([grain, rock], [bed, block], [floor, side, blade],
                     run=jd.Run(precision=precision, gravity=(0, 0, -9.81)))
 
 
@@ -130,6 +134,7 @@ def test_run_with_kernels_equals_pure_jax(x64):
     np.testing.assert_array_equal(np.asarray(a.intact), np.asarray(b.intact))
     assert float(jnp.max(jnp.abs(a.u - b.u))) < 1e-12
     assert float(jnp.max(jnp.abs(a.v - b.v))) < 1e-9
+    assert float(b.boundary_work) != 0.0   # the blade did work
     for k in ("dissipated", "boundary_work", "fracture"):
         assert abs(float(getattr(a, k)) - float(getattr(b, k))) <= 1e-9 * max(1.0, abs(float(getattr(b, k))))
 

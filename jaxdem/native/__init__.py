@@ -34,12 +34,13 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
+from .. import boundaries as B
 from .. import contacts as C
 
 SOURCE = Path(__file__).with_name("kernels.cc")
 FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC"]
 DAMPING, FRICTION, EXCLUSIVE = 1, 2, 4
-_TARGETS = ("Contacts", "Bonds", "BondLength")
+_TARGETS = ("Contacts", "Bonds", "BondLength", "Walls")
 
 
 def _cache_dir() -> Path:
@@ -224,3 +225,45 @@ def bond_length(x0, u, i, j):
 @bond_length.defjvp
 def _bond_length_jvp(primals, tangents):
     return jax.jvp(bond_length_reference, primals, tangents)
+
+
+# -------------------------------------------------------------- boundaries
+def walls_reference(cfg, x0, u, v, radius, mass, material, mp, wp):
+    """Every rigid boundary of ``cfg`` ((kind, dashpot, friction) per boundary) in pure
+    JAX, as :meth:`jaxdem.model.Model._wall`: (force (N, 3), dissipative part (N, 3),
+    reactions (B, 3), (elastic energy, sum f . V_b, sum f_d . V_b)). ``mp`` (5, nm)
+    holds E', contact area factor, alpha, damping and viscosity ratios per material;
+    ``wp`` (B, 16) origin, shift, shape (unit normal or half size), velocity, E,
+    damping, viscosity, friction per boundary."""
+    F = jnp.zeros_like(x0)
+    Fd = jnp.zeros_like(x0)
+    react, sc = [], jnp.zeros(3, x0.dtype)
+    sm = jnp.sqrt(mass)
+    for b, (kind, damping, friction) in enumerate(cfg):
+        w = wp[b]
+        h, nrm = B.wall_geometry(kind, (x0 - w[0:3]) + (u - w[3:6]), w[6:9])
+        ae, lam, zt = B.wall_coefficients(mp[0][material], mp[1][material], mp[3][material],
+                                          mp[4][material], radius, w[12], w[13], w[14])
+        f, e, fd = B.wall_forces(h, nrm, v - w[9:12], radius, ae, mp[2][material], 2 * lam * sm,
+                                 2 * zt * sm, w[15], damping=damping, friction=friction)
+        F, Fd = F + f, Fd + fd
+        react.append(-jnp.sum(f, axis=0))
+        sc = sc + jnp.stack([jnp.sum(e), jnp.sum(f * w[9:12]), jnp.sum(fd * w[9:12])])
+    return F, Fd, jnp.stack(react), sc
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def walls(cfg, x0, u, v, radius, mass, material, mp, wp):
+    """:func:`walls_reference` by the fused kernel."""
+    n, dt = x0.shape[0], x0.dtype
+    wf = np.array([(1 if damp else 0) | (2 if fric else 0) | (4 if kind == "box" else 0)
+                   for kind, damp, fric in cfg], np.int32)
+    outs = (jax.ShapeDtypeStruct((n, 3), dt), jax.ShapeDtypeStruct((n, 3), dt),
+            jax.ShapeDtypeStruct((len(cfg), 3), dt), jax.ShapeDtypeStruct((3,), dt))
+    return tuple(_call("Walls", outs, x0, u, v, radius, mass, material.astype(jnp.int32), mp, wp,
+                       jnp.asarray(wf)))
+
+
+@walls.defjvp
+def _walls_jvp(cfg, primals, tangents):
+    return jax.jvp(functools.partial(walls_reference, cfg), primals, tangents)

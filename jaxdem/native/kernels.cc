@@ -213,6 +213,116 @@ ffi::Error Bonds(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
   return ffi::Error::Success();
 }
 
+// Rigid boundaries (boundaries.wall_forces with Model._wall's coefficients), all of
+// them in one pass. mp: (5, nm) per material e_prime, contact_area_factor, alpha,
+// damping_ratio, viscosity_ratio. wp: (B, 16) per boundary origin (3), shift (3),
+// shape (3: the unit normal of a plane, the half size of a box), velocity (3), young,
+// damping, viscosity (negative: the material's), friction. wf: (B) flags 1 dashpot,
+// 2 Eq. 5 friction, 4 box. Returns the force and its dissipative part on every
+// particle, each boundary's reaction, and (elastic energy, sum f . V_b, sum f_d . V_b).
+template <ffi::DataType DT>
+ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ffi::Buffer<DT> radb,
+                 ffi::Buffer<DT> massb, ffi::Buffer<ffi::S32> matb, ffi::Buffer<DT> mpb,
+                 ffi::Buffer<DT> wpb, ffi::Buffer<ffi::S32> wfb, ffi::ResultBuffer<DT> Fb,
+                 ffi::ResultBuffer<DT> Fdb, ffi::ResultBuffer<DT> reb, ffi::ResultBuffer<DT> scb) {
+  using T = ffi::NativeType<DT>;
+  const int64_t n = radb.element_count();
+  const int64_t nm = mpb.element_count() / 5;
+  const int64_t nw = wfb.element_count();
+  const T *__restrict x0 = x0b.typed_data(), *__restrict u = ub.typed_data(),
+          *__restrict v = vb.typed_data();
+  const T *__restrict R = radb.typed_data(), *__restrict M = massb.typed_data();
+  const int32_t* __restrict mat = matb.typed_data();
+  const T *__restrict mp = mpb.typed_data(), *__restrict wp = wpb.typed_data();
+  const int32_t* __restrict wf = wfb.typed_data();
+  T* F = Fb->typed_data();
+  T* Fd = Fdb->typed_data();
+  T* react = reb->typed_data();
+  std::memset(F, 0, sizeof(T) * 3 * n);
+  std::memset(Fd, 0, sizeof(T) * 3 * n);
+  double energy = 0.0, p_bound = 0.0, p_diss = 0.0;
+  for (int64_t b = 0; b < nw; ++b) {
+    const T* w = wp + 16 * b;
+    const bool damping = wf[b] & 1, friction = wf[b] & 2, box = wf[b] & 4;
+    double rx = 0.0, ry = 0.0, rz = 0.0;
+    for (int64_t i = 0; i < n; ++i) {
+      T rel[3], nrm[3], h;
+      for (int k = 0; k < 3; ++k) rel[k] = (x0[3 * i + k] - w[k]) + (u[3 * i + k] - w[3 + k]);
+      if (!box) {
+        h = rel[0] * w[6] + rel[1] * w[7] + rel[2] * w[8];
+        if (!(h < R[i])) continue;
+        nrm[0] = w[6], nrm[1] = w[7], nrm[2] = w[8];
+      } else {   // boundaries.box_distance
+        T q[3], out[3], sg[3];
+        bool is_out = false;
+        int kmax = 0;
+        for (int k = 0; k < 3; ++k) {
+          q[k] = std::fabs(rel[k]) - w[6 + k];
+          out[k] = q[k] > T(0) ? q[k] : T(0);
+          sg[k] = rel[k] > T(0) ? T(1) : (rel[k] < T(0) ? T(-1) : T(0));
+          is_out = is_out || q[k] > T(0);
+          if (q[k] > q[kmax]) kmax = k;
+        }
+        if (is_out) {
+          const T o2 = out[0] * out[0] + out[1] * out[1] + out[2] * out[2];
+          h = o2 > T(0) ? std::sqrt(o2) : T(0);
+          const T inv = o2 > T(0) ? T(1) / h : T(1);
+          for (int k = 0; k < 3; ++k) nrm[k] = sg[k] * out[k] * inv;
+        } else {
+          h = q[kmax];
+          for (int k = 0; k < 3; ++k) nrm[k] = k == kmax ? sg[k] : T(0);
+        }
+        if (!(h < R[i])) continue;
+      }
+      const int m = mat[i];
+      const T ep = mp[m], ac = mp[nm + m], alpha = mp[2 * nm + m];
+      const T lam = w[13] < T(0) ? mp[3 * nm + m] : w[13];
+      const T zt = w[14] < T(0) ? mp[4 * nm + m] : w[14];
+      const T e = T(2) * ep * w[12] / (ep + w[12]);   // potential.series_modulus
+      const T Ri = R[i];
+      const T a0 = T(M_PI) * (T(4) * Ri) * (T(4) * Ri) / T(8);
+      const T ae = ac * a0 * e;
+      const T sm = std::sqrt(M[i]);
+      const T r = T(2) * h, r_e = T(2) * Ri;   // the mirror image: Phi_c(2h) / 2
+      const T uu = (r - r_e) / r_e;
+      T fb, ebar;
+      barrier(r, r_e, Ri, alpha, ae, fb, ebar);
+      const T p_el = -(ae * (uu + T(0.5) * uu * uu) + fb);
+      energy += double(T(0.5) * (ae * r_e * (T(0.5) * uu * uu + uu * uu * uu * T(1.0 / 6.0)) + ebar));
+      const T sk = std::sqrt(ae / Ri);
+      T dv[3];
+      for (int k = 0; k < 3; ++k) dv[k] = v[3 * i + k] - w[9 + k];
+      const T vn = dv[0] * nrm[0] + dv[1] * nrm[1] + dv[2] * nrm[2];
+      T pn = p_el;
+      if (damping) pn = pn - T(2) * lam * sm * sk * vn;
+      pn = pn > T(0) ? pn : T(0);
+      T f[3] = {pn * nrm[0], pn * nrm[1], pn * nrm[2]};
+      if (friction) {
+        const T ut[3] = {dv[0] - vn * nrm[0], dv[1] - vn * nrm[1], dv[2] - vn * nrm[2]};
+        const T ut2 = ut[0] * ut[0] + ut[1] * ut[1] + ut[2] * ut[2];
+        if (ut2 > T(0)) {
+          const T eta = T(2) * zt * sm * sk;
+          const T coulomb = w[15] * pn / std::sqrt(ut2);
+          const T gain = eta < coulomb ? eta : coulomb;
+          for (int k = 0; k < 3; ++k) f[k] -= gain * ut[k];
+        }
+      }
+      for (int k = 0; k < 3; ++k) {
+        const T g = f[k] - p_el * nrm[k];
+        F[3 * i + k] += f[k];
+        Fd[3 * i + k] += g;
+        p_bound += double(f[k] * w[9 + k]);
+        p_diss += double(g * w[9 + k]);
+      }
+      rx -= double(f[0]), ry -= double(f[1]), rz -= double(f[2]);
+    }
+    react[3 * b] = T(rx), react[3 * b + 1] = T(ry), react[3 * b + 2] = T(rz);
+  }
+  T* sc = scb->typed_data();
+  sc[0] = T(energy), sc[1] = T(p_bound), sc[2] = T(p_diss);
+  return ffi::Error::Success();
+}
+
 // Bond lengths |x_i - x_j| (the fracture test's input, bonds.break_bonds).
 template <ffi::DataType DT>
 ffi::Error BondLength(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<ffi::S32> ib,
@@ -281,9 +391,28 @@ ffi::Error BondLength(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<ffi::
                                     .Arg<ffi::Buffer<ffi::S32>>()                   \
                                     .Ret<ffi::Buffer<DT>>());
 
+#define JAXDEM_WALLS(NAME, DT)                                                      \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, Walls<DT>,                                    \
+                                ffi::Ffi::Bind()                                    \
+                                    .Arg<ffi::Buffer<DT>>()                         \
+                                    .Arg<ffi::Buffer<DT>>()                         \
+                                    .Arg<ffi::Buffer<DT>>()                         \
+                                    .Arg<ffi::Buffer<DT>>()                         \
+                                    .Arg<ffi::Buffer<DT>>()                         \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                   \
+                                    .Arg<ffi::Buffer<DT>>()                         \
+                                    .Arg<ffi::Buffer<DT>>()                         \
+                                    .Arg<ffi::Buffer<ffi::S32>>()                   \
+                                    .Ret<ffi::Buffer<DT>>()                         \
+                                    .Ret<ffi::Buffer<DT>>()                         \
+                                    .Ret<ffi::Buffer<DT>>()                         \
+                                    .Ret<ffi::Buffer<DT>>());
+
 JAXDEM_CONTACTS(JaxdemContactsF32, ffi::F32)
 JAXDEM_CONTACTS(JaxdemContactsF64, ffi::F64)
 JAXDEM_BONDS(JaxdemBondsF32, ffi::F32)
 JAXDEM_BONDS(JaxdemBondsF64, ffi::F64)
 JAXDEM_LENGTH(JaxdemBondLengthF32, ffi::F32)
 JAXDEM_LENGTH(JaxdemBondLengthF64, ffi::F64)
+JAXDEM_WALLS(JaxdemWallsF32, ffi::F32)
+JAXDEM_WALLS(JaxdemWallsF64, ffi::F64)
