@@ -318,9 +318,9 @@ class Model:
                          "c": 2 * d["mix"]["lam"][mi, mj] * jnp.sqrt(m_eff),
                          "eps_c": eps_c,
                          "band": jnp.maximum(params.damage_band[mi], params.damage_band[mj])}
-            if self.native:   # per-bond constants of the fused bond kernel, once per run
+            if self.native:   # the dashpot coefficient of the fused bond kernel, once per run
                 b = d["bond"]
-                b["inv_re"], b["kd"] = NV.bond_constants(b["r_e"], b["ae"], b["c"])
+                b["kd"] = NV.bond_constants(b["r_e"], b["ae"], b["c"])
         return d
 
     def _contact_terms(self, d, x, u, v, i, j, mask, g=None, dt=None):
@@ -398,7 +398,7 @@ class Model:
         return f, e, fd, out
 
     def forces(self, params: Params, d: dict, x, v, t, intact, nbrs, *, stress: bool = False, u=None,
-               granular: dict | None = None):
+               granular: dict | None = None, fracture_test: bool = False):
         """Total force on every particle (Eq. 10: F_i + F_d + F_e + F_b) and what the
         runner records: elastic energy, boundary reactions, the dissipative part of
         the force (dashpots, Eq. 5, global damping) and the rate of work of the
@@ -413,7 +413,11 @@ class Model:
         list's slots, wt, wr [B, N, 3] of the boundaries) and ``bond`` (the bond of
         each slot); missing entries are zero (no spin, fresh contacts). aux then holds
         the torques, the new spring displacements and their stored energy (in
-        ``elastic``; the runner books the rest of their work as dissipation)."""
+        ``elastic``; the runner books the rest of their work as dissipation).
+
+        With ``fracture_test`` (the fused bond kernel, :meth:`fused_fracture`)
+        ``intact`` is the status before the fracture test at x, which the kernel makes;
+        aux["intact"] is the status after it, the one every force used."""
         n, ft = self.n, self.features
         u = jnp.zeros_like(x) if u is None else u
         gr = self._granular_inputs(x, nbrs, granular)
@@ -430,6 +434,20 @@ class Model:
             w = -0.5 * f[:, :, None] * dx[:, None, :]
             return W.at[i].add(w, mode="drop").at[j].add(w, mode="drop")
         dissipative = ft.pair_damping or ft.pair_friction
+        native_bonds = ft.bonds and self.native and not (stress or ft.damage_band)
+        if native_bonds:   # first: the contacts' mask needs the bonds after the test
+            with jax.named_scope("bond_forces"):
+                b = d["bond"]
+                flags = NV.DAMPING * ft.pair_damping + NV.FRACTURE * fracture_test
+                d0 = b.get("d0", jnp.zeros((3, 0), x.dtype))
+                with NV.scopes(pair_damping=ft.pair_damping):
+                    Fb, Fdb, eb, wn = NV.bonds(flags, x, u, v, b["i"], b["j"], b["r_e"], b["rbar"],
+                                               b["ae"], b["alpha"], b["c"], intact.astype(x.dtype),
+                                               b["eps_c"], b["kd"], d0)
+                F, F_diss, elastic = F + Fb, F_diss + Fdb, elastic + eb
+                if fracture_test:
+                    intact = wn > 0
+                aux["intact"] = intact
         if ft.contacts:
             with jax.named_scope("contact_forces"):
                 i, j = nbrs.idx[0], nbrs.idx[1]
@@ -458,17 +476,12 @@ class Model:
                     if dissipative:
                         F_diss = scatter(F_diss, i, j, fd)
                     elastic += jnp.sum(e)
-        if ft.bonds:
+        if ft.bonds and (ft.multibody or not native_bonds):
             with jax.named_scope("bond_forces"):
                 b = d["bond"]
                 i, j = b["i"], b["j"]
                 w = intact.astype(x.dtype)   # (an intact bond's contact slot is masked above)
-                if self.native and not (stress or ft.damage_band):
-                    with NV.scopes(pair_damping=ft.pair_damping):
-                        Fb, Fdb, eb = NV.bonds(NV.DAMPING * ft.pair_damping, x, u, v, i, j, b["r_e"],
-                                               b["rbar"], b["ae"], b["alpha"], b["c"], w,
-                                               b["inv_re"], b["kd"])
-                    F, F_diss, elastic = F + Fb, F_diss + Fdb, elastic + eb
+                if native_bonds:   # done above
                     if ft.multibody:
                         dx = _rel(x, u, i, j)
                 else:
@@ -703,16 +716,17 @@ class Model:
         elif ft.exclusive:
             granular = {"bond": slots.get("contact_bond")}
         intact, fracture = st.intact, st.fracture
-        if self.features.bonds:
+        fused = self.fused_fracture(stress)
+        r = None
+        if self.features.bonds and not fused:
             b = d["bond"]
-            if self.native:
-                r = NV.bond_length(st.x0, st.u, b["i"], b["j"])
-            else:
-                dx = _pair_vectors(st.x0, st.u, st.v, b["i"], b["j"])[0]   # shared with forces()
-                r = jnp.sqrt(C.dot3(dx, dx))
+            dx = _pair_vectors(st.x0, st.u, st.v, b["i"], b["j"])[0]   # shared with forces()
+            r = jnp.sqrt(C.dot3(dx, dx))
             intact = break_bonds(st.intact, bar_strain(r, b["r_e"]), b["eps_c"])
         F, aux = self.forces(params, d, st.x0, st.v, st.t, intact, nbrs, u=st.u, stress=stress,
-                             granular=granular)
+                             granular=granular, fracture_test=fused)
+        if fused:
+            intact = aux["intact"]
         if self.features.bonds:
             fracture = fracture + self._released(params, d, st, intact, r)
         if self.features.multibody:
@@ -769,8 +783,15 @@ class Model:
             slots = _carry_jit(self, st.nbrs.idx, nbrs.idx, slots)
         return dataclasses.replace(st, nbrs=nbrs, **slots)
 
-    def _released(self, params, d, st, intact, r):
-        """Energy bonds take with them when they break at x_n (bond lengths ``r``):
+    def fused_fracture(self, stress: bool = False) -> bool:
+        """The fused bond kernel makes the fracture test (native kernels, the sharp
+        criterion, no stress evaluation)."""
+        ft = self.features
+        return bool(ft.bonds and self.native and not (stress or ft.damage_band))
+
+    def _released(self, params, d, st, intact, r=None):
+        """Energy bonds take with them when they break at x_n (bond lengths ``r``, or
+        computed here when None):
         their energy (their contact slot is masked while they hold) minus half their
         work over the last step, Phi(r_n) - Phi'(r_n) (r_n - r_{n-1}) / 2, of which the
         leapfrog kinetic energy has seen only half (the bond force is in F_{n-1}, not in
@@ -781,22 +802,23 @@ class Model:
         def released(_):
             i, j = b["i"], b["j"]
             dx = _rel(st.x0, st.u, i, j)
+            rn = jnp.sqrt(C.dot3(dx, dx)) if r is None else r
             ddx = dx - params.dt * (st.v[i] - st.v[j])   # v_{n-1/2}: x_n - x_{n-1} = dt v
             r_prev = jnp.sqrt(C.dot3(ddx, ddx))
-            ok = r > 0
-            r_use = jnp.where(ok, r, b["r_e"])   # the energy of contacts.bond_pairs
+            ok = rn > 0
+            r_use = jnp.where(ok, rn, b["r_e"])   # the energy of contacts.bond_pairs
             geo = (r_use, b["r_e"], b["rbar"], b["alpha"], b["ae"])
             if self.features.damage_band:   # zero at eps >= eps_c: no half-step correction
                 soft = (b["eps_c"], b["band"])
-                dphi = potential.soft_bond_force(r, *geo[1:], *soft)
+                dphi = potential.soft_bond_force(rn, *geo[1:], *soft)
                 energy = potential.soft_bond_energy(*geo, *soft)
             else:
-                dphi = potential.bond_force(r, *geo[1:])
+                dphi = potential.bond_force(rn, *geo[1:])
                 energy = potential.bond_energy(*geo)
             energy = jnp.where(ok, energy, 0.0)
-            return jnp.sum(jnp.where(gone, energy - 0.5 * dphi * (r - r_prev), 0.0))
+            return jnp.sum(jnp.where(gone, energy - 0.5 * dphi * (rn - r_prev), 0.0))
         # evaluated only in the steps where a bond breaks (most steps: none)
-        return lax.cond(jnp.any(gone), released, lambda _: jnp.zeros((), r.dtype), None)
+        return lax.cond(jnp.any(gone), released, lambda _: jnp.zeros((), st.u.dtype), None)
 
     def _released_multibody(self, params, d, st, intact, dx, aux):
         """Energy the multibody term releases when bonds break at x_n: W_old(x_n) -
@@ -864,11 +886,20 @@ class Model:
                 "boundary_work": st.boundary_work + half[1], "external_work": st.external_work + half[2],
                 "fracture": aux["fracture"], **out}
 
+    def run_constants(self, d: dict, state: State) -> dict:
+        """``d`` with what stays constant over a run of ``state`` (x0 never changes):
+        the fused bond kernel's x0_i - x0_j (3, nb), which saves it gathering x0."""
+        if not (self.features.bonds and self.native):
+            return d
+        b = d["bond"]
+        d0 = jnp.transpose(state.x0[b["i"]] - state.x0[b["j"]])
+        return {**d, "bond": {**b, "d0": d0}}
+
     def run(self, params: Params, state: State, n_steps: int) -> State:
         """``n_steps`` leapfrog steps in one ``lax.scan``: a pure function of
         (params, state), to jit, vmap or differentiate. Check
         ``state.nbrs.did_buffer_overflow`` afterwards (the runner does)."""
-        d = self.derived(params)
+        d = self.run_constants(self.derived(params), state)
         body = lambda s, _: (self.step(params, d, s)[0], None)
         return lax.scan(body, state, None, length=n_steps)[0]
 
@@ -877,7 +908,7 @@ class Model:
         """``n_frames`` blocks of ``steps_per_frame`` steps; a frame is observed at the
         start of every block and the boundary reactions are averaged over every
         ``steps_per_reaction`` steps. Returns (state, frames, reactions [k, B, 3])."""
-        d = self.derived(params)
+        d = self.run_constants(self.derived(params), state)
         n_sub = steps_per_frame // steps_per_reaction
 
         def sample(s, _):

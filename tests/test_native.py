@@ -76,7 +76,9 @@ def test_contact_kernel_equals_reference(x64, flags):
 
 
 def test_bond_kernel_equals_reference(x64):
-    """Bonds of Eqs. 3-4 with the dashpot, some broken (w = 0), strained both ways."""
+    """Bonds of Eqs. 3-4 with the dashpot, strained both ways (some into the barrier),
+    some broken before (w = 0), with and without the fracture test (eps < eps_c), with
+    x0_i - x0_j given and gathered."""
     x, pairs, rng = _cloud(spacing=2.0)
     n = len(x)
     i, j = jnp.asarray(pairs[:, 0], jnp.int32), jnp.asarray(pairs[:, 1], jnp.int32)
@@ -85,15 +87,20 @@ def test_bond_kernel_equals_reference(x64):
     one = jnp.ones(nb)
     ae, c = 3e5 * one, 2e-3 * one
     w = jnp.asarray(rng.integers(0, 2, nb), jnp.float64)
-    u = jnp.asarray(rng.normal(0, 2e-4, (n, 3)))
+    u = jnp.asarray(rng.normal(0, 2e-3, (n, 3)))
     v = jnp.asarray(rng.normal(0, 0.1, (n, 3)))
-    args = (jnp.asarray(x), u, v, i, j, r_e, 0.01 * one, ae, 0.25 * one, c, w, *NV.bond_constants(r_e, ae, c))
-    for flags in (0, NV.DAMPING):
-        got = jax.jit(NV.bonds, static_argnums=0)(flags, *args)
-        ref = jax.jit(NV.bonds_reference, static_argnums=0)(flags, *args)
-        for a, b in zip(got, ref):
-            _close(a, b)
-    _close(jax.jit(NV.bond_length)(args[0], u, i, j), NV.bond_length_reference(args[0], u, i, j), 1e-15)
+    x0 = jnp.asarray(x)
+    d0 = jnp.transpose(x0[i] - x0[j])
+    kd = NV.bond_constants(r_e, ae, c)
+    for flags in (0, NV.DAMPING, NV.DAMPING | NV.FRACTURE):
+        for dd in (d0, jnp.zeros((3, 0))):
+            args = (x0, u, v, i, j, r_e, 0.01 * one, ae, 0.25 * one, c, w, 0.05 * one, kd, dd)
+            got = jax.jit(NV.bonds, static_argnums=0)(flags, *args)
+            ref = jax.jit(NV.bonds_reference, static_argnums=0)(flags, *args)
+            for a, b in zip(got, ref):
+                _close(a, b)
+    broke = (np.asarray(ref[3]) == 0) & (np.asarray(w) == 1)
+    assert broke.any() and (np.asarray(ref[3]) == 1).any()   # the test broke some, kept some
 
 
 def _scene(precision="float64"):

@@ -36,11 +36,12 @@ import jax.numpy as jnp
 
 from .. import boundaries as B
 from .. import contacts as C
+from .. import potential
 
 SOURCE = Path(__file__).with_name("kernels.cc")
-FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC"]
+FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC"]
 DAMPING, FRICTION, EXCLUSIVE = 1, 2, 4
-_TARGETS = ("Contacts", "Bonds", "BondLength", "Walls")
+_TARGETS = ("Contacts", "Bonds", "Walls")
 
 
 def _cache_dir() -> Path:
@@ -175,56 +176,47 @@ def _contacts_jvp(flags, primals, tangents):
 
 
 # -------------------------------------------------------------------- bonds
+FRACTURE = 2   # the bond kernel makes the fracture test (bonds.break_bonds) first
+
+
 def bond_constants(r_e, ae, c):
-    """(1 / r_e, c sqrt(ae / r_e)): what the bond kernel takes precomputed."""
-    return 1.0 / r_e, c * jnp.sqrt(ae / r_e)
+    """c sqrt(ae / r_e), the bond dashpot coefficient: what the kernel takes precomputed."""
+    return c * jnp.sqrt(ae / r_e)
 
 
-def bonds_reference(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, inv_re, kd):
-    """Bonds (sharp criterion) weighted by ``w`` (1 intact, 0 broken), in pure JAX:
-    (force (N, 3), dissipative part (N, 3), the weighted sum of the bond energies).
-    ``inv_re`` and ``kd`` (:func:`bond_constants`) are redundant copies that only
-    the kernel reads: derivatives flow through r_e, ae and c."""
+def bonds_reference(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, eps_c, kd, d0):
+    """Bonds (sharp criterion), in pure JAX: with ``FRACTURE`` a bond intact before
+    (``w`` = 1) stays intact while its strain is below ``eps_c`` (bonds.break_bonds);
+    the intact ones act. Returns (force (N, 3), dissipative part (N, 3), energy of the
+    intact bonds, status after the test (1 intact, 0 broken)). ``kd``
+    (:func:`bond_constants`) and ``d0`` (x0_i - x0_j, (3, nb), or (3, 0)) are
+    redundant copies that only the kernel reads: derivatives flow through the rest."""
     n = x0.shape[0]
     dx = (x0[i] - x0[j]) + (u[i] - u[j])
     dv = v[i] - v[j]
+    if flags & FRACTURE:
+        r = jnp.sqrt(C.dot3(dx, dx))
+        w = jnp.where((w > 0) & (potential.bar_strain(r, r_e) < eps_c), 1.0, 0.0).astype(w.dtype)
     on = jnp.ones(i.shape, bool)
     f, e, fd = C.bond_pairs(dx, dv, r_e, rbar, ae, alpha, c, on, damping=bool(flags & DAMPING))
-    return _scatter(n, i, j, f * w[:, None]), _scatter(n, i, j, fd * w[:, None]), jnp.sum(e * w)
+    return _scatter(n, i, j, f * w[:, None]), _scatter(n, i, j, fd * w[:, None]), jnp.sum(e * w), w
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def bonds(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, inv_re, kd):
+def bonds(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, eps_c, kd, d0):
     """:func:`bonds_reference` by the fused kernel."""
     n, dt = x0.shape[0], x0.dtype
     outs = (jax.ShapeDtypeStruct((n, 3), dt), jax.ShapeDtypeStruct((n, 3), dt),
-            jax.ShapeDtypeStruct((1,), dt))
-    F, Fd, e = _call("Bonds", outs, x0, u, v, i.astype(jnp.int32), j.astype(jnp.int32),
-                     r_e, rbar, ae, alpha, c, w, inv_re, kd, flags=flags)
-    return F, Fd, e[0]
+            jax.ShapeDtypeStruct((1,), dt), jax.ShapeDtypeStruct(i.shape, dt))
+    has_d0 = 4 if d0.shape[-1] == i.shape[0] and i.shape[0] > 0 else 0
+    F, Fd, e, wn = _call("Bonds", outs, x0, u, v, i.astype(jnp.int32), j.astype(jnp.int32),
+                         r_e, rbar, ae, alpha, w, eps_c, kd, d0, flags=flags | has_d0)
+    return F, Fd, e[0], wn
 
 
 @bonds.defjvp
 def _bonds_jvp(flags, primals, tangents):
     return jax.jvp(functools.partial(bonds_reference, flags), primals, tangents)
-
-
-def bond_length_reference(x0, u, i, j):
-    """|x_i - x_j| of every bond, with the arithmetic of the step's pair vectors."""
-    dx = (x0[i] - x0[j]) + (u[i] - u[j])
-    return jnp.sqrt(C.dot3(dx, dx))
-
-
-@jax.custom_jvp
-def bond_length(x0, u, i, j):
-    """:func:`bond_length_reference` by the fused kernel."""
-    return _call("BondLength", jax.ShapeDtypeStruct(i.shape, x0.dtype), x0, u,
-                 i.astype(jnp.int32), j.astype(jnp.int32))
-
-
-@bond_length.defjvp
-def _bond_length_jvp(primals, tangents):
-    return jax.jvp(bond_length_reference, primals, tangents)
 
 
 # -------------------------------------------------------------- boundaries

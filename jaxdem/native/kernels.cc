@@ -148,67 +148,159 @@ ffi::Error Contacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
   return ffi::Error::Success();
 }
 
-// Bonds (contacts.bond_pairs, sharp criterion), weighted by w (1 intact, 0 broken).
-// flags: 1 dashpot. inv_re = 1 / r_e and kd = c sqrt(ae / r_e) (the dashpot) are
-// constants of the bond, computed once per run: a division and a square root less
-// per bond and step. Returns the force and its dissipative part on every particle and
-// the weighted sum of the bond energies.
+// One bond, scalar, with the barrier (the rare case of a bond compressed into it).
+template <typename T>
+inline void bond_one(const T* dx, const T* dv, T r_e, T rbar, T ae, T alpha, T kd, T wt, bool damping,
+                     T* f, T* g, T& en) {
+  const T r2 = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2];
+  const bool ok = r2 > T(0);
+  const T r = ok ? std::sqrt(r2) : r_e;
+  const T inv = ok ? T(1) / r : T(0);
+  const T r_ref = r_e < T(2) * rbar ? r_e : T(2) * rbar;
+  const T uu = (r - r_e) / r_e;
+  T fb, ebar;
+  barrier(r, r_ref, rbar, alpha, ae, fb, ebar);
+  en = ok ? wt * (ae * r_e * (T(0.5) * uu * uu + uu * uu * uu * T(1.0 / 6.0)) + ebar) : T(0);
+  const T fmag = -(ae * (uu + T(0.5) * uu * uu) + fb);
+  const T fd = damping ? -kd * (dv[0] * dx[0] + dv[1] * dx[1] + dv[2] * dx[2]) * inv : T(0);
+  const T ft = (fmag + fd) * wt * inv, fdw = fd * wt * inv;
+  for (int k = 0; k < 3; ++k) f[k] = ft * dx[k], g[k] = fdw * dx[k];
+}
+
+constexpr int kBlock = 256;
+
+template <typename T>
+struct BondBlock {
+  const T *__restrict x0, *__restrict u, *__restrict v;
+  const int32_t *__restrict I, *__restrict J;
+  const T *__restrict re, *__restrict rb, *__restrict AE, *__restrict AL, *__restrict W,
+      *__restrict EC, *__restrict KD, *__restrict D0;
+  T* __restrict WN;
+  int64_t nb;
+  alignas(64) T fx[kBlock], fy[kBlock], fz[kBlock], gx[kBlock], gy[kBlock], gz[kBlock], en[kBlock];
+  alignas(64) int32_t bar[kBlock];
+};
+
+// pass 1 of the bond kernel over bonds b0 .. b0 + m: branch free, vectorised
+template <typename T, bool D, bool FR, bool H0>
+void bonds_pass1(BondBlock<T>& p, int64_t b0, int m) {
+  const T *__restrict x0 = p.x0, *__restrict u = p.u, *__restrict v = p.v;
+  const int32_t *__restrict I = p.I, *__restrict J = p.J;
+  const T *__restrict re = p.re, *__restrict rb = p.rb, *__restrict AE = p.AE, *__restrict AL = p.AL;
+  const T *__restrict W = p.W, *__restrict EC = p.EC, *__restrict KD = p.KD, *__restrict D0 = p.D0;
+  T *__restrict WN = p.WN, *__restrict fx = p.fx, *__restrict fy = p.fy, *__restrict fz = p.fz;
+  T *__restrict gx = p.gx, *__restrict gy = p.gy, *__restrict gz = p.gz, *__restrict en = p.en;
+  int32_t* __restrict bar = p.bar;
+  const int64_t nb = p.nb;
+#pragma omp simd
+  for (int q = 0; q < m; ++q) {
+      const int64_t b = b0 + q, i = I[b], j = J[b];
+      const T d0x = H0 ? D0[b] : x0[3 * i] - x0[3 * j];
+      const T d0y = H0 ? D0[nb + b] : x0[3 * i + 1] - x0[3 * j + 1];
+      const T d0z = H0 ? D0[2 * nb + b] : x0[3 * i + 2] - x0[3 * j + 2];
+      const T dx = d0x + (u[3 * i] - u[3 * j]);
+      const T dy = d0y + (u[3 * i + 1] - u[3 * j + 1]);
+      const T dz = d0z + (u[3 * i + 2] - u[3 * j + 2]);
+      const T r2 = dx * dx + dy * dy + dz * dz;
+      const T r_e = re[b], rbar = rb[b], ae = AE[b];
+      const bool ok = r2 > T(0);
+      const T r = ok ? std::sqrt(r2) : r_e;
+      const T inv = ok ? T(1) / r : T(0);
+      const T uu = (r - r_e) / r_e;
+      const T eps = uu + T(0.5) * uu * uu;
+      const T wt = FR ? ((W[b] > T(0)) & (eps < EC[b]) ? T(1) : T(0)) : W[b];
+      WN[b] = wt;
+      const T r_ref = r_e < T(2) * rbar ? r_e : T(2) * rbar;
+      const T delta = AL[b] * rbar;
+      bar[q] = ok & (wt != T(0)) & (r - r_ref + T(2) * delta < delta);
+      en[q] = ok ? wt * (ae * r_e * (T(0.5) * uu * uu + uu * uu * uu * T(1.0 / 6.0))) : T(0);
+      T fd = T(0);
+      if constexpr (D) {
+        const T vx = v[3 * i] - v[3 * j], vy = v[3 * i + 1] - v[3 * j + 1], vz = v[3 * i + 2] - v[3 * j + 2];
+        fd = -KD[b] * (vx * dx + vy * dy + vz * dz) * inv;
+      }
+      const T ft = (-(ae * eps) + fd) * wt * inv, fdw = fd * wt * inv;
+      fx[q] = ft * dx, fy[q] = ft * dy, fz[q] = ft * dz;
+      gx[q] = fdw * dx, gy[q] = fdw * dy, gz[q] = fdw * dz;
+    }
+}
+
+// Bonds (contacts.bond_pairs, sharp criterion) with the fracture test of
+// bonds.break_bonds: a bond intact before (w_prev = 1) stays intact while its strain
+// eps = u + u^2/2 < eps_c (flag 2), and only intact bonds act. flags: 1 dashpot,
+// 2 fracture test, 4 d0 given. kd = c sqrt(ae / r_e) (the dashpot) is a constant of
+// the bond; d0 (3, nb) = x0_i - x0_j, constant over a run, saves the gathers of x0.
+// Pass 1 (vectorised, blocks of 256 bonds) evaluates the bar, pass 2 adds the forces to
+// the particles and redoes, scalar, the rare bonds the barrier acts on. Returns the
+// force and its dissipative part on every particle, the energy of the intact bonds,
+// and the bond status after the test (1 intact, 0 broken).
 template <ffi::DataType DT>
 ffi::Error Bonds(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
                  ffi::Buffer<ffi::S32> ib, ffi::Buffer<ffi::S32> jb, ffi::Buffer<DT> reb,
                  ffi::Buffer<DT> rbarb, ffi::Buffer<DT> aeb, ffi::Buffer<DT> alphab,
-                 ffi::Buffer<DT> cb, ffi::Buffer<DT> wb, ffi::Buffer<DT> invb,
-                 ffi::Buffer<DT> kdb, ffi::ResultBuffer<DT> Fb,
-                 ffi::ResultBuffer<DT> Fdb, ffi::ResultBuffer<DT> ebb, int64_t flags) {
+                 ffi::Buffer<DT> wb, ffi::Buffer<DT> epscb, ffi::Buffer<DT> kdb, ffi::Buffer<DT> d0b,
+                 ffi::ResultBuffer<DT> Fb, ffi::ResultBuffer<DT> Fdb, ffi::ResultBuffer<DT> ebb,
+                 ffi::ResultBuffer<DT> wnb, int64_t flags) {
   using T = ffi::NativeType<DT>;
   const int64_t n = x0b.element_count() / 3;
   const int64_t nb = ib.element_count();
-  const bool damping = flags & 1;
+  const bool damping = flags & 1, fracture = flags & 2, has_d0 = flags & 4;
   const T *__restrict x0 = x0b.typed_data(), *__restrict u = ub.typed_data(),
           *__restrict v = vb.typed_data();
   const int32_t *__restrict I = ib.typed_data(), *__restrict J = jb.typed_data();
   const T *__restrict re = reb.typed_data(), *__restrict rb = rbarb.typed_data(),
-          *__restrict AE = aeb.typed_data();
-  const T *__restrict AL = alphab.typed_data(), *__restrict C = cb.typed_data(),
-          *__restrict W = wb.typed_data();
-  const T *__restrict INV = invb.typed_data(), *__restrict KD = kdb.typed_data();
-  (void)C;
-  T* F = Fb->typed_data();
-  T* Fd = Fdb->typed_data();
+          *__restrict AE = aeb.typed_data(), *__restrict AL = alphab.typed_data();
+  const T *__restrict W = wb.typed_data(), *__restrict EC = epscb.typed_data(),
+          *__restrict KD = kdb.typed_data(), *__restrict D0 = d0b.typed_data();
+  T* __restrict F = Fb->typed_data();
+  T* __restrict Fd = Fdb->typed_data();
+  T* __restrict WN = wnb->typed_data();
   std::memset(F, 0, sizeof(T) * 3 * n);
   std::memset(Fd, 0, sizeof(T) * 3 * n);
-  Accumulator<T> acc(F, Fd);
+  BondBlock<T> P{x0, u, v, I, J, re, rb, AE, AL, W, EC, KD, D0, WN, nb};
+  T *fx = P.fx, *fy = P.fy, *fz = P.fz, *gx = P.gx, *gy = P.gy, *gz = P.gz, *en = P.en;
+  int32_t* bar = P.bar;
   double energy = 0.0;
-  for (int64_t b = 0; b < nb; ++b) {
-    const T wt = W[b];
-    if (wt == T(0)) continue;   // broken
-    const int64_t i = I[b], j = J[b];
-    T dx[3], dv[3];
-    for (int k = 0; k < 3; ++k) dx[k] = (x0[3 * i + k] - x0[3 * j + k]) + (u[3 * i + k] - u[3 * j + k]);
-    const T r2 = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2];
-    if (!(r2 > T(0))) continue;
-    const T r_e = re[b], rbar = rb[b], ae = AE[b];
-    const T r = std::sqrt(r2);
-    const T inv = T(1) / r;
-    const T nrm[3] = {dx[0] * inv, dx[1] * inv, dx[2] * inv};
-    const T r_ref = r_e < T(2) * rbar ? r_e : T(2) * rbar;
-    const T uu = (r - r_e) * INV[b];
-    T fb, ebar;
-    barrier(r, r_ref, rbar, AL[b], ae, fb, ebar);
-    energy += double(wt * (ae * r_e * (T(0.5) * uu * uu + uu * uu * uu * T(1.0 / 6.0)) + ebar));
-    const T fmag = -(ae * (uu + T(0.5) * uu * uu) + fb);
-    T fd = T(0);
+  for (int64_t b0 = 0; b0 < nb; b0 += kBlock) {
+    const int m = nb - b0 < kBlock ? int(nb - b0) : kBlock;
     if (damping) {
-      for (int k = 0; k < 3; ++k) dv[k] = v[3 * i + k] - v[3 * j + k];
-      const T vn = dv[0] * nrm[0] + dv[1] * nrm[1] + dv[2] * nrm[2];
-      fd = -KD[b] * vn;
+      if (fracture) {
+        if (has_d0) bonds_pass1<T, true, true, true>(P, b0, m);
+        else bonds_pass1<T, true, true, false>(P, b0, m);
+      } else {
+        if (has_d0) bonds_pass1<T, true, false, true>(P, b0, m);
+        else bonds_pass1<T, true, false, false>(P, b0, m);
+      }
+    } else {
+      if (fracture) {
+        if (has_d0) bonds_pass1<T, false, true, true>(P, b0, m);
+        else bonds_pass1<T, false, true, false>(P, b0, m);
+      } else {
+        if (has_d0) bonds_pass1<T, false, false, true>(P, b0, m);
+        else bonds_pass1<T, false, false, false>(P, b0, m);
+      }
     }
-    const T ft = (fmag + fd) * wt, fdw = fd * wt;
-    const T f[3] = {ft * nrm[0], ft * nrm[1], ft * nrm[2]};
-    const T g[3] = {fdw * nrm[0], fdw * nrm[1], fdw * nrm[2]};
-    acc.add(i, j, f, g);
+    for (int q = 0; q < m; ++q) {
+      const int64_t b = b0 + q, i = I[b], j = J[b];
+      if (bar[q]) {   // inside the barrier: the whole bond again, scalar
+        T dx[3], dv[3], f[3], g[3], e;
+        for (int k = 0; k < 3; ++k) {
+          const T d0k = has_d0 ? D0[k * nb + b] : x0[3 * i + k] - x0[3 * j + k];
+          dx[k] = d0k + (u[3 * i + k] - u[3 * j + k]);
+          dv[k] = v[3 * i + k] - v[3 * j + k];
+        }
+        bond_one(dx, dv, re[b], rb[b], AE[b], AL[b], KD[b], WN[b], damping, f, g, e);
+        fx[q] = f[0], fy[q] = f[1], fz[q] = f[2], gx[q] = g[0], gy[q] = g[1], gz[q] = g[2], en[q] = e;
+      }
+      energy += double(en[q]);
+      F[3 * i] += fx[q], F[3 * i + 1] += fy[q], F[3 * i + 2] += fz[q];
+      F[3 * j] -= fx[q], F[3 * j + 1] -= fy[q], F[3 * j + 2] -= fz[q];
+      if (damping) {
+        Fd[3 * i] += gx[q], Fd[3 * i + 1] += gy[q], Fd[3 * i + 2] += gz[q];
+        Fd[3 * j] -= gx[q], Fd[3 * j + 1] -= gy[q], Fd[3 * j + 2] -= gz[q];
+      }
+    }
   }
-  acc.flush();
   ebb->typed_data()[0] = T(energy);
   return ffi::Error::Success();
 }
@@ -323,24 +415,6 @@ ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ff
   return ffi::Error::Success();
 }
 
-// Bond lengths |x_i - x_j| (the fracture test's input, bonds.break_bonds).
-template <ffi::DataType DT>
-ffi::Error BondLength(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<ffi::S32> ib,
-                      ffi::Buffer<ffi::S32> jb, ffi::ResultBuffer<DT> rb) {
-  using T = ffi::NativeType<DT>;
-  const int64_t nb = ib.element_count();
-  const T *__restrict x0 = x0b.typed_data(), *__restrict u = ub.typed_data();
-  const int32_t *__restrict I = ib.typed_data(), *__restrict J = jb.typed_data();
-  T* __restrict out = rb->typed_data();
-  for (int64_t b = 0; b < nb; ++b) {
-    const int64_t i = I[b], j = J[b];
-    T d[3];
-    for (int k = 0; k < 3; ++k) d[k] = (x0[3 * i + k] - x0[3 * j + k]) + (u[3 * i + k] - u[3 * j + k]);
-    out[b] = std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
-  }
-  return ffi::Error::Success();
-}
-
 }  // namespace
 
 #define JAXDEM_CONTACTS(NAME, DT)                                                   \
@@ -380,16 +454,8 @@ ffi::Error BondLength(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<ffi::
                                     .Ret<ffi::Buffer<DT>>()                         \
                                     .Ret<ffi::Buffer<DT>>()                         \
                                     .Ret<ffi::Buffer<DT>>()                         \
+                                    .Ret<ffi::Buffer<DT>>()                         \
                                     .Attr<int64_t>("flags"));
-
-#define JAXDEM_LENGTH(NAME, DT)                                                     \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, BondLength<DT>,                               \
-                                ffi::Ffi::Bind()                                    \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<ffi::S32>>()                   \
-                                    .Arg<ffi::Buffer<ffi::S32>>()                   \
-                                    .Ret<ffi::Buffer<DT>>());
 
 #define JAXDEM_WALLS(NAME, DT)                                                      \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, Walls<DT>,                                    \
@@ -412,7 +478,5 @@ JAXDEM_CONTACTS(JaxdemContactsF32, ffi::F32)
 JAXDEM_CONTACTS(JaxdemContactsF64, ffi::F64)
 JAXDEM_BONDS(JaxdemBondsF32, ffi::F32)
 JAXDEM_BONDS(JaxdemBondsF64, ffi::F64)
-JAXDEM_LENGTH(JaxdemBondLengthF32, ffi::F32)
-JAXDEM_LENGTH(JaxdemBondLengthF64, ffi::F64)
 JAXDEM_WALLS(JaxdemWallsF32, ffi::F32)
 JAXDEM_WALLS(JaxdemWallsF64, ffi::F64)
