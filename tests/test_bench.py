@@ -44,7 +44,8 @@ def test_a_case_reports_what_it_ran(tmp_path):
     bench.write_markdown(res, doc)
     text = doc.read_text()
     assert "before" in text and "after" in text and "old" not in text
-    assert f"| bonded | float32 | {r['n']} | {r['bonds']} |" in text
+    assert f"| bonded | float32 | {r['kernels']} | {r['n']} | {r['bonds']} |" in text
+    assert r["kernels"] in ("native", "jax")
     json.dumps(r)                                # JSON-serialisable as reported
 
 
