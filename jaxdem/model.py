@@ -576,21 +576,23 @@ class Model:
         dissipative part, reactions [B, 3] and (energy, boundary power, its dissipative
         part)."""
         ft = self.features
-        rows = []
-        for b, kind in enumerate(self.boundary_kinds):
-            vel, shift = self._wall_motion(params, b, t)
-            shape = params.wall_shape[b]
-            if kind == "plane":
-                shape = shape / jnp.linalg.norm(shape)
-            rows.append(jnp.concatenate([params.wall_origin[b], shift, shape, vel, jnp.stack(
-                [params.wall_young[b], params.wall_damping[b], params.wall_viscosity[b],
-                 params.wall_friction[b]])]))
+        # the motion of every boundary at once (_wall_motion, vectorised over B: a few
+        # ops per step whatever the number of boundaries)
+        t0, t1 = params.wall_motion[:, 0], params.wall_motion[:, 1]
+        moving = (t >= t0) & (t < t1)
+        vel = jnp.where(moving[:, None], params.wall_velocity, 0.0)
+        shift = params.wall_velocity * (jnp.clip(t, t0, t1) - t0)[:, None]
+        plane = np.array([k == "plane" for k in self.boundary_kinds])[:, None]
+        shape = params.wall_shape
+        shape = jnp.where(plane, shape / jnp.linalg.norm(shape, axis=1, keepdims=True), shape)
+        wp = jnp.concatenate([params.wall_origin, shift, shape, vel, jnp.stack(
+            [params.wall_young, params.wall_damping, params.wall_viscosity, params.wall_friction], 1)], 1)
         mp = jnp.stack([params.e_prime, params.contact_area_factor, params.alpha, params.damping_ratio,
                         params.viscosity_ratio])
         cfg = tuple((kind, bool(ft.wall_damping[b]), bool(ft.wall_friction[b]))
                     for b, kind in enumerate(self.boundary_kinds))
         with NV.scopes(**{f"boundary_{name}": True for name in self.boundary_names}):
-            return NV.walls(cfg, x, u, v, d["radius"], d["mass"], d["material"], mp, jnp.stack(rows))
+            return NV.walls(cfg, x, u, v, d["radius"], d["mass"], d["material"], mp, wp)
 
     def wall_kinematics(self, params: Params, b: int, t):
         """Velocity and reference point of boundary b at time t: it moves with
