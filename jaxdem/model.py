@@ -434,7 +434,8 @@ class Model:
             w = -0.5 * f[:, :, None] * dx[:, None, :]
             return W.at[i].add(w, mode="drop").at[j].add(w, mode="drop")
         dissipative = ft.pair_damping or ft.pair_friction
-        native_bonds = ft.bonds and self.native and not (stress or ft.damage_band)
+        native_bonds = self.fused_fracture(stress)
+        native_contacts = self.native and not (ft.granular_terms or stress)
         if native_bonds:   # first: the contacts' mask needs the bonds after the test
             with jax.named_scope("bond_forces"):
                 b = d["bond"]
@@ -456,7 +457,7 @@ class Model:
                     sb = gr["bond"]
                     mask = mask & ~((sb >= 0) & intact[jnp.maximum(sb, 0)])
                 ic, jc = jnp.where(mask, i, 0), jnp.where(mask, j, 0)
-                if self.native and not (ft.granular_terms or stress):
+                if native_contacts:
                     Fc, Fdc, e = self._native_contacts(d, x, u, v, nbrs.idx, intact, gr)
                     F, F_diss, elastic = F + Fc, F_diss + Fdc, elastic + e
                 elif not ft.granular_terms:
@@ -468,7 +469,7 @@ class Model:
                     if ft.rotations:
                         iw, jw = jnp.where(mask, i, n), jnp.where(mask, j, n)
                         torque = torque.at[iw].add(go["ti"], mode="drop").at[jw].add(go["tj"], mode="drop")
-                if not (self.native and not (ft.granular_terms or stress)):
+                if not native_contacts:
                     if stress:
                         W = virial(W, jnp.where(mask, i, n), jnp.where(mask, j, n), f, _rel(x, u, ic, jc))
                     i, j = jnp.where(mask, i, n), jnp.where(mask, j, n)
@@ -508,7 +509,7 @@ class Model:
         reactions = []
         p_bound = jnp.zeros((), x.dtype)
         p_wall_diss = jnp.zeros((), x.dtype)
-        native_walls = self.native and self.boundary_kinds and not (ft.granular_terms or stress)
+        native_walls = native_contacts and bool(self.boundary_kinds)
         if native_walls:   # every boundary in one pass of the fused kernel
             Fw, Fdw, reactions, sc = self._native_walls(params, d, x, u, v, t)
             F, F_diss, elastic = F + Fw, F_diss + Fdw, elastic + sc[0]
@@ -576,12 +577,8 @@ class Model:
         dissipative part, reactions [B, 3] and (energy, boundary power, its dissipative
         part)."""
         ft = self.features
-        # the motion of every boundary at once (_wall_motion, vectorised over B: a few
-        # ops per step whatever the number of boundaries)
-        t0, t1 = params.wall_motion[:, 0], params.wall_motion[:, 1]
-        moving = (t >= t0) & (t < t1)
-        vel = jnp.where(moving[:, None], params.wall_velocity, 0.0)
-        shift = params.wall_velocity * (jnp.clip(t, t0, t1) - t0)[:, None]
+        # the motion of every boundary at once: a few ops per step whatever their number
+        vel, shift = self._wall_motion(params, slice(None), t)
         plane = np.array([k == "plane" for k in self.boundary_kinds])[:, None]
         shape = params.wall_shape
         shape = jnp.where(plane, shape / jnp.linalg.norm(shape, axis=1, keepdims=True), shape)
@@ -601,10 +598,11 @@ class Model:
         return vel, params.wall_origin[b] + shift
 
     def _wall_motion(self, params, b, t):
+        """(velocity, displacement) of boundary b at time t ([3] each; b a slice: [B, 3])."""
         t0, t1 = params.wall_motion[b, 0], params.wall_motion[b, 1]
         moving = (t >= t0) & (t < t1)
-        vel = jnp.where(moving, params.wall_velocity[b], 0.0)
-        return vel, params.wall_velocity[b] * (jnp.clip(t, t0, t1) - t0)
+        vel = jnp.where(moving[..., None], params.wall_velocity[b], 0.0)
+        return vel, params.wall_velocity[b] * (jnp.clip(t, t0, t1) - t0)[..., None]
 
     def _granular_inputs(self, x, nbrs, granular):
         """What the granular terms read, zeros where ``granular`` does not give it

@@ -42,6 +42,39 @@ inline void barrier(T r, T r_ref, T rbar, T alpha, T ae, T& force, T& energy) {
   energy = s < s_m ? phi_c - k_b * (s_b * s_b - s_m * s_m) / (s_m * s_m) * (s - s_m) : phi_c;
 }
 
+// The contact law of a touching pair (contacts.contact_pairs / boundaries.wall_forces
+// after the geometry): compression of the bar of Eq. 3 with r_e = 2 rbar plus the
+// barrier, the dashpot of Eq. 10 and Eq. 5 on the stiffness k (A E' / 2 rbar for a
+// pair, A E' / R for a boundary). c_sm and eta_sm are 2 lambda_d sqrt(m) and
+// 2 zeta_t sqrt(m). Writes the force f and its dissipative part g; returns the energy.
+template <typename T>
+inline T contact_law(T r, T rbar, T alpha, T ae, T k, T c_sm, T eta_sm, T mu, const T* nrm,
+                     const T* dv, bool damping, bool friction, T* f, T* g) {
+  const T r_e = T(2) * rbar;
+  const T uu = (r - r_e) / r_e;
+  T fb, ebar;
+  barrier(r, r_e, rbar, alpha, ae, fb, ebar);
+  const T p_el = -(ae * (uu + T(0.5) * uu * uu) + fb);
+  const T sk = std::sqrt(k);
+  const T vn = dv[0] * nrm[0] + dv[1] * nrm[1] + dv[2] * nrm[2];
+  T pn = p_el;
+  if (damping) pn = pn - c_sm * sk * vn;
+  pn = pn > T(0) ? pn : T(0);
+  for (int k = 0; k < 3; ++k) f[k] = pn * nrm[k];
+  if (friction) {
+    const T ut[3] = {dv[0] - vn * nrm[0], dv[1] - vn * nrm[1], dv[2] - vn * nrm[2]};
+    const T ut2 = ut[0] * ut[0] + ut[1] * ut[1] + ut[2] * ut[2];
+    if (ut2 > T(0)) {
+      const T eta = eta_sm * sk;
+      const T coulomb = mu * pn / std::sqrt(ut2);
+      const T gain = eta < coulomb ? eta : coulomb;
+      for (int k = 0; k < 3; ++k) f[k] -= gain * ut[k];
+    }
+  }
+  for (int k = 0; k < 3; ++k) g[k] = f[k] - p_el * nrm[k];
+  return ae * r_e * (T(0.5) * uu * uu + uu * uu * uu * T(1.0 / 6.0)) + ebar;
+}
+
 // Adds a pair's force f (and its dissipative part g) to particle j at once and to
 // particle i through a running sum flushed when i changes: the lists are sorted by i,
 // so this halves the read-modify-writes of the scatter.
@@ -119,28 +152,10 @@ ffi::Error Contacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
     const T ae = ac * a0 * e;
     const T inv = T(1) / r;
     const T nrm[3] = {dx[0] * inv, dx[1] * inv, dx[2] * inv};
-    const T uu = (r - r_e) / r_e;
-    T fb, ebar;
-    barrier(r, r_e, rbar, alpha, ae, fb, ebar);
-    const T p_el = -(ae * (uu + T(0.5) * uu * uu) + fb);
-    energy += double(ae * r_e * (T(0.5) * uu * uu + uu * uu * uu * T(1.0 / 6.0)) + ebar);
-    const T sk = std::sqrt(ae / r_e);
-    const T vn = dv[0] * nrm[0] + dv[1] * nrm[1] + dv[2] * nrm[2];
-    T pn = p_el;
-    if (damping) pn = pn - T(2) * tab[3 * nt + t] * sm * sk * vn;
-    pn = pn > T(0) ? pn : T(0);
-    T f[3] = {pn * nrm[0], pn * nrm[1], pn * nrm[2]};
-    if (friction) {
-      const T ut[3] = {dv[0] - vn * nrm[0], dv[1] - vn * nrm[1], dv[2] - vn * nrm[2]};
-      const T ut2 = ut[0] * ut[0] + ut[1] * ut[1] + ut[2] * ut[2];
-      if (ut2 > T(0)) {
-        const T eta = T(2) * tab[4 * nt + t] * sm * sk;
-        const T coulomb = tab[5 * nt + t] * pn / std::sqrt(ut2);
-        const T gain = eta < coulomb ? eta : coulomb;
-        for (int q = 0; q < 3; ++q) f[q] -= gain * ut[q];
-      }
-    }
-    const T g[3] = {f[0] - p_el * nrm[0], f[1] - p_el * nrm[1], f[2] - p_el * nrm[2]};
+    T f[3], g[3];
+    energy += double(contact_law(r, rbar, alpha, ae, ae / r_e, T(2) * tab[3 * nt + t] * sm,
+                                 T(2) * tab[4 * nt + t] * sm, tab[5 * nt + t], nrm, dv, damping,
+                                 friction, f, g));
     acc.add(i, j, f, g);
   }
   acc.flush();
@@ -225,6 +240,16 @@ void bonds_pass1(BondBlock<T>& p, int64_t b0, int m) {
     }
 }
 
+// pass 1 for flags F (1 dashpot, 2 fracture test, 4 d0 given), chosen once per call
+template <typename T, int F>
+void bonds_pass1_f(BondBlock<T>& p, int64_t b0, int m) {
+  bonds_pass1<T, (F & 1) != 0, (F & 2) != 0, (F & 4) != 0>(p, b0, m);
+}
+template <typename T>
+constexpr void (*kPass1[8])(BondBlock<T>&, int64_t, int) = {
+    bonds_pass1_f<T, 0>, bonds_pass1_f<T, 1>, bonds_pass1_f<T, 2>, bonds_pass1_f<T, 3>,
+    bonds_pass1_f<T, 4>, bonds_pass1_f<T, 5>, bonds_pass1_f<T, 6>, bonds_pass1_f<T, 7>};
+
 // Bonds (contacts.bond_pairs, sharp criterion) with the fracture test of
 // bonds.break_bonds: a bond intact before (w_prev = 1) stays intact while its strain
 // eps = u + u^2/2 < eps_c (flag 2), and only intact bonds act. flags: 1 dashpot,
@@ -260,26 +285,11 @@ ffi::Error Bonds(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
   BondBlock<T> P{x0, u, v, I, J, re, rb, AE, AL, W, EC, KD, D0, WN, nb};
   T *fx = P.fx, *fy = P.fy, *fz = P.fz, *gx = P.gx, *gy = P.gy, *gz = P.gz, *en = P.en;
   int32_t* bar = P.bar;
+  const auto pass1 = kPass1<T>[(damping ? 1 : 0) | (fracture ? 2 : 0) | (has_d0 ? 4 : 0)];
   double energy = 0.0;
   for (int64_t b0 = 0; b0 < nb; b0 += kBlock) {
     const int m = nb - b0 < kBlock ? int(nb - b0) : kBlock;
-    if (damping) {
-      if (fracture) {
-        if (has_d0) bonds_pass1<T, true, true, true>(P, b0, m);
-        else bonds_pass1<T, true, true, false>(P, b0, m);
-      } else {
-        if (has_d0) bonds_pass1<T, true, false, true>(P, b0, m);
-        else bonds_pass1<T, true, false, false>(P, b0, m);
-      }
-    } else {
-      if (fracture) {
-        if (has_d0) bonds_pass1<T, false, true, true>(P, b0, m);
-        else bonds_pass1<T, false, true, false>(P, b0, m);
-      } else {
-        if (has_d0) bonds_pass1<T, false, false, true>(P, b0, m);
-        else bonds_pass1<T, false, false, false>(P, b0, m);
-      }
-    }
+    pass1(P, b0, m);
     for (int q = 0; q < m; ++q) {
       const int64_t b = b0 + q, i = I[b], j = J[b];
       if (bar[q]) {   // inside the barrier: the whole bond again, scalar
@@ -375,36 +385,16 @@ ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ff
       const T a0 = T(M_PI) * (T(4) * Ri) * (T(4) * Ri) / T(8);
       const T ae = ac * a0 * e;
       const T sm = std::sqrt(M[i]);
-      const T r = T(2) * h, r_e = T(2) * Ri;   // the mirror image: Phi_c(2h) / 2
-      const T uu = (r - r_e) / r_e;
-      T fb, ebar;
-      barrier(r, r_e, Ri, alpha, ae, fb, ebar);
-      const T p_el = -(ae * (uu + T(0.5) * uu * uu) + fb);
-      energy += double(T(0.5) * (ae * r_e * (T(0.5) * uu * uu + uu * uu * uu * T(1.0 / 6.0)) + ebar));
-      const T sk = std::sqrt(ae / Ri);
-      T dv[3];
+      T dv[3], f[3], g[3];
       for (int k = 0; k < 3; ++k) dv[k] = v[3 * i + k] - w[9 + k];
-      const T vn = dv[0] * nrm[0] + dv[1] * nrm[1] + dv[2] * nrm[2];
-      T pn = p_el;
-      if (damping) pn = pn - T(2) * lam * sm * sk * vn;
-      pn = pn > T(0) ? pn : T(0);
-      T f[3] = {pn * nrm[0], pn * nrm[1], pn * nrm[2]};
-      if (friction) {
-        const T ut[3] = {dv[0] - vn * nrm[0], dv[1] - vn * nrm[1], dv[2] - vn * nrm[2]};
-        const T ut2 = ut[0] * ut[0] + ut[1] * ut[1] + ut[2] * ut[2];
-        if (ut2 > T(0)) {
-          const T eta = T(2) * zt * sm * sk;
-          const T coulomb = w[15] * pn / std::sqrt(ut2);
-          const T gain = eta < coulomb ? eta : coulomb;
-          for (int k = 0; k < 3; ++k) f[k] -= gain * ut[k];
-        }
-      }
+      // the mirror image: Phi_c(2h) / 2 of a pair of radius R
+      energy += double(T(0.5) * contact_law(T(2) * h, Ri, alpha, ae, ae / Ri, T(2) * lam * sm, T(2) * zt * sm, w[15],
+                                            nrm, dv, damping, friction, f, g));
       for (int k = 0; k < 3; ++k) {
-        const T g = f[k] - p_el * nrm[k];
         F[3 * i + k] += f[k];
-        Fd[3 * i + k] += g;
+        Fd[3 * i + k] += g[k];
         p_bound += double(f[k] * w[9 + k]);
-        p_diss += double(g * w[9 + k]);
+        p_diss += double(g[k] * w[9 + k]);
       }
       rx -= double(f[0]), ry -= double(f[1]), rz -= double(f[2]);
     }
@@ -417,62 +407,26 @@ ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ff
 
 }  // namespace
 
-#define JAXDEM_CONTACTS(NAME, DT)                                                   \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, Contacts<DT>,                                 \
-                                ffi::Ffi::Bind()                                    \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<ffi::S32>>()                   \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<ffi::S32>>()                   \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<ffi::S32>>()                   \
-                                    .Arg<ffi::Buffer<ffi::U8>>()                    \
-                                    .Ret<ffi::Buffer<DT>>()                         \
-                                    .Ret<ffi::Buffer<DT>>()                         \
-                                    .Ret<ffi::Buffer<DT>>()                         \
-                                    .Attr<int64_t>("flags"));
-
-#define JAXDEM_BONDS(NAME, DT)                                                      \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, Bonds<DT>,                                    \
-                                ffi::Ffi::Bind()                                    \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<ffi::S32>>()                   \
-                                    .Arg<ffi::Buffer<ffi::S32>>()                   \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Ret<ffi::Buffer<DT>>()                         \
-                                    .Ret<ffi::Buffer<DT>>()                         \
-                                    .Ret<ffi::Buffer<DT>>()                         \
-                                    .Ret<ffi::Buffer<DT>>()                         \
-                                    .Attr<int64_t>("flags"));
-
-#define JAXDEM_WALLS(NAME, DT)                                                      \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, Walls<DT>,                                    \
-                                ffi::Ffi::Bind()                                    \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<ffi::S32>>()                   \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<DT>>()                         \
-                                    .Arg<ffi::Buffer<ffi::S32>>()                   \
-                                    .Ret<ffi::Buffer<DT>>()                         \
-                                    .Ret<ffi::Buffer<DT>>()                         \
-                                    .Ret<ffi::Buffer<DT>>()                         \
-                                    .Ret<ffi::Buffer<DT>>());
+// FFI bindings: the argument and result buffers of each kernel, in order
+#define ARG_T(DT) .Arg<ffi::Buffer<DT>>()
+#define ARG_I .Arg<ffi::Buffer<ffi::S32>>()
+#define RET_T(DT) .Ret<ffi::Buffer<DT>>()
+#define JAXDEM_CONTACTS(NAME, DT)                                                             \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                              \
+      NAME, Contacts<DT>,                                                                     \
+      ffi::Ffi::Bind() ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT) \
+          ARG_I.Arg<ffi::Buffer<ffi::U8>>() RET_T(DT) RET_T(DT) RET_T(DT).Attr<int64_t>("flags"));
+#define JAXDEM_BONDS(NAME, DT)                                                                \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                              \
+      NAME, Bonds<DT>,                                                                        \
+      ffi::Ffi::Bind() ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_I ARG_T(DT) ARG_T(DT) ARG_T(DT) \
+          ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) RET_T(DT) RET_T(DT) RET_T(DT)      \
+              RET_T(DT).Attr<int64_t>("flags"));
+#define JAXDEM_WALLS(NAME, DT)                                                                \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                              \
+      NAME, Walls<DT>,                                                                        \
+      ffi::Ffi::Bind() ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT)       \
+          ARG_T(DT) ARG_I RET_T(DT) RET_T(DT) RET_T(DT) RET_T(DT));
 
 JAXDEM_CONTACTS(JaxdemContactsF32, ffi::F32)
 JAXDEM_CONTACTS(JaxdemContactsF64, ffi::F64)
