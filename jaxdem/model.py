@@ -442,12 +442,13 @@ class Model:
                 flags = NV.DAMPING * ft.pair_damping + NV.FRACTURE * fracture_test
                 d0 = b.get("d0", jnp.zeros((3, 0), x.dtype))
                 with NV.scopes(pair_damping=ft.pair_damping):
-                    Fb, Fdb, eb, wn = NV.bonds(flags, x, u, v, b["i"], b["j"], b["r_e"], b["rbar"],
-                                               b["ae"], b["alpha"], b["c"], intact.astype(x.dtype),
-                                               b["eps_c"], b["kd"], d0)
+                    Fb, Fdb, eb, on, broken = NV.bonds(flags, x, u, v, b["i"], b["j"], b["r_e"],
+                                                       b["rbar"], b["ae"], b["alpha"], b["c"], intact,
+                                                       b["eps_c"], b["kd"], d0)
                 F, F_diss, elastic = F + Fb, F_diss + Fdb, elastic + eb
                 if fracture_test:
-                    intact = wn > 0
+                    intact = on
+                    aux["n_broken"] = broken
                 aux["intact"] = intact
         if ft.contacts:
             with jax.named_scope("contact_forces"):
@@ -728,7 +729,7 @@ class Model:
         if fused:
             intact = aux["intact"]
         if self.features.bonds:
-            fracture = fracture + self._released(params, d, st, intact, r)
+            fracture = fracture + self._released(params, d, st, intact, r, aux.get("n_broken"))
         if self.features.multibody:
             dx = _rel(st.x0, st.u, d["bond"]["i"], d["bond"]["j"])
             fracture = fracture + self._released_multibody(params, d, st, intact, dx, aux)
@@ -789,17 +790,17 @@ class Model:
         ft = self.features
         return bool(ft.bonds and self.native and not (stress or ft.damage_band))
 
-    def _released(self, params, d, st, intact, r=None):
+    def _released(self, params, d, st, intact, r=None, n_broken=None):
         """Energy bonds take with them when they break at x_n (bond lengths ``r``, or
-        computed here when None):
+        computed here when None; ``n_broken``, how many broke, when the kernel counted):
         their energy (their contact slot is masked while they hold) minus half their
         work over the last step, Phi(r_n) - Phi'(r_n) (r_n - r_{n-1}) / 2, of which the
         leapfrog kinetic energy has seen only half (the bond force is in F_{n-1}, not in
         F_n)."""
         b = d["bond"]
-        gone = st.intact & ~intact
 
         def released(_):
+            gone = st.intact & ~intact
             i, j = b["i"], b["j"]
             dx = _rel(st.x0, st.u, i, j)
             rn = jnp.sqrt(C.dot3(dx, dx)) if r is None else r
@@ -818,7 +819,8 @@ class Model:
             energy = jnp.where(ok, energy, 0.0)
             return jnp.sum(jnp.where(gone, energy - 0.5 * dphi * (rn - r_prev), 0.0))
         # evaluated only in the steps where a bond breaks (most steps: none)
-        return lax.cond(jnp.any(gone), released, lambda _: jnp.zeros((), st.u.dtype), None)
+        broke = jnp.any(st.intact & ~intact) if n_broken is None else n_broken > 0
+        return lax.cond(broke, released, lambda _: jnp.zeros((), st.u.dtype), None)
 
     def _released_multibody(self, params, d, st, intact, dx, aux):
         """Energy the multibody term releases when bonds break at x_n: W_old(x_n) -

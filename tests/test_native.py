@@ -86,7 +86,7 @@ def test_bond_kernel_equals_reference(x64):
     nb = len(pairs)
     one = jnp.ones(nb)
     ae, c = 3e5 * one, 2e-3 * one
-    w = jnp.asarray(rng.integers(0, 2, nb), jnp.float64)
+    w = jnp.asarray(rng.integers(0, 2, nb), bool)
     u = jnp.asarray(rng.normal(0, 2e-3, (n, 3)))
     v = jnp.asarray(rng.normal(0, 0.1, (n, 3)))
     x0 = jnp.asarray(x)
@@ -97,10 +97,13 @@ def test_bond_kernel_equals_reference(x64):
             args = (x0, u, v, i, j, r_e, 0.01 * one, ae, 0.25 * one, c, w, 0.05 * one, kd, dd)
             got = jax.jit(NV.bonds, static_argnums=0)(flags, *args)
             ref = jax.jit(NV.bonds_reference, static_argnums=0)(flags, *args)
-            for a, b in zip(got, ref):
+            for a, b in zip(got[:3], ref[:3]):
                 _close(a, b)
-    broke = (np.asarray(ref[3]) == 0) & (np.asarray(w) == 1)
-    assert broke.any() and (np.asarray(ref[3]) == 1).any()   # the test broke some, kept some
+            np.testing.assert_array_equal(got[3], ref[3])   # status after the test
+            assert int(got[4]) == int(ref[4])               # and how many it broke
+    broke = ~np.asarray(ref[3]) & np.asarray(w)
+    assert broke.any() and np.asarray(ref[3]).any()   # the test broke some, kept some
+    assert int(ref[4]) == int(broke.sum())
 
 
 def _scene(precision="float64"):

@@ -141,7 +141,7 @@ def contacts_reference(flags, x0, u, v, idx, radius, mass, material, tables, slo
     i, j = idx[0], idx[1]
     mask = (i < n) & (j < n)
     if flags & EXCLUSIVE:
-        mask = mask & ~((slot >= 0) & (intact[jnp.maximum(slot, 0)] > 0))
+        mask = mask & ~((slot >= 0) & intact.astype(bool)[jnp.maximum(slot, 0)])
     ic, jc = jnp.where(mask, i, 0), jnp.where(mask, j, 0)
     dx = (x0[ic] - x0[jc]) + (u[ic] - u[jc])
     dv = v[ic] - v[jc]
@@ -166,7 +166,7 @@ def contacts(flags, x0, u, v, idx, radius, mass, material, tables, slot, intact)
             jax.ShapeDtypeStruct((1,), dt))
     F, Fd, e = _call("Contacts", outs, x0, u, v, idx.astype(jnp.int32), radius, mass,
                      material.astype(jnp.int32), tables, slot.astype(jnp.int32),
-                     intact.astype(jnp.uint8), flags=flags)
+                     intact.astype(bool), flags=flags)
     return F, Fd, e[0]
 
 
@@ -186,20 +186,23 @@ def bond_constants(r_e, ae, c):
 
 def bonds_reference(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, eps_c, kd, d0):
     """Bonds (sharp criterion), in pure JAX: with ``FRACTURE`` a bond intact before
-    (``w`` = 1) stays intact while its strain is below ``eps_c`` (bonds.break_bonds);
+    (``w``, bool) stays intact while its strain is below ``eps_c`` (bonds.break_bonds);
     the intact ones act. Returns (force (N, 3), dissipative part (N, 3), energy of the
-    intact bonds, status after the test (1 intact, 0 broken)). ``kd``
-    (:func:`bond_constants`) and ``d0`` (x0_i - x0_j, (3, nb), or (3, 0)) are
+    intact bonds, status after the test (bool), number of bonds the test broke).
+    ``kd`` (:func:`bond_constants`) and ``d0`` (x0_i - x0_j, (3, nb), or (3, 0)) are
     redundant copies that only the kernel reads: derivatives flow through the rest."""
     n = x0.shape[0]
     dx = (x0[i] - x0[j]) + (u[i] - u[j])
     dv = v[i] - v[j]
+    on = w
     if flags & FRACTURE:
         r = jnp.sqrt(C.dot3(dx, dx))
-        w = jnp.where((w > 0) & (potential.bar_strain(r, r_e) < eps_c), 1.0, 0.0).astype(w.dtype)
-    on = jnp.ones(i.shape, bool)
-    f, e, fd = C.bond_pairs(dx, dv, r_e, rbar, ae, alpha, c, on, damping=bool(flags & DAMPING))
-    return _scatter(n, i, j, f * w[:, None]), _scatter(n, i, j, fd * w[:, None]), jnp.sum(e * w), w
+        on = w & (potential.bar_strain(r, r_e) < eps_c)
+    wf = on.astype(x0.dtype)[:, None]
+    f, e, fd = C.bond_pairs(dx, dv, r_e, rbar, ae, alpha, c, jnp.ones(i.shape, bool),
+                            damping=bool(flags & DAMPING))
+    return (_scatter(n, i, j, f * wf), _scatter(n, i, j, fd * wf), jnp.sum(e * wf[:, 0]), on,
+            jnp.sum(w & ~on, dtype=jnp.int32))
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
@@ -207,11 +210,13 @@ def bonds(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, eps_c, kd, d0):
     """:func:`bonds_reference` by the fused kernel."""
     n, dt = x0.shape[0], x0.dtype
     outs = (jax.ShapeDtypeStruct((n, 3), dt), jax.ShapeDtypeStruct((n, 3), dt),
-            jax.ShapeDtypeStruct((1,), dt), jax.ShapeDtypeStruct(i.shape, dt))
+            jax.ShapeDtypeStruct((1,), dt), jax.ShapeDtypeStruct(i.shape, jnp.bool_),
+            jax.ShapeDtypeStruct((1,), jnp.int32))
     has_d0 = 4 if d0.shape[-1] == i.shape[0] and i.shape[0] > 0 else 0
-    F, Fd, e, wn = _call("Bonds", outs, x0, u, v, i.astype(jnp.int32), j.astype(jnp.int32),
-                         r_e, rbar, ae, alpha, w, eps_c, kd, d0, flags=flags | has_d0)
-    return F, Fd, e[0], wn
+    F, Fd, e, on, broken = _call("Bonds", outs, x0, u, v, i.astype(jnp.int32), j.astype(jnp.int32),
+                                 r_e, rbar, ae, alpha, w.astype(bool), eps_c, kd, d0,
+                                 flags=flags | has_d0)
+    return F, Fd, e[0], on, broken[0]
 
 
 @bonds.defjvp

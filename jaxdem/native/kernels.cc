@@ -85,19 +85,24 @@ struct Accumulator {
   int64_t cur = -1;
   T fi[3] = {0, 0, 0}, gi[3] = {0, 0, 0};
   Accumulator(T* F_, T* Fd_) : F(F_), Fd(Fd_) {}
-  inline void flush() {
+  inline void flush(bool dissipative = true) {
     if (cur >= 0)
-      for (int q = 0; q < 3; ++q) F[3 * cur + q] += fi[q], Fd[3 * cur + q] += gi[q];
+      for (int q = 0; q < 3; ++q) {
+        F[3 * cur + q] += fi[q];
+        if (dissipative) Fd[3 * cur + q] += gi[q];
+      }
     for (int q = 0; q < 3; ++q) fi[q] = T(0), gi[q] = T(0);
   }
-  inline void add(int64_t i, int64_t j, const T* f, const T* g) {
+  // dissipative false: g is zero and Fd is left alone
+  inline void add(int64_t i, int64_t j, const T* f, const T* g, bool dissipative = true) {
     if (i != cur) {
-      flush();
+      flush(dissipative);
       cur = i;
     }
     for (int q = 0; q < 3; ++q) {
-      fi[q] += f[q], gi[q] += g[q];
-      F[3 * j + q] -= f[q], Fd[3 * j + q] -= g[q];
+      fi[q] += f[q];
+      F[3 * j + q] -= f[q];
+      if (dissipative) gi[q] += g[q], Fd[3 * j + q] -= g[q];
     }
   }
 };
@@ -109,7 +114,7 @@ template <ffi::DataType DT>
 ffi::Error Contacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
                     ffi::Buffer<ffi::S32> idxb, ffi::Buffer<DT> radb, ffi::Buffer<DT> massb,
                     ffi::Buffer<ffi::S32> matb, ffi::Buffer<DT> tabb, ffi::Buffer<ffi::S32> slotb,
-                    ffi::Buffer<ffi::U8> intactb, ffi::ResultBuffer<DT> Fb,
+                    ffi::Buffer<ffi::PRED> intactb, ffi::ResultBuffer<DT> Fb,
                     ffi::ResultBuffer<DT> Fdb, ffi::ResultBuffer<DT> eb, int64_t flags) {
   using T = ffi::NativeType<DT>;
   const int64_t n = radb.element_count();
@@ -124,7 +129,7 @@ ffi::Error Contacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
           *__restrict tab = tabb.typed_data();
   const int32_t* __restrict mat = matb.typed_data();
   const int32_t* __restrict slot = slotb.typed_data();
-  const uint8_t* __restrict intact = intactb.typed_data();
+  const bool* __restrict intact = intactb.typed_data();
   T* F = Fb->typed_data();
   T* Fd = Fdb->typed_data();
   std::memset(F, 0, sizeof(T) * 3 * n);
@@ -134,13 +139,13 @@ ffi::Error Contacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
   for (int64_t p = 0; p < cap; ++p) {
     const int64_t i = I[p], j = J[p];
     if (i >= n || j >= n) continue;
+    if (exclusive && slot[p] >= 0 && intact[slot[p]]) continue;   // the bond acts instead
     T dx[3], dv[3];
     for (int k = 0; k < 3; ++k) dx[k] = (x0[3 * i + k] - x0[3 * j + k]) + (u[3 * i + k] - u[3 * j + k]);
     const T r2 = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2];
     const T rbar = T(0.5) * (R[i] + R[j]);
     const T r_e = T(2) * rbar;
     if (!(r2 > T(0)) || !(r2 < r_e * r_e)) continue;   // apart: no force, no energy
-    if (exclusive && slot[p] >= 0 && intact[slot[p]]) continue;   // the bond acts instead
     const T r = std::sqrt(r2);
     if (!(r < r_e)) continue;
     for (int k = 0; k < 3; ++k) dv[k] = v[3 * i + k] - v[3 * j + k];
@@ -188,12 +193,15 @@ template <typename T>
 struct BondBlock {
   const T *__restrict x0, *__restrict u, *__restrict v;
   const int32_t *__restrict I, *__restrict J;
-  const T *__restrict re, *__restrict rb, *__restrict AE, *__restrict AL, *__restrict W,
+  const T *__restrict re, *__restrict rb, *__restrict AE, *__restrict AL,
       *__restrict EC, *__restrict KD, *__restrict D0;
-  T* __restrict WN;
+  const uint8_t* __restrict W;   // bool storage (0 or 1), as bytes: vectorises
+  uint8_t* __restrict WN;
   int64_t nb;
   alignas(64) T fx[kBlock], fy[kBlock], fz[kBlock], gx[kBlock], gy[kBlock], gz[kBlock], en[kBlock];
-  alignas(64) int32_t bar[kBlock];
+  alignas(64) T bar[kBlock];   // nonzero: the barrier acts (redone in pass 2)
+  alignas(64) T on[kBlock];    // 1: intact after the test
+  T broken;                     // bonds the test broke in the block
 };
 
 // pass 1 of the bond kernel over bonds b0 .. b0 + m: branch free, vectorised
@@ -202,12 +210,15 @@ void bonds_pass1(BondBlock<T>& p, int64_t b0, int m) {
   const T *__restrict x0 = p.x0, *__restrict u = p.u, *__restrict v = p.v;
   const int32_t *__restrict I = p.I, *__restrict J = p.J;
   const T *__restrict re = p.re, *__restrict rb = p.rb, *__restrict AE = p.AE, *__restrict AL = p.AL;
-  const T *__restrict W = p.W, *__restrict EC = p.EC, *__restrict KD = p.KD, *__restrict D0 = p.D0;
-  T *__restrict WN = p.WN, *__restrict fx = p.fx, *__restrict fy = p.fy, *__restrict fz = p.fz;
+  const T *__restrict EC = p.EC, *__restrict KD = p.KD, *__restrict D0 = p.D0;
+  const uint8_t* __restrict W = p.W;
+  uint8_t* __restrict WN = p.WN;
+  T broken = T(0);
+  T *__restrict on = p.on, *__restrict fx = p.fx, *__restrict fy = p.fy, *__restrict fz = p.fz;
   T *__restrict gx = p.gx, *__restrict gy = p.gy, *__restrict gz = p.gz, *__restrict en = p.en;
-  int32_t* __restrict bar = p.bar;
+  T* __restrict bar = p.bar;
   const int64_t nb = p.nb;
-#pragma omp simd
+#pragma omp simd reduction(+ : broken)
   for (int q = 0; q < m; ++q) {
       const int64_t b = b0 + q, i = I[b], j = J[b];
       const T d0x = H0 ? D0[b] : x0[3 * i] - x0[3 * j];
@@ -218,17 +229,22 @@ void bonds_pass1(BondBlock<T>& p, int64_t b0, int m) {
       const T dz = d0z + (u[3 * i + 2] - u[3 * j + 2]);
       const T r2 = dx * dx + dy * dy + dz * dz;
       const T r_e = re[b], rbar = rb[b], ae = AE[b];
-      const bool ok = r2 > T(0);
-      const T r = ok ? std::sqrt(r2) : r_e;
-      const T inv = ok ? T(1) / r : T(0);
+      // branch free and without conditional loads, so that the loop vectorises:
+      // masks as T (1 or 0), r = r_e for coincident particles (force and energy 0)
+      const T ok = r2 > T(0) ? T(1) : T(0);
+      const T r = std::sqrt(r2 > T(0) ? r2 : r_e * r_e);
+      const T inv = ok / r;
       const T uu = (r - r_e) / r_e;
       const T eps = uu + T(0.5) * uu * uu;
-      const T wt = FR ? ((W[b] > T(0)) & (eps < EC[b]) ? T(1) : T(0)) : W[b];
-      WN[b] = wt;
+      const T w_prev = T(W[b]), eps_c = EC[b];
+      const T wt = FR ? w_prev * (eps < eps_c ? T(1) : T(0)) : w_prev;
+      on[q] = wt;
+      WN[b] = uint8_t(wt);
+      broken += w_prev - wt;
       const T r_ref = r_e < T(2) * rbar ? r_e : T(2) * rbar;
       const T delta = AL[b] * rbar;
-      bar[q] = ok & (wt != T(0)) & (r - r_ref + T(2) * delta < delta);
-      en[q] = ok ? wt * (ae * r_e * (T(0.5) * uu * uu + uu * uu * uu * T(1.0 / 6.0))) : T(0);
+      bar[q] = r - r_ref + delta < T(0) ? ok * wt : T(0);   // s = r - r_ref + 2 delta < delta
+      en[q] = ok * wt * (ae * r_e * (T(0.5) * uu * uu + uu * uu * uu * T(1.0 / 6.0)));
       T fd = T(0);
       if constexpr (D) {
         const T vx = v[3 * i] - v[3 * j], vy = v[3 * i + 1] - v[3 * j + 1], vz = v[3 * i + 2] - v[3 * j + 2];
@@ -238,6 +254,7 @@ void bonds_pass1(BondBlock<T>& p, int64_t b0, int m) {
       fx[q] = ft * dx, fy[q] = ft * dy, fz[q] = ft * dz;
       gx[q] = fdw * dx, gy[q] = fdw * dy, gz[q] = fdw * dz;
     }
+  p.broken = broken;
 }
 
 // pass 1 for flags F (1 dashpot, 2 fracture test, 4 d0 given), chosen once per call
@@ -258,14 +275,15 @@ constexpr void (*kPass1[8])(BondBlock<T>&, int64_t, int) = {
 // Pass 1 (vectorised, blocks of 256 bonds) evaluates the bar, pass 2 adds the forces to
 // the particles and redoes, scalar, the rare bonds the barrier acts on. Returns the
 // force and its dissipative part on every particle, the energy of the intact bonds,
-// and the bond status after the test (1 intact, 0 broken).
+// the bond status after the test (true: intact) and the number of bonds it broke.
 template <ffi::DataType DT>
 ffi::Error Bonds(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
                  ffi::Buffer<ffi::S32> ib, ffi::Buffer<ffi::S32> jb, ffi::Buffer<DT> reb,
                  ffi::Buffer<DT> rbarb, ffi::Buffer<DT> aeb, ffi::Buffer<DT> alphab,
-                 ffi::Buffer<DT> wb, ffi::Buffer<DT> epscb, ffi::Buffer<DT> kdb, ffi::Buffer<DT> d0b,
-                 ffi::ResultBuffer<DT> Fb, ffi::ResultBuffer<DT> Fdb, ffi::ResultBuffer<DT> ebb,
-                 ffi::ResultBuffer<DT> wnb, int64_t flags) {
+                 ffi::Buffer<ffi::PRED> wb, ffi::Buffer<DT> epscb, ffi::Buffer<DT> kdb,
+                 ffi::Buffer<DT> d0b, ffi::ResultBuffer<DT> Fb, ffi::ResultBuffer<DT> Fdb,
+                 ffi::ResultBuffer<DT> ebb, ffi::ResultBuffer<ffi::PRED> wnb,
+                 ffi::ResultBuffer<ffi::S32> nbrokenb, int64_t flags) {
   using T = ffi::NativeType<DT>;
   const int64_t n = x0b.element_count() / 3;
   const int64_t nb = ib.element_count();
@@ -275,43 +293,46 @@ ffi::Error Bonds(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
   const int32_t *__restrict I = ib.typed_data(), *__restrict J = jb.typed_data();
   const T *__restrict re = reb.typed_data(), *__restrict rb = rbarb.typed_data(),
           *__restrict AE = aeb.typed_data(), *__restrict AL = alphab.typed_data();
-  const T *__restrict W = wb.typed_data(), *__restrict EC = epscb.typed_data(),
-          *__restrict KD = kdb.typed_data(), *__restrict D0 = d0b.typed_data();
+  const T *__restrict EC = epscb.typed_data(), *__restrict KD = kdb.typed_data(),
+          *__restrict D0 = d0b.typed_data();
+  const bool* __restrict W = wb.typed_data();
   T* __restrict F = Fb->typed_data();
   T* __restrict Fd = Fdb->typed_data();
-  T* __restrict WN = wnb->typed_data();
+  bool* __restrict WN = wnb->typed_data();
   std::memset(F, 0, sizeof(T) * 3 * n);
   std::memset(Fd, 0, sizeof(T) * 3 * n);
-  BondBlock<T> P{x0, u, v, I, J, re, rb, AE, AL, W, EC, KD, D0, WN, nb};
+  BondBlock<T> P{x0,  u,  v,  I,  J,  re, rb, AE, AL, EC, KD, D0, reinterpret_cast<const uint8_t*>(W),
+                 reinterpret_cast<uint8_t*>(WN), nb};
   T *fx = P.fx, *fy = P.fy, *fz = P.fz, *gx = P.gx, *gy = P.gy, *gz = P.gz, *en = P.en;
-  int32_t* bar = P.bar;
+  const T *bar = P.bar, *on = P.on;
+  Accumulator<T> acc(F, Fd);   // the bonds are sorted by i
+  int32_t broken = 0;
   const auto pass1 = kPass1<T>[(damping ? 1 : 0) | (fracture ? 2 : 0) | (has_d0 ? 4 : 0)];
   double energy = 0.0;
   for (int64_t b0 = 0; b0 < nb; b0 += kBlock) {
     const int m = nb - b0 < kBlock ? int(nb - b0) : kBlock;
     pass1(P, b0, m);
+    broken += int32_t(P.broken);
     for (int q = 0; q < m; ++q) {
       const int64_t b = b0 + q, i = I[b], j = J[b];
-      if (bar[q]) {   // inside the barrier: the whole bond again, scalar
+      if (bar[q] != T(0)) {   // inside the barrier: the whole bond again, scalar
         T dx[3], dv[3], f[3], g[3], e;
         for (int k = 0; k < 3; ++k) {
           const T d0k = has_d0 ? D0[k * nb + b] : x0[3 * i + k] - x0[3 * j + k];
           dx[k] = d0k + (u[3 * i + k] - u[3 * j + k]);
           dv[k] = v[3 * i + k] - v[3 * j + k];
         }
-        bond_one(dx, dv, re[b], rb[b], AE[b], AL[b], KD[b], WN[b], damping, f, g, e);
+        bond_one(dx, dv, re[b], rb[b], AE[b], AL[b], KD[b], on[q], damping, f, g, e);
         fx[q] = f[0], fy[q] = f[1], fz[q] = f[2], gx[q] = g[0], gy[q] = g[1], gz[q] = g[2], en[q] = e;
       }
       energy += double(en[q]);
-      F[3 * i] += fx[q], F[3 * i + 1] += fy[q], F[3 * i + 2] += fz[q];
-      F[3 * j] -= fx[q], F[3 * j + 1] -= fy[q], F[3 * j + 2] -= fz[q];
-      if (damping) {
-        Fd[3 * i] += gx[q], Fd[3 * i + 1] += gy[q], Fd[3 * i + 2] += gz[q];
-        Fd[3 * j] -= gx[q], Fd[3 * j + 1] -= gy[q], Fd[3 * j + 2] -= gz[q];
-      }
+      const T f[3] = {fx[q], fy[q], fz[q]}, g[3] = {gx[q], gy[q], gz[q]};
+      acc.add(i, j, f, g, damping);
     }
   }
+  acc.flush(damping);
   ebb->typed_data()[0] = T(energy);
+  nbrokenb->typed_data()[0] = broken;
   return ffi::Error::Success();
 }
 
@@ -415,13 +436,14 @@ ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ff
   XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                              \
       NAME, Contacts<DT>,                                                                     \
       ffi::Ffi::Bind() ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT) \
-          ARG_I.Arg<ffi::Buffer<ffi::U8>>() RET_T(DT) RET_T(DT) RET_T(DT).Attr<int64_t>("flags"));
+          ARG_I.Arg<ffi::Buffer<ffi::PRED>>() RET_T(DT) RET_T(DT) RET_T(DT).Attr<int64_t>("flags"));
 #define JAXDEM_BONDS(NAME, DT)                                                                \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                              \
       NAME, Bonds<DT>,                                                                        \
       ffi::Ffi::Bind() ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_I ARG_T(DT) ARG_T(DT) ARG_T(DT) \
-          ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) RET_T(DT) RET_T(DT) RET_T(DT)      \
-              RET_T(DT).Attr<int64_t>("flags"));
+          ARG_T(DT) .Arg<ffi::Buffer<ffi::PRED>>() ARG_T(DT) ARG_T(DT) ARG_T(DT) RET_T(DT)      \
+              RET_T(DT) RET_T(DT) .Ret<ffi::Buffer<ffi::PRED>>() .Ret<ffi::Buffer<ffi::S32>>()   \
+                  .Attr<int64_t>("flags"));
 #define JAXDEM_WALLS(NAME, DT)                                                                \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                              \
       NAME, Walls<DT>,                                                                        \
