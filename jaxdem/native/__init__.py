@@ -209,14 +209,14 @@ def bonds_reference(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, eps_c, kd
 def bonds(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, eps_c, kd, d0):
     """:func:`bonds_reference` by the fused kernel."""
     n, dt = x0.shape[0], x0.dtype
-    outs = (jax.ShapeDtypeStruct((n, 3), dt), jax.ShapeDtypeStruct((n, 3), dt),
-            jax.ShapeDtypeStruct((1,), dt), jax.ShapeDtypeStruct(i.shape, jnp.bool_),
-            jax.ShapeDtypeStruct((1,), jnp.int32))
+    if 3 * n >= 2**31:
+        raise ValueError(f"bonds: {n} particles; the kernel's 32-bit offsets need 3 N < 2^31")
+    outs = (jax.ShapeDtypeStruct((n, 8), dt), jax.ShapeDtypeStruct((1,), dt),
+            jax.ShapeDtypeStruct(i.shape, jnp.bool_), jax.ShapeDtypeStruct((1,), jnp.int32))
     has_d0 = 4 if d0.shape[-1] == i.shape[0] and i.shape[0] > 0 else 0
-    F, Fd, e, on, broken = _call("Bonds", outs, x0, u, v, i.astype(jnp.int32), j.astype(jnp.int32),
-                                 r_e, rbar, ae, alpha, w.astype(bool), eps_c, kd, d0,
-                                 flags=flags | has_d0)
-    return F, Fd, e[0], on, broken[0]
+    G, e, on, broken = _call("Bonds", outs, x0, u, v, i.astype(jnp.int32), j.astype(jnp.int32),
+                             r_e, rbar, ae, alpha, w.astype(bool), eps_c, kd, d0, flags=flags | has_d0)
+    return G[:, 0:3], G[:, 4:7], e[0], on, broken[0]   # rows (F, 0, F_d, 0)
 
 
 @bonds.defjvp

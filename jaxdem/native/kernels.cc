@@ -189,6 +189,28 @@ inline void bond_one(const T* dx, const T* dv, T r_e, T rbar, T ae, T alpha, T k
 
 constexpr int kBlock = 256;
 
+// 8 lanes (f, 0, f_d, 0) of one particle: the bond kernel adds a bond's force and its
+// dissipative part with one vector read-modify-write (one or two instructions)
+template <typename T>
+struct V8T;
+template <>
+struct V8T<float> {
+  typedef float type __attribute__((vector_size(32)));
+};
+template <>
+struct V8T<double> {
+  typedef double type __attribute__((vector_size(64)));
+};
+template <typename T>
+using V8 = typename V8T<T>::type;
+template <typename T>
+inline void add8(T* p, V8<T> x) {
+  V8<T> y;
+  std::memcpy(&y, p, sizeof(y));
+  y += x;
+  std::memcpy(p, &y, sizeof(y));
+}
+
 template <typename T>
 struct BondBlock {
   const T *__restrict x0, *__restrict u, *__restrict v;
@@ -220,13 +242,15 @@ void bonds_pass1(BondBlock<T>& p, int64_t b0, int m) {
   const int64_t nb = p.nb;
 #pragma omp simd reduction(+ : broken)
   for (int q = 0; q < m; ++q) {
-      const int64_t b = b0 + q, i = I[b], j = J[b];
-      const T d0x = H0 ? D0[b] : x0[3 * i] - x0[3 * j];
-      const T d0y = H0 ? D0[nb + b] : x0[3 * i + 1] - x0[3 * j + 1];
-      const T d0z = H0 ? D0[2 * nb + b] : x0[3 * i + 2] - x0[3 * j + 2];
-      const T dx = d0x + (u[3 * i] - u[3 * j]);
-      const T dy = d0y + (u[3 * i + 1] - u[3 * j + 1]);
-      const T dz = d0z + (u[3 * i + 2] - u[3 * j + 2]);
+      // 32-bit offsets (3 N < 2^31, checked by the caller): gcc gathers with them
+      const int64_t b = b0 + q;
+      const int32_t i = 3 * I[b], j = 3 * J[b];
+      const T d0x = H0 ? D0[b] : x0[i] - x0[j];
+      const T d0y = H0 ? D0[nb + b] : x0[i + 1] - x0[j + 1];
+      const T d0z = H0 ? D0[2 * nb + b] : x0[i + 2] - x0[j + 2];
+      const T dx = d0x + (u[i] - u[j]);
+      const T dy = d0y + (u[i + 1] - u[j + 1]);
+      const T dz = d0z + (u[i + 2] - u[j + 2]);
       const T r2 = dx * dx + dy * dy + dz * dz;
       const T r_e = re[b], rbar = rb[b], ae = AE[b];
       // branch free and without conditional loads, so that the loop vectorises:
@@ -247,7 +271,7 @@ void bonds_pass1(BondBlock<T>& p, int64_t b0, int m) {
       en[q] = ok * wt * (ae * r_e * (T(0.5) * uu * uu + uu * uu * uu * T(1.0 / 6.0)));
       T fd = T(0);
       if constexpr (D) {
-        const T vx = v[3 * i] - v[3 * j], vy = v[3 * i + 1] - v[3 * j + 1], vz = v[3 * i + 2] - v[3 * j + 2];
+        const T vx = v[i] - v[j], vy = v[i + 1] - v[j + 1], vz = v[i + 2] - v[j + 2];
         fd = -KD[b] * (vx * dx + vy * dy + vz * dz) * inv;
       }
       const T ft = (-(ae * eps) + fd) * wt * inv, fdw = fd * wt * inv;
@@ -274,14 +298,15 @@ constexpr void (*kPass1[8])(BondBlock<T>&, int64_t, int) = {
 // the bond; d0 (3, nb) = x0_i - x0_j, constant over a run, saves the gathers of x0.
 // Pass 1 (vectorised, blocks of 256 bonds) evaluates the bar, pass 2 adds the forces to
 // the particles and redoes, scalar, the rare bonds the barrier acts on. Returns the
-// force and its dissipative part on every particle, the energy of the intact bonds,
+// force and its dissipative part on every particle as (N, 8) rows (F, 0, F_d, 0),
+// the energy of the intact bonds,
 // the bond status after the test (true: intact) and the number of bonds it broke.
 template <ffi::DataType DT>
 ffi::Error Bonds(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
                  ffi::Buffer<ffi::S32> ib, ffi::Buffer<ffi::S32> jb, ffi::Buffer<DT> reb,
                  ffi::Buffer<DT> rbarb, ffi::Buffer<DT> aeb, ffi::Buffer<DT> alphab,
                  ffi::Buffer<ffi::PRED> wb, ffi::Buffer<DT> epscb, ffi::Buffer<DT> kdb,
-                 ffi::Buffer<DT> d0b, ffi::ResultBuffer<DT> Fb, ffi::ResultBuffer<DT> Fdb,
+                 ffi::Buffer<DT> d0b, ffi::ResultBuffer<DT> Gb,
                  ffi::ResultBuffer<DT> ebb, ffi::ResultBuffer<ffi::PRED> wnb,
                  ffi::ResultBuffer<ffi::S32> nbrokenb, int64_t flags) {
   using T = ffi::NativeType<DT>;
@@ -296,16 +321,16 @@ ffi::Error Bonds(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
   const T *__restrict EC = epscb.typed_data(), *__restrict KD = kdb.typed_data(),
           *__restrict D0 = d0b.typed_data();
   const bool* __restrict W = wb.typed_data();
-  T* __restrict F = Fb->typed_data();
-  T* __restrict Fd = Fdb->typed_data();
+  T* __restrict G = Gb->typed_data();
   bool* __restrict WN = wnb->typed_data();
-  std::memset(F, 0, sizeof(T) * 3 * n);
-  std::memset(Fd, 0, sizeof(T) * 3 * n);
+  std::memset(G, 0, sizeof(T) * 8 * n);
   BondBlock<T> P{x0,  u,  v,  I,  J,  re, rb, AE, AL, EC, KD, D0, reinterpret_cast<const uint8_t*>(W),
                  reinterpret_cast<uint8_t*>(WN), nb};
   T *fx = P.fx, *fy = P.fy, *fz = P.fz, *gx = P.gx, *gy = P.gy, *gz = P.gz, *en = P.en;
   const T *bar = P.bar, *on = P.on;
-  Accumulator<T> acc(F, Fd);   // the bonds are sorted by i
+  // particle i's running sum (the bonds are sorted by i), flushed when i changes
+  V8<T> acc = {};
+  int64_t cur = -1;
   int32_t broken = 0;
   const auto pass1 = kPass1<T>[(damping ? 1 : 0) | (fracture ? 2 : 0) | (has_d0 ? 4 : 0)];
   double energy = 0.0;
@@ -326,11 +351,17 @@ ffi::Error Bonds(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
         fx[q] = f[0], fy[q] = f[1], fz[q] = f[2], gx[q] = g[0], gy[q] = g[1], gz[q] = g[2], en[q] = e;
       }
       energy += double(en[q]);
-      const T f[3] = {fx[q], fy[q], fz[q]}, g[3] = {gx[q], gy[q], gz[q]};
-      acc.add(i, j, f, g, damping);
+      const V8<T> fg = {fx[q], fy[q], fz[q], T(0), gx[q], gy[q], gz[q], T(0)};
+      if (i != cur) {
+        if (cur >= 0) add8(G + 8 * cur, acc);
+        acc = V8<T>{};
+        cur = i;
+      }
+      acc += fg;
+      add8(G + 8 * j, -fg);
     }
   }
-  acc.flush(damping);
+  if (cur >= 0) add8(G + 8 * cur, acc);
   ebb->typed_data()[0] = T(energy);
   nbrokenb->typed_data()[0] = broken;
   return ffi::Error::Success();
@@ -442,7 +473,7 @@ ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ff
       NAME, Bonds<DT>,                                                                        \
       ffi::Ffi::Bind() ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_I ARG_T(DT) ARG_T(DT) ARG_T(DT) \
           ARG_T(DT) .Arg<ffi::Buffer<ffi::PRED>>() ARG_T(DT) ARG_T(DT) ARG_T(DT) RET_T(DT)      \
-              RET_T(DT) RET_T(DT) .Ret<ffi::Buffer<ffi::PRED>>() .Ret<ffi::Buffer<ffi::S32>>()   \
+              RET_T(DT) .Ret<ffi::Buffer<ffi::PRED>>() .Ret<ffi::Buffer<ffi::S32>>()             \
                   .Attr<int64_t>("flags"));
 #define JAXDEM_WALLS(NAME, DT)                                                                \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                              \
