@@ -395,18 +395,29 @@ ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ff
   std::memset(F, 0, sizeof(T) * 3 * n);
   std::memset(Fd, 0, sizeof(T) * 3 * n);
   double energy = 0.0, p_bound = 0.0, p_diss = 0.0;
+  alignas(64) T hb[kBlock];   // a plane: the gaps of a block of particles (pass 1)
   for (int64_t b = 0; b < nw; ++b) {
-    const T* w = wp + 16 * b;
+    T w[16];   // a local copy: the stores to F cannot alias it
+    std::memcpy(w, wp + 16 * b, sizeof(w));
     const bool damping = wf[b] & 1, friction = wf[b] & 2, box = wf[b] & 4;
     double rx = 0.0, ry = 0.0, rz = 0.0;
     for (int64_t i = 0; i < n; ++i) {
       T rel[3], nrm[3], h;
-      for (int k = 0; k < 3; ++k) rel[k] = (x0[3 * i + k] - w[k]) + (u[3 * i + k] - w[3 + k]);
       if (!box) {
-        h = rel[0] * w[6] + rel[1] * w[7] + rel[2] * w[8];
+        if (i % kBlock == 0) {   // the gaps of the next block, vectorised
+          const int64_t m = n - i < kBlock ? n - i : kBlock;
+#pragma omp simd
+          for (int64_t q = 0; q < m; ++q) {
+            const int64_t k = 3 * (i + q);
+            hb[q] = ((x0[k] - w[0]) + (u[k] - w[3])) * w[6] + ((x0[k + 1] - w[1]) + (u[k + 1] - w[4])) * w[7] +
+                    ((x0[k + 2] - w[2]) + (u[k + 2] - w[5])) * w[8];
+          }
+        }
+        h = hb[i % kBlock];
         if (!(h < R[i])) continue;
         nrm[0] = w[6], nrm[1] = w[7], nrm[2] = w[8];
       } else {   // boundaries.box_distance
+        for (int k = 0; k < 3; ++k) rel[k] = (x0[3 * i + k] - w[k]) + (u[3 * i + k] - w[3 + k]);
         T q[3], out[3], sg[3];
         bool is_out = false;
         int kmax = 0;
