@@ -406,11 +406,17 @@ ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ff
       if (!box) {
         if (i % kBlock == 0) {   // the gaps of the next block, vectorised
           const int64_t m = n - i < kBlock ? n - i : kBlock;
-#pragma omp simd
+          T touch = T(0);   // 1 where a particle of the block touches
+#pragma omp simd reduction(max : touch)
           for (int64_t q = 0; q < m; ++q) {
             const int64_t k = 3 * (i + q);
             hb[q] = ((x0[k] - w[0]) + (u[k] - w[3])) * w[6] + ((x0[k + 1] - w[1]) + (u[k + 1] - w[4])) * w[7] +
                     ((x0[k + 2] - w[2]) + (u[k + 2] - w[5])) * w[8];
+            touch = hb[q] < R[i + q] ? T(1) : touch;
+          }
+          if (touch == T(0)) {   // none touches: the next block
+            i += m - 1;
+            continue;
           }
         }
         h = hb[i % kBlock];
