@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax_md import partition, space
 
+from . import native as NV
 from .contacts import dot3
 
 
@@ -83,11 +84,21 @@ class ContactList:
         dy = y - nbrs.reference_position
         rebuilt = jnp.any(dot3(dy, dy) > (0.5 * self.skin) ** 2)   # jax-md's rule
 
-        def rebuild(nb):
-            nb = self._rebuild.update(y, nb)
-            return dataclasses.replace(nb, idx=canonical(nb.idx, len(x)))
-        new = lax.cond(rebuilt, rebuild, lambda nb: nb, nbrs)
+        new = lax.cond(rebuilt, lambda nb: self.build(y, nb), lambda nb: nb, nbrs)
         return (new, rebuilt) if flag else new
+
+    def build(self, y, nb):
+        """The list ``nb`` rebuilt at the shifted positions ``y`` (inside jit), in
+        canonical order, the overflow flag set when its pairs do not fit. On the CPU
+        the fused kernel (:func:`jaxdem.native.pairs`: a counting sort into cells, the
+        27 neighbour cells of each particle) builds it; elsewhere jax-md's cell list."""
+        if NV.available():
+            cap = nb.idx.shape[1]
+            idx, count = NV.pairs(y, self.cutoff + self.skin, cap)
+            err = nb.error.update(partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW, count > cap)
+            return dataclasses.replace(nb, idx=idx.astype(nb.idx.dtype), reference_position=y, error=err)
+        new = self._rebuild.update(y, nb)
+        return dataclasses.replace(new, idx=canonical(new.idx, len(y)), update_fn=nb.update_fn)
 
     def count_pairs(self, x) -> int:
         """Exact number of pairs within cutoff + skin (k-d tree, host side)."""

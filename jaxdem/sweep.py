@@ -67,7 +67,7 @@ from .config import apply_override, scene_from_dict, scene_to_dict, scene_to_tom
 from .errors import SceneError
 from .io import ENERGY_KEYS, FORMAT_VERSION, FRAME_KEYS
 from .model import Features, Model, build
-from .neighbors import ContactList, canonical
+from .neighbors import ContactList
 from .runner import RunRecord, SimulationError, _check_out, _plan
 from .runner import _attrs as _run_attrs
 from .scene import Scene
@@ -219,10 +219,7 @@ class BatchContactList(ContactList):
         need = jnp.any(jnp.sum((xs - nbrs.reference_position) ** 2, axis=-1) > thr)
         need = _batch_any(need)
 
-        def rebuild(nb):
-            new = self._rebuild.update(xs, nb)
-            return dataclasses.replace(new, idx=canonical(new.idx, len(x)), update_fn=nb.update_fn)
-        new = lax.cond(need, rebuild, lambda nb: nb, nbrs)
+        new = lax.cond(need, lambda nb: self.build(xs, nb), lambda nb: nb, nbrs)
         return (new, need) if flag else new
 
 

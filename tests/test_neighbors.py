@@ -86,3 +86,56 @@ def test_tiny_capacity_gives_the_ample_trajectory():
     # same trajectory: the redone chunks see the same pairs; XLA may compile lists of
     # different length with different fused arithmetic (1 ulp), hence 1e-12 m, not 0
     np.testing.assert_allclose(x_t, x_a, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_native_list_build_equals_brute_force(precision, x64):
+    """The rebuild kernel (jaxdem.native.pairs) against an exact all-pairs search
+    (scipy cKDTree, float64) and against jax-md's cell list in canonical order: the same
+    pairs i < j within the cut-off, sorted by (i, j), padded with N. A particle 1 km
+    away (the grid must not grow with it), one with a NaN coordinate (in no pair), and
+    a capacity too small (the count still says how many there are; the list holds the
+    first ones). Pairs within 1e-5 of the cut-off in relative distance are left out of
+    the comparison: float32 rounding may put them on either side."""
+    from jax_md import partition, space
+    from scipy.spatial import cKDTree
+    from jaxdem import native as NV
+    from jaxdem.neighbors import canonical
+    if not NV.available():
+        pytest.skip("no native kernels here")
+    dt = jnp.float32 if precision == "float32" else jnp.float64
+    rng = np.random.default_rng(3)
+    n, cut = 2000, 0.025
+    x = rng.uniform(0, 0.25, (n, 3))
+    x[11] = [1000.0, -1000.0, 1000.0]
+    xd = np.asarray(jnp.asarray(x, dt)).astype(np.float64)
+    r = np.linalg.norm(xd[:, None] - xd[None], axis=-1)
+    near = np.abs(r - cut) < 1e-5 * cut
+    xq = xd.copy()
+    xq[17] = [np.nan, 0.1, 0.1]
+    ref = cKDTree(np.where(np.isfinite(xq), xq, 1e9)).query_pairs(cut, output_type="ndarray")
+    ref = ref[np.lexsort((ref[:, 1], ref[:, 0]))]
+    keep = lambda p: p[~near[p[:, 0], p[:, 1]]]
+    idx, count = NV.pairs(jnp.asarray(xq, dt), cut, len(ref) + 50)
+    idx, count = np.asarray(idx), int(count)
+    assert abs(count - len(ref)) <= int(near.sum())
+    np.testing.assert_array_equal(keep(idx[:, :count].T), keep(ref))
+    assert np.all(idx[:, count:] == n)
+    assert not np.any(idx[:, :count] == 17)
+    small, c_small = NV.pairs(jnp.asarray(xq, dt), cut, 100)
+    assert int(c_small) == count
+    np.testing.assert_array_equal(np.asarray(small).T, idx[:, :100].T)
+    # jax-md's list of the cloud (without the far and the NaN particle), in canonical order
+    xc = xd.copy()
+    xc[11] = [0.125, 0.125, 0.125]
+    fn = partition.neighbor_list(space.free()[0], jnp.asarray([0.3] * 3), cut, dr_threshold=0.0,
+                                 format=partition.NeighborListFormat.OrderedSparse)
+    y = jnp.asarray(xc + 0.02, dt)   # inside jax-md's box
+    r = np.linalg.norm(xc[:, None] - xc[None], axis=-1)
+    near = np.abs(r - cut) < 1e-5 * cut
+    nb = fn.allocate(y)
+    jm = np.asarray(canonical(nb.idx, n))
+    jm = jm[:, jm[0] < n].T
+    got, _ = NV.pairs(y, cut, jm.shape[0] + 50)
+    got = np.asarray(got)
+    np.testing.assert_array_equal(keep(got[:, got[0] < n].T), keep(jm))

@@ -41,7 +41,7 @@ from .. import potential
 SOURCE = Path(__file__).with_name("kernels.cc")
 FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC"]
 DAMPING, FRICTION, EXCLUSIVE = 1, 2, 4
-_TARGETS = ("Contacts", "Bonds", "Walls")
+_TARGETS = ("Contacts", "Bonds", "Walls", "Pairs")
 
 
 def _cache_dir() -> Path:
@@ -264,3 +264,17 @@ def walls(cfg, x0, u, v, radius, mass, material, mp, wp):
 @walls.defjvp
 def _walls_jvp(cfg, primals, tangents):
     return jax.jvp(functools.partial(walls_reference, cfg), primals, tangents)
+
+
+# ------------------------------------------------------------ contact list
+def pairs(x, cutoff, capacity: int):
+    """Every pair i < j with |x_i - x_j| < ``cutoff``, sorted by (i, j) and padded with
+    N to ``capacity`` slots ((2, capacity) int32), and the number of pairs found (more
+    than ``capacity``: the list overflowed and holds the first ones). The kernel of
+    :meth:`jaxdem.neighbors.ContactList.update`'s rebuild: the same list as jax-md's
+    cell list in canonical order. Integer output, no derivative (``x`` is taken
+    through ``stop_gradient``)."""
+    x = jax.lax.stop_gradient(x)
+    outs = (jax.ShapeDtypeStruct((2, int(capacity)), jnp.int32), jax.ShapeDtypeStruct((1,), jnp.int32))
+    idx, count = _call("Pairs", outs, x, jnp.asarray([cutoff], x.dtype))
+    return idx, count[0]

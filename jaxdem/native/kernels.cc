@@ -13,7 +13,9 @@
 //   the pair dashpot of Eq. 10 and the tangential force of Eq. 5.
 #include <cmath>
 #include <cstdint>
+#include <algorithm>
 #include <cstring>
+#include <vector>
 
 #include "xla/ffi/api/ffi.h"
 
@@ -474,6 +476,90 @@ ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ff
   return ffi::Error::Success();
 }
 
+// The contact list (neighbors.ContactList's rebuild): every pair i < j closer than
+// cut, sorted by (i, j), the rest of the capacity padded with n. Cells of at least
+// cut on a grid over the particles' bounding box (a few per particle at most: a
+// fragment far away makes cells larger, not more numerous), a counting sort into
+// them, then the 27 neighbour cells of each particle. Non-finite positions take
+// part in no pair. count: the pairs found (more than the capacity: overflow, the
+// list holds the first ones).
+template <ffi::DataType DT>
+ffi::Error Pairs(ffi::Buffer<DT> xb, ffi::Buffer<DT> cutb, ffi::ResultBuffer<ffi::S32> idxb,
+                 ffi::ResultBuffer<ffi::S32> countb) {
+  using T = ffi::NativeType<DT>;
+  const int64_t n = xb.element_count() / 3;
+  const int64_t cap = idxb->element_count() / 2;
+  const T* __restrict x = xb.typed_data();
+  const T cut = cutb.typed_data()[0], cut2 = cut * cut;
+  int32_t* __restrict I = idxb->typed_data();
+  int32_t* __restrict J = I + cap;
+  double lo[3] = {1e300, 1e300, 1e300}, hi[3] = {-1e300, -1e300, -1e300};
+  std::vector<uint8_t> ok(n);
+  for (int64_t i = 0; i < n; ++i) {
+    ok[i] = std::isfinite(x[3 * i]) && std::isfinite(x[3 * i + 1]) && std::isfinite(x[3 * i + 2]);
+    if (ok[i])
+      for (int k = 0; k < 3; ++k) lo[k] = std::min(lo[k], double(x[3 * i + k])), hi[k] = std::max(hi[k], double(x[3 * i + k]));
+  }
+  int64_t nc[3] = {1, 1, 1};
+  double cs[3] = {1, 1, 1};
+  for (int k = 0; k < 3; ++k) {
+    const double ext = hi[k] > lo[k] ? hi[k] - lo[k] : 0.0;
+    nc[k] = std::max<int64_t>(1, std::min<double>(std::floor(ext / double(cut)), 1 << 20));
+  }
+  const int64_t most = std::max<int64_t>(64, 4 * n);
+  while (nc[0] * nc[1] * nc[2] > most) {   // halve the finest direction
+    const int k = nc[0] >= nc[1] && nc[0] >= nc[2] ? 0 : (nc[1] >= nc[2] ? 1 : 2);
+    nc[k] = (nc[k] + 1) / 2;
+  }
+  for (int k = 0; k < 3; ++k) cs[k] = hi[k] > lo[k] ? (hi[k] - lo[k]) / double(nc[k]) : 1.0;
+  const int64_t ncell = nc[0] * nc[1] * nc[2];
+  std::vector<int64_t> cell(n), start(ncell + 1, 0);
+  std::vector<int32_t> order(n);
+  for (int64_t i = 0; i < n; ++i) {
+    if (!ok[i]) {
+      cell[i] = -1;
+      continue;
+    }
+    int64_t c[3];
+    for (int k = 0; k < 3; ++k)
+      c[k] = std::min<int64_t>(nc[k] - 1, std::max<int64_t>(0, int64_t((double(x[3 * i + k]) - lo[k]) / cs[k])));
+    cell[i] = (c[2] * nc[1] + c[1]) * nc[0] + c[0];
+    ++start[cell[i] + 1];
+  }
+  for (int64_t c = 0; c < ncell; ++c) start[c + 1] += start[c];
+  {
+    std::vector<int64_t> fill(start.begin(), start.end() - 1);
+    for (int64_t i = 0; i < n; ++i)
+      if (cell[i] >= 0) order[fill[cell[i]]++] = int32_t(i);
+  }
+  std::vector<int32_t> js;
+  int64_t p = 0, count = 0;
+  for (int64_t i = 0; i < n; ++i) {
+    if (cell[i] < 0) continue;
+    const int64_t c0 = cell[i] % nc[0], c1 = (cell[i] / nc[0]) % nc[1], c2 = cell[i] / (nc[0] * nc[1]);
+    js.clear();
+    for (int64_t a = std::max<int64_t>(0, c2 - 1); a <= std::min(nc[2] - 1, c2 + 1); ++a)
+      for (int64_t b = std::max<int64_t>(0, c1 - 1); b <= std::min(nc[1] - 1, c1 + 1); ++b)
+        for (int64_t e = std::max<int64_t>(0, c0 - 1); e <= std::min(nc[0] - 1, c0 + 1); ++e) {
+          const int64_t c = (a * nc[1] + b) * nc[0] + e;
+          for (int64_t q = start[c]; q < start[c + 1]; ++q) {
+            const int32_t j = order[q];
+            if (j <= i) continue;
+            const T dx = x[3 * i] - x[3 * j], dy = x[3 * i + 1] - x[3 * j + 1], dz = x[3 * i + 2] - x[3 * j + 2];
+            if (dx * dx + dy * dy + dz * dz < cut2) js.push_back(j);
+          }
+        }
+    std::sort(js.begin(), js.end());
+    for (const int32_t j : js) {
+      if (p < cap) I[p] = int32_t(i), J[p] = j, ++p;
+      ++count;
+    }
+  }
+  for (; p < cap; ++p) I[p] = J[p] = int32_t(n);
+  countb->typed_data()[0] = int32_t(std::min<int64_t>(count, INT32_MAX));
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 // FFI bindings: the argument and result buffers of each kernel, in order
@@ -502,5 +588,12 @@ JAXDEM_CONTACTS(JaxdemContactsF32, ffi::F32)
 JAXDEM_CONTACTS(JaxdemContactsF64, ffi::F64)
 JAXDEM_BONDS(JaxdemBondsF32, ffi::F32)
 JAXDEM_BONDS(JaxdemBondsF64, ffi::F64)
+#define JAXDEM_PAIRS(NAME, DT)                                                                \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, Pairs<DT>,                                              \
+                                ffi::Ffi::Bind() ARG_T(DT) ARG_T(DT) .Ret<ffi::Buffer<ffi::S32>>() \
+                                    .Ret<ffi::Buffer<ffi::S32>>());
+
 JAXDEM_WALLS(JaxdemWallsF32, ffi::F32)
 JAXDEM_WALLS(JaxdemWallsF64, ffi::F64)
+JAXDEM_PAIRS(JaxdemPairsF32, ffi::F32)
+JAXDEM_PAIRS(JaxdemPairsF64, ffi::F64)
