@@ -1,7 +1,10 @@
-"""Contact neighbour lists through jax-md (allocated outside jit, updated inside).
+"""Contact neighbour lists: jax-md's ``NeighborList`` (allocated outside jit, updated
+inside).
 
 The list holds every pair closer than the contact cut-off 2 R_max plus a skin; it is
-rebuilt inside the compiled step when a particle has moved more than half the skin.
+rebuilt inside the compiled step when a particle has moved more than half the skin,
+on the CPU by the fused kernel :func:`jaxdem.native.pairs`, elsewhere by jax-md's cell
+list; both give the same pairs in the same (canonical) order.
 jax-md reports overflow instead of dropping pairs; the runner then reallocates with
 more room and redoes the chunk (:mod:`jaxdem.runner`).
 """

@@ -30,8 +30,9 @@ def no_compile(monkeypatch):
 
 def column(t_end=0.2):
     """16 grains 1.5 diameters apart fall onto a floor and stack (float32), one frame
-    (92 steps) per chunk. The default contact list (16 pairs) overflows near step 990
-    (frame 11) and is reallocated, so a checkpoint after that holds a grown list."""
+    (92 steps) per chunk. Run with room for ROOM pairs in the contact list (none is in
+    it at the start), the list overflows when the columns stack (up to 12 pairs) and is
+    reallocated, so a checkpoint after that holds a grown list."""
     g = np.stack(np.meshgrid(np.arange(2), np.arange(2), np.arange(4), indexing="ij"), -1).reshape(-1, 3)
     pos = (g + 0.5) * 0.015 + np.array([0, 0, 0.002])
     mat = jd.Material("g", density=2500.0, young=1e6, damping_ratio=0.3)
@@ -40,6 +41,9 @@ def column(t_end=0.2):
     run = jd.Run(t_end=t_end, frame_interval=0.005, gravity=(0, 0, -9.81), chunk_steps=100,
                  neighbor_skin=0.002)
     return jd.Scene([mat], [body], [floor], run=run, name="column")
+
+
+ROOM = 4
 
 
 def dropped(t_end=0.02, **run):
@@ -54,7 +58,7 @@ def dropped(t_end=0.02, **run):
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     out = tmp_path_factory.mktemp("ref") / "ref.h5"
-    res = jd.simulate(column(), out)
+    res = jd.simulate(column(), out, neighbor_capacity=ROOM)
     assert res.complete and res.reallocations >= 1
     return out
 
@@ -81,12 +85,12 @@ def assert_same_result(a, b):
 
 def test_resume_after_max_chunks_is_bitwise_identical(reference, tmp_path):
     out = tmp_path / "part.h5"
-    part = jd.simulate(column(), out, max_chunks=15)
+    part = jd.simulate(column(), out, max_chunks=15, neighbor_capacity=ROOM)
     assert not part.complete and part.reallocations >= 1        # stopped after the list grew
     with h5py.File(out) as f:
         assert not f.attrs["complete"]
         ck = read_checkpoint(f, arrays=False)["meta"]
-        assert ck["n_frames"] == 15 == f["frames/time"].shape[0] and ck["nbrs_max_occupancy"] > 16
+        assert ck["n_frames"] == 15 == f["frames/time"].shape[0] and ck["nbrs_max_occupancy"] > ROOM
     res = resume(out)
     assert res.complete and res.resumed_from == 15
     assert_same_result(reference, out)
