@@ -87,24 +87,19 @@ struct Accumulator {
   int64_t cur = -1;
   T fi[3] = {0, 0, 0}, gi[3] = {0, 0, 0};
   Accumulator(T* F_, T* Fd_) : F(F_), Fd(Fd_) {}
-  inline void flush(bool dissipative = true) {
+  inline void flush() {
     if (cur >= 0)
-      for (int q = 0; q < 3; ++q) {
-        F[3 * cur + q] += fi[q];
-        if (dissipative) Fd[3 * cur + q] += gi[q];
-      }
+      for (int q = 0; q < 3; ++q) F[3 * cur + q] += fi[q], Fd[3 * cur + q] += gi[q];
     for (int q = 0; q < 3; ++q) fi[q] = T(0), gi[q] = T(0);
   }
-  // dissipative false: g is zero and Fd is left alone
-  inline void add(int64_t i, int64_t j, const T* f, const T* g, bool dissipative = true) {
+  inline void add(int64_t i, int64_t j, const T* f, const T* g) {
     if (i != cur) {
-      flush(dissipative);
+      flush();
       cur = i;
     }
     for (int q = 0; q < 3; ++q) {
-      fi[q] += f[q];
-      F[3 * j + q] -= f[q];
-      if (dissipative) gi[q] += g[q], Fd[3 * j + q] -= g[q];
+      fi[q] += f[q], gi[q] += g[q];
+      F[3 * j + q] -= f[q], Fd[3 * j + q] -= g[q];
     }
   }
 };
