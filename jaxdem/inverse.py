@@ -142,7 +142,7 @@ def rollout(model, params, state, n_steps: int, *, record: Record | None = None,
         raise ValueError(f"reduce: 'mean' or 'last', got {reduce!r}")
     if isinstance(truncate, (int, np.integer)) and (truncate < every or truncate % every):
         raise ValueError(f"truncate ({truncate}) must be a multiple of every ({every})")
-    d = model.derived(params)
+    d = model.derived(params, state)
     n_samples = n_steps // every
     step = lambda s: model.step(params, d, s)
 

@@ -107,7 +107,14 @@ class State:
     ``contact_rolling``, (capacity, 3), carried to a rebuilt list by particle pair)
     and of each particle at each boundary (``wall_tangential``, ``wall_rolling``,
     (B, N, 3)); ``contact_bond``, the bond of each slot (-1: none), where intact
-    bonds are taken out of the contact list."""
+    bonds are taken out of the contact list.
+
+    ``topology`` (:meth:`Model.topology`): the scene's per-particle and per-bond arrays
+    that the step reads and never changes (materials, radii, volumes, bond pairs, ...).
+    The state carries them so that a compiled run takes them as arguments; read as
+    the model's NumPy arrays they were compiled in as constants, which made the
+    compile time and memory grow with N (docs/performance.md, step 14). None: the
+    step reads the model's arrays (as constants)."""
 
     x0: Any
     u: Any
@@ -126,6 +133,7 @@ class State:
     wall_tangential: Any = None
     wall_rolling: Any = None
     contact_bond: Any = None
+    topology: Any = None
 
     @property
     def x(self):
@@ -249,17 +257,41 @@ class Model:
                 gran["contact_bond"] = self.slot_bonds(nbrs.idx)
         st = State(x0=x, u=jnp.zeros_like(x), v=v0, t=zero, step=jnp.zeros((), jnp.int32),
                    intact=jnp.ones(self.n_bonds, bool), dissipated=zero, boundary_work=zero,
-                   external_work=zero, fracture=zero, nbrs=nbrs, **gran)
+                   external_work=zero, fracture=zero, nbrs=nbrs, topology=self.topology(), **gran)
         return _start_jit(self, params, st)
 
-    # ---------------------------------------------------------------- physics
-    def derived(self, params: Params) -> dict:
-        """Per-particle and per-bond quantities that follow from the parameters."""
+    def topology(self) -> dict:
+        """The scene's arrays that the step reads and never changes, as JAX arrays
+        (:attr:`State.topology`): material index, radius and volume of every particle,
+        the body of each particle (scenes with loads) and, with bonds, the bond pairs,
+        their host-side rest lengths and the initial positions they were found at."""
         a, dt_ = self.a, self.dtype
+        t = {"material": jnp.asarray(a["material"]), "radius": jnp.asarray(a["radius"], dt_),
+             "volume": jnp.asarray(a["volume"], dt_)}
+        if self.features.loads:
+            t["body"] = jnp.asarray(a["body"])
+        if self.features.bonds:
+            t.update(pairs=jnp.asarray(a["pairs"]), r_e=jnp.asarray(a["r_e"], dt_),
+                     position=jnp.asarray(a["position"], dt_))
+        return t
+
+    def _arrays(self, state) -> dict:
+        """The topology arrays of ``state`` where it carries them, else the model's."""
+        t = getattr(state, "topology", None)
+        return self.a if t is None else {**self.a, **t}
+
+    # ---------------------------------------------------------------- physics
+    def derived(self, params: Params, state: State | None = None) -> dict:
+        """Per-particle and per-bond quantities that follow from the parameters, from
+        the topology ``state`` carries (:attr:`State.topology`; without a state, or
+        one without it, from the model's arrays, which a compiled function then holds
+        as constants)."""
+        a, dt_ = self._arrays(state), self.dtype
         mat = jnp.asarray(a["material"])
         R = jnp.asarray(a["radius"], dt_)
-        mass = params.density[mat] * jnp.asarray(a["volume"], dt_)
-        d = {"mass": mass, "inv_mass": 1.0 / mass, "radius": R, "material": mat}
+        vol = jnp.asarray(a["volume"], dt_)
+        mass = params.density[mat] * vol
+        d = {"mass": mass, "inv_mass": 1.0 / mass, "radius": R, "material": mat, "volume": vol}
         ep = params.e_prime
         d["mix"] = {
             "e": potential.series_modulus(ep[:, None], ep[None, :]),
@@ -420,7 +452,7 @@ class Model:
         aux["intact"] is the status after it, the one every force used."""
         n, ft = self.n, self.features
         u = jnp.zeros_like(x) if u is None else u
-        gr = self._granular_inputs(x, nbrs, granular)
+        gr = self._granular_inputs(x, nbrs, granular, d)
         torque = jnp.zeros_like(x) if ft.rotations else None
         spring = jnp.zeros((), x.dtype)
         F = d["f_ext"]
@@ -605,7 +637,7 @@ class Model:
         vel = jnp.where(moving[..., None], params.wall_velocity[b], 0.0)
         return vel, params.wall_velocity[b] * (jnp.clip(t, t0, t1) - t0)[..., None]
 
-    def _granular_inputs(self, x, nbrs, granular):
+    def _granular_inputs(self, x, nbrs, granular, d=None):
         """What the granular terms read, zeros where ``granular`` does not give it
         (None when the scene uses none of them)."""
         ft = self.features
@@ -628,13 +660,19 @@ class Model:
             if g.get("wr") is None:
                 g["wr"] = z3(B, self.n)
         if ft.exclusive and g.get("bond") is None:
-            g["bond"] = self.slot_bonds(nbrs.idx)
+            g["bond"] = self.slot_bonds(nbrs.idx, d)
         return g
 
-    def slot_bonds(self, idx):
-        """The bond of each contact-list slot (pairs (2, capacity)), -1 where none."""
-        p = jnp.asarray(self.a["pairs"], idx.dtype)   # sorted by (i, j), i < j (find_bonds)
-        return G.lookup_pairs(p[:, 0], p[:, 1], idx[0], idx[1])
+    def slot_bonds(self, idx, d: dict | None = None):
+        """The bond of each contact-list slot (pairs (2, capacity)), -1 where none;
+        the bond pairs from ``d`` (:meth:`derived`) when given."""
+        if d is not None and "bond" in d:
+            bi, bj = d["bond"]["i"].astype(idx.dtype), d["bond"]["j"].astype(idx.dtype)
+        else:
+            p = jnp.asarray(self.a["pairs"], idx.dtype)
+            bi, bj = p[:, 0], p[:, 1]
+        # sorted by (i, j), i < j (find_bonds)
+        return G.lookup_pairs(bi, bj, idx[0], idx[1])
 
     def _wall(self, params, d, x, u, v, t, b, kind, gr=None):
         mat, R, mass = d["material"], d["radius"], d["mass"]
@@ -707,7 +745,7 @@ class Model:
         nbrs, rebuilt = self.contact_list.update(st.x, st.nbrs, flag=True) if ft.contacts else (None, None)
         slots = self._slot_arrays(st)
         if slots:   # a rebuilt list: the slots' springs follow their particle pairs
-            slots = lax.cond(rebuilt, lambda s: self._carry_slots(st.nbrs.idx, nbrs.idx, s),
+            slots = lax.cond(rebuilt, lambda s: self._carry_slots(st.nbrs.idx, nbrs.idx, s, d),
                              lambda s: s, slots)
         granular = None
         if ft.granular_terms:
@@ -752,7 +790,8 @@ class Model:
                     dissipated=st.dissipated + dt * full[0],
                     boundary_work=st.boundary_work + dt * full[1],
                     external_work=st.external_work + dt * full[2], fracture=fracture, nbrs=nbrs,
-                    omega=w_half, wall_tangential=aux.get("wt"), wall_rolling=aux.get("wr"), **slots)
+                    omega=w_half, wall_tangential=aux.get("wt"), wall_rolling=aux.get("wr"),
+                    topology=st.topology, **slots)
         return new, aux
 
     def _slot_arrays(self, st: State) -> dict:
@@ -762,7 +801,7 @@ class Model:
         return {k: getattr(st, k) for k in ("contact_tangential", "contact_rolling", "contact_bond")
                 if getattr(st, k) is not None}
 
-    def _carry_slots(self, old_idx, new_idx, slots: dict) -> dict:
+    def _carry_slots(self, old_idx, new_idx, slots: dict, d: dict | None = None) -> dict:
         """The per-slot arrays for the list ``new_idx``: a pair kept from ``old_idx``
         keeps its springs (matched by particle pair, not by slot), a new pair starts
         at zero; the bond of each slot is looked up again."""
@@ -771,7 +810,7 @@ class Model:
         out = {}
         for k, a in slots.items():
             if k == "contact_bond":
-                out[k] = self.slot_bonds(new_idx)
+                out[k] = self.slot_bonds(new_idx, d)
             else:
                 out[k] = jnp.where(valid[:, None], a[jnp.maximum(at, 0)], 0.0)
         return out
@@ -781,7 +820,10 @@ class Model:
         its per-slot springs carried over by particle pair."""
         slots = self._slot_arrays(st)
         if slots:
-            slots = _carry_jit(self, st.nbrs.idx, nbrs.idx, slots)
+            t = st.topology
+            bonds = {"bond": {"i": t["pairs"][:, 0], "j": t["pairs"][:, 1]}} \
+                if t is not None and "pairs" in t else None
+            slots = _carry_jit(self, st.nbrs.idx, nbrs.idx, slots, bonds)
         return dataclasses.replace(st, nbrs=nbrs, **slots)
 
     def fused_fracture(self, stress: bool = False) -> bool:
@@ -861,7 +903,7 @@ class Model:
         _, aux = self.step(params, d, st, stress=True)
         v_half = aux["v_half"]
         m = d["mass"][:, None]
-        vol = jnp.asarray(self.a["volume"], st.u.dtype)
+        vol = d["volume"]
         broken = jnp.zeros(self.n, jnp.int32)
         if self.features.bonds:
             gone = (~aux["intact"]).astype(jnp.int32)
@@ -901,7 +943,7 @@ class Model:
         """``n_steps`` leapfrog steps in one ``lax.scan``: a pure function of
         (params, state), to jit, vmap or differentiate. Check
         ``state.nbrs.did_buffer_overflow`` afterwards (the runner does)."""
-        d = self.run_constants(self.derived(params), state)
+        d = self.run_constants(self.derived(params, state), state)
         body = lambda s, _: (self.step(params, d, s)[0], None)
         return lax.scan(body, state, None, length=n_steps)[0]
 
@@ -910,7 +952,7 @@ class Model:
         """``n_frames`` blocks of ``steps_per_frame`` steps; a frame is observed at the
         start of every block and the boundary reactions are averaged over every
         ``steps_per_reaction`` steps. Returns (state, frames, reactions [k, B, 3])."""
-        d = self.run_constants(self.derived(params), state)
+        d = self.run_constants(self.derived(params, state), state)
         n_sub = steps_per_frame // steps_per_reaction
 
         def sample(s, _):
@@ -947,7 +989,7 @@ def _pair_vectors(x0, u, v, i, j):
 
 def _start(model: Model, params: Params, st: State) -> State:
     """v_{-1/2} = v_0 - dt/2 F(x_0, v_0) / m."""
-    d = model.derived(params)
+    d = model.derived(params, st)
     _, aux = model.step(params, d, st)
     # step() gave v_{+1/2} from v_0 passed as v_{-1/2}: dt F_0 / m = v_half - v_0
     st = dataclasses.replace(st, v=st.v - 0.5 * (aux["v_half"] - st.v))
@@ -961,7 +1003,8 @@ def _start(model: Model, params: Params, st: State) -> State:
 
 # compiled: op-by-op dispatch of two force evaluations costs seconds in a large scene
 _start_jit = jax.jit(_start, static_argnums=0)
-_carry_jit = jax.jit(lambda model, old, new, slots: model._carry_slots(old, new, slots), static_argnums=0)
+_carry_jit = jax.jit(lambda model, old, new, slots, d: model._carry_slots(old, new, slots, d),
+                     static_argnums=0)
 
 
 def _stack(items, fill):

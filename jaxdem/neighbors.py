@@ -1,5 +1,5 @@
 """Contact neighbour lists: jax-md's ``NeighborList`` (allocated outside jit, updated
-inside).
+inside; on the CPU both by the fused kernel :func:`jaxdem.native.pairs`).
 
 The list holds every pair closer than the contact cut-off 2 R_max plus a skin; it is
 rebuilt inside the compiled step when a particle has moved more than half the skin,
@@ -68,6 +68,8 @@ class ContactList:
         (never fewer than found) when that is given."""
         x = jnp.asarray(x)
         n = len(x)
+        if NV.available():
+            return self._allocate_native(x, extra_capacity, capacity)
         nb = self._fn.allocate(x - jnp.asarray(self.origin, x.dtype), extra_capacity=int(extra_capacity))
         idx = canonical(nb.idx, n)
         if capacity is not None:
@@ -79,6 +81,28 @@ class ContactList:
             idx = idx[:, :cap] if cap <= have else jnp.pad(idx, ((0, 0), (0, cap - have)), constant_values=n)
             return dataclasses.replace(nb, idx=idx, max_occupancy=cap)
         return dataclasses.replace(nb, idx=idx)
+
+    def _allocate_native(self, x, extra_capacity, capacity):
+        """:meth:`allocate` on the CPU: the fused kernel of :meth:`build` counts the
+        pairs, then lists them in the room chosen as jax-md's allocate would choose it.
+        (jax-md's first allocation evaluates a dense cell-list search on the host: at
+        N = 1e5 it took 3 s and 1 GB; docs/performance.md, step 14.) The list has no
+        cell list (``cell_list_capacity`` None); its ``update_fn`` is jax-md's."""
+        n = len(x)
+        y = x - jnp.asarray(self.origin, x.dtype)
+        r = self.cutoff + self.skin
+        found = int(NV.pairs(y, r, 1)[1])
+        if capacity is None:   # jax-md's rule for a sparse list
+            cap = int(found * self.capacity_multiplier + n * int(extra_capacity))
+        else:
+            cap = max(int(capacity), found)
+        cap = min(cap, n * (n - 1) // 2)
+        idx, _ = NV.pairs(y, r, cap)
+        err = partition.PartitionError(jnp.zeros((), jnp.uint8))
+        return partition.NeighborList(
+            idx=idx, reference_position=y, error=err, cell_list_capacity=None, max_occupancy=cap,
+            format=partition.NeighborListFormat.OrderedSparse, cell_size=None, cell_list_fn=None,
+            update_fn=self._fn.update)
 
     def update(self, x, nbrs, *, flag: bool = False):
         """Update inside jit; a rebuilt list is put in canonical order. With ``flag``

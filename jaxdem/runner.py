@@ -208,7 +208,7 @@ def _state_arrays(state) -> tuple[dict, dict]:
     arrays, meta = {}, {}
     for f in dataclasses.fields(state):
         v = getattr(state, f.name)
-        if f.name == "nbrs" or v is None:
+        if f.name in ("nbrs", "topology") or v is None:   # topology: the model's, restored from it
             continue
         arrays[f.name] = np.asarray(v)
     nb = state.nbrs
@@ -224,7 +224,7 @@ def _state_arrays(state) -> tuple[dict, dict]:
 def _restore_state(model: Model, arrays: dict, meta: dict) -> State:
     """The checkpointed state, bit for bit, with a neighbour list of the saved room."""
     kw = {f.name: (jnp.asarray(arrays[f.name]) if f.name in arrays else None)
-          for f in dataclasses.fields(State) if f.name != "nbrs"}
+          for f in dataclasses.fields(State) if f.name not in ("nbrs", "topology")}
     nbrs = None
     if model.features.contacts:
         from jax_md import partition
@@ -236,7 +236,7 @@ def _restore_state(model: Model, arrays: dict, meta: dict) -> State:
             error=partition.PartitionError(jnp.asarray(arrays["nbrs_error"])),
             cell_list_capacity=None if cap < 0 else cap,
             max_occupancy=int(meta["nbrs_max_occupancy"]))
-    return State(nbrs=nbrs, **kw)
+    return State(nbrs=nbrs, topology=model.topology(), **kw)
 
 
 def _read_frames(path: Path, n_frames: int, n_reac: int, boundary_names) -> tuple:
@@ -267,7 +267,7 @@ def _locate_nonfinite(model: Model, params, state, n_steps: int):
     if bad.any():
         i = int(np.argmax(bad))
         return int(state.step), i, np.asarray(state.x)[i], np.asarray(state.v)[i]
-    step = jax.jit(lambda p, s: model.step(p, model.derived(p), s)[0])
+    step = jax.jit(lambda p, s: model.step(p, model.derived(p, s), s)[0])
     s = state
     for _ in range(n_steps):
         s = step(params, s)
@@ -335,7 +335,7 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                                         * model.contact_list.capacity_multiplier))
         state = model.init_state(params, neighbor_capacity=capacity)
     chunk_fn = jax.jit(model.chunk, static_argnums=(2, 3, 4))
-    observe_fn = jax.jit(lambda p, s: model.observe(p, model.derived(p), s))
+    observe_fn = jax.jit(lambda p, s: model.observe(p, model.derived(p, s), s))
     show = progress if progress is not None else (sys.stderr.isatty() and plan["n_steps"] >= 20000)
     bar = None
     if show:

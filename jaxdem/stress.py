@@ -21,15 +21,14 @@ import jax.numpy as jnp
 def particle_stress(model, params, state, d=None):
     """sigma_i [Pa], shape (N, 3, 3), at the state's positions and bond status
     (forces evaluated with v_{n-1/2}, as in the step)."""
-    d = model.derived(params) if d is None else d
+    d = model.derived(params, state) if d is None else d
     nbrs = model.contact_list.update(state.x, state.nbrs) if model.features.contacts else None
     _, aux = model.forces(params, d, state.x0, state.v, state.t, state.intact, nbrs, stress=True, u=state.u)
-    vol = jnp.asarray(model.a["volume"], state.u.dtype)
-    return aux["virial"] / vol[:, None, None]
+    return aux["virial"] / d["volume"][:, None, None]
 
 
 def mean_stress(model, params, state, d=None):
     """Volume-weighted mean of sigma_i over all particles: sum_i W_i / sum_i V_i [Pa]."""
     sig = particle_stress(model, params, state, d)
-    vol = jnp.asarray(model.a["volume"], state.u.dtype)
+    vol = jnp.asarray(model._arrays(state)["volume"], state.u.dtype)
     return jnp.einsum("nij,n->ij", sig, vol) / jnp.sum(vol)

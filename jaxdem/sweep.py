@@ -473,7 +473,10 @@ def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_real
     P_d = _to_device(params_h, sharding)
 
     def init(p, v, nb):
-        return jax.vmap(lambda p1, v1, n1: model.init_state(p1, n1, velocity=v1))(p, v, nb)
+        # without the topology (State.topology): vmapped, the batch would hold one copy
+        # of the bond pairs per member; the chunk reads the model's arrays instead
+        one = lambda p1, v1, n1: dataclasses.replace(model.init_state(p1, n1, velocity=v1), topology=None)
+        return jax.vmap(one)(p, v, nb)
 
     init_fn = jax.jit(smap(init))
 

@@ -1,8 +1,10 @@
 """The compiled step contains only the terms the scene uses: each optional term runs
 under a jax.named_scope, which shows in the lowered program only when traced."""
 import dataclasses
+import re
 
 import jax
+import numpy as np
 
 import jaxdem as jd
 
@@ -43,3 +45,43 @@ def test_no_boundaries_no_bonds_compiles_neither():
     damped = base()
     damped.run.global_damping = 5.0
     assert "/global_damping/" in lowered_text(damped)
+
+
+def bonded_block(n_side):
+    mat = jd.Material("c", density=2300.0, young=30e9, tensile_strength=2.7e6, r_infl=3.0,
+                      damping_ratio=0.1, friction=0.3)
+    d = 0.02
+    body = jd.Body("b", "c", lattice="cubic", lo=(0, 0, 0), hi=(n_side * d,) * 3, radius=d / 2)
+    return jd.Scene([mat], [body], [jd.Plane("floor", point=(0, 0, 0), normal=(0, 0, 1), young=1e9)])
+
+
+def constant_sizes(text):
+    """Element counts of the constants of a lowered (StableHLO) program."""
+    sizes = []
+    for m in re.finditer(r"stablehlo\.constant dense<[^>]*> : tensor<([0-9x]*)[a-z]", text):
+        dims = [int(k) for k in m.group(1).split("x") if k]
+        sizes.append(int(np.prod(dims)) if dims else 1)
+    return sizes
+
+
+def test_compiled_run_takes_the_scene_arrays_as_arguments():
+    """Compile cost must not grow with N: the scene's per-particle and per-bond arrays
+    (materials, radii, volumes, bond pairs, initial positions) reach the compiled run as
+    arguments (State.topology), not as constants folded into the program. Before, a
+    bonded block of 1e5 particles lowered to 64 MB of program text and compiled in 7 s
+    (49 s at 1e6). Checked: no constant of the lowered run has as many elements as the
+    scene has particles, and from 64 to 512 particles (8x the particles and bonds) the
+    program's text grows by less than 25 %: the shapes' digits, and the unrolled binary
+    search of the slots' bond lookup, a few steps more per doubling of the bonds (11 %
+    here). With the arrays compiled in as constants it grew 2.2x."""
+    sizes = {}
+    for k in (4, 8):
+        model = jd.build(bonded_block(k))
+        p = model.params()
+        st = model.init_state(p)
+        text = jax.jit(model.run, static_argnums=2).lower(p, st, 2).as_text()
+        assert model.n == k ** 3 and model.n_bonds > 2 * model.n
+        biggest = max(constant_sizes(text), default=0)
+        assert biggest < model.n, f"a constant of {biggest} elements in the compiled run (N = {model.n})"
+        sizes[k] = len(text)
+    assert sizes[8] < 1.25 * sizes[4], sizes

@@ -139,3 +139,42 @@ def test_native_list_build_equals_brute_force(precision, x64):
     got, _ = NV.pairs(y, cut, jm.shape[0] + 50)
     got = np.asarray(got)
     np.testing.assert_array_equal(keep(got[:, got[0] < n].T), keep(jm))
+
+
+def test_native_allocation_equals_jax_md(x64):
+    """On the CPU the first allocation of the contact list is the rebuild kernel's
+    (jaxdem.native.pairs) instead of jax-md's dense cell-list search (3 s and 1 GB at
+    N = 1e5). Reference: jax-md's allocation of the same scene, in canonical order. The
+    same pairs, the same room (jax-md's rule: capacity_multiplier x the pairs found, plus
+    N x extra_capacity; or the room asked for, never less than the pairs), and a run
+    from either list gives the same state to 1e-12 m (XLA may fuse the two programs'
+    arithmetic differently). Float64 positions, so no pair sits at the cut-off by
+    rounding."""
+    from jaxdem import native as NV
+    from jaxdem.neighbors import canonical
+    if not NV.available():
+        pytest.skip("no native kernels here")
+    sc, pos, _ = random_grains()
+    model = jd.build(sc)
+    cl = model.contact_list
+    x = jnp.asarray(pos)
+    ref = cl._fn.allocate(x - jnp.asarray(cl.origin))
+    ref_idx = np.asarray(canonical(ref.idx, len(pos)))
+    found = int(np.sum(ref_idx[0] < len(pos)))
+    assert found > 300
+    for kw, room in (({}, int(found * cl.capacity_multiplier)),
+                     ({"extra_capacity": 2}, int(found * cl.capacity_multiplier + 2 * len(pos))),
+                     ({"capacity": 5000}, 5000), ({"capacity": 10}, found)):
+        nb = cl.allocate(x, **kw)
+        assert nb.idx.shape == (2, room) and nb.max_occupancy == room, kw
+        got = np.asarray(nb.idx)
+        np.testing.assert_array_equal(got[:, :found], ref_idx[:, :found])
+        assert np.all(got[:, found:] == len(pos))
+        assert not bool(nb.did_buffer_overflow)
+    assert ref.idx.shape[1] == int(found * cl.capacity_multiplier)
+    p = model.params()
+    nb_jm = dataclasses.replace(ref, idx=jnp.asarray(ref_idx))
+    a = model.run(p, model.init_state(p, nbrs=nb_jm), 50)
+    b = model.run(p, model.init_state(p), 50)
+    assert float(jnp.max(jnp.abs(a.v))) > 0.0
+    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-12)
