@@ -2,6 +2,10 @@
 from __future__ import annotations
 
 
+class PerformanceWarning(UserWarning):
+    """A scene that will run, but slower than it could (the message says how to mend it)."""
+
+
 class SceneError(ValueError):
     """Bad input: the message names the field, the value given and what was expected."""
 

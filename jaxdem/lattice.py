@@ -39,3 +39,20 @@ def lattice_points(kind: str, lo, hi, spacing: float) -> np.ndarray:
     # deterministic, spatially coherent order (z, then y, then x)
     order = np.lexsort((pts[:, 0], pts[:, 1], pts[:, 2]))
     return pts[order]
+
+
+def spatial_order(points, cell: float) -> np.ndarray:
+    """The permutation that sorts ``points`` by the cubic cell of edge ``cell`` that
+    holds each (the lowest point at the centre of the first cell), in rows: z, then y, then
+    x, the order of the lattices; stable within a cell. Points near in space end up
+    near in memory, so the gathers of the pair kernels hit the cache
+    (``Body.order = "spatial"``). Rows beat a Morton curve here: on the bonded block
+    at 1e5 a Morton order ran 19.1 ms a step against 16.8 ms in rows (docs/performance.md,
+    step 15)."""
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(p) == 0:
+        return np.zeros(0, np.int64)
+    # the lowest point at a cell's centre: a lattice of spacing ``cell`` puts its points
+    # at centres, not on faces, where rounding would split a row between two cells
+    c = np.floor((p - p.min(axis=0)) / float(cell) + 0.5).astype(np.int64)
+    return np.lexsort((c[:, 0], c[:, 1], c[:, 2]))

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
@@ -33,7 +34,7 @@ from . import potential
 from .boundaries import wall_coefficients, wall_forces, wall_geometry
 from .bonds import break_bonds, find_bonds
 from .potential import bar_strain
-from .errors import SceneError
+from .errors import PerformanceWarning, SceneError
 from .neighbors import ContactList
 from .scene import Box, Plane, Scene
 from .extremes import check_scales, impact_limit
@@ -1029,6 +1030,26 @@ def _contact_factor(feats: Features, mt: dict) -> tuple[float, float]:
     return el, 0.0 if feats.history else rot
 
 
+# bodies at least this large are checked for a particle order that scatters the gathers
+ORDER_CHECK_N = 20000
+
+
+def _warn_order(b_id: int, body, p: dict) -> None:
+    """A :class:`PerformanceWarning` for a large body given in an order that is not
+    spatial: the median distance between consecutive particles is over 10 diameters
+    (a lattice row or the "spatial" order: about 1). Such an order costs up to 2x a step
+    (docs/performance.md, step 15); ``order = "spatial"`` mends it."""
+    x, R = p["position"], p["radius"]
+    if body.order != "given" or len(x) < ORDER_CHECK_N:
+        return
+    gap = float(np.median(np.linalg.norm(np.diff(x, axis=0), axis=1))) / (2.0 * float(np.mean(R)))
+    if gap > 10.0:
+        warnings.warn(f"bodies[{b_id}] ({body.name}): its {len(x)} particles are not in spatial order "
+                      f"(consecutive particles lie a median {gap:.0f} diameters apart); a step may cost "
+                      f"up to 2x what it costs with bodies[{b_id}].order = \"spatial\"",
+                      PerformanceWarning, stacklevel=3)
+
+
 def build(scene: Scene) -> Model:
     """Validate ``scene`` and compile it to a :class:`Model` (host side, no tracing)."""
     scene.validate()
@@ -1036,12 +1057,13 @@ def build(scene: Scene) -> Model:
     mats = scene.material_map()
     mat_names = [m.name for m in scene.materials]
     parts = {"position": [], "radius": [], "volume": [], "material": [], "body": [], "velocity": [],
-             "angular_velocity": []}
+             "angular_velocity": [], "source_index": []}
     for b_id, body in enumerate(scene.bodies):
         p = body.particles(mats[body.material])
         k = len(p["radius"])
-        for key in ("position", "radius", "volume"):
+        for key in ("position", "radius", "volume", "source_index"):
             parts[key].append(p[key])
+        _warn_order(b_id, body, p)
         parts["material"].append(np.full(k, mat_names.index(body.material)))
         parts["body"].append(np.full(k, b_id))
         parts["velocity"].append(np.tile(np.asarray(body.velocity, np.float64), (k, 1)))

@@ -291,7 +291,7 @@ def _nonfinite_error(model, where, frames_kept, out, fallback_step, frame_step=N
     s, i, x, v = where
     b = int(model.a["body"][i])
     name = model.scene.bodies[b].name
-    local = i - int(np.argmax(model.a["body"] == b))
+    local = int(model.a["source_index"][i])   # its row in the body's input (Body.order)
     vec = lambda a: "[" + ", ".join(f"{c:.4g}" for c in a) + "]"
     return SimulationError(
         f"non-finite state at step {s} (t = {s * dt:.6g} s): first bad particle {i} "
@@ -506,4 +506,4 @@ def _particles(model: Model, params) -> dict:
     d = model.derived(params)
     return {"radius": model.a["radius"], "mass": np.asarray(d["mass"]),
             "material": model.a["material"], "body": model.a["body"],
-            "initial_position": model.a["position"]}
+            "initial_position": model.a["position"], "source_index": model.a["source_index"]}

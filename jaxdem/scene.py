@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from .errors import SceneError
-from .lattice import CELL_VOLUME, lattice_points
+from .lattice import CELL_VOLUME, lattice_points, spatial_order
 
 # ---------------------------------------------------------------------------------
 # field checks shared by the dataclasses and the TOML reader
@@ -174,6 +174,13 @@ class Body:
     velocity: initial velocity of every particle [m/s].
     angular_velocity: initial angular velocity of every particle about its own centre
         [rad/s] (its spin, not a rigid rotation of the body); needs ``run.rotations``.
+    order: "given" keeps the particles in the order of ``positions`` (or the lattice's
+        rows: z, then y, then x); "spatial" sorts them in rows of cells of one diameter
+        (:func:`jaxdem.lattice.spatial_order`), so that particles near in space are
+        near in memory. A step in random order costs up to 2x more
+        (docs/performance.md, step 15). Frames and the state follow the sorted order;
+        the result's ``particles/source_index`` is each particle's row in the body's
+        input.
     """
 
     name: str
@@ -187,6 +194,7 @@ class Body:
     velocity: Any = (0.0, 0.0, 0.0)
     mass_model: str = "auto"
     angular_velocity: Any = (0.0, 0.0, 0.0)
+    order: str = "given"
 
     def validate(self, path: str, materials: dict[str, Material]) -> None:
         _name(f"{path}.name", self.name)
@@ -195,6 +203,7 @@ class Body:
                              "the name of a material in the scene: " + ", ".join(sorted(materials)))
         _choice(f"{path}.lattice", self.lattice, ("cubic", "fcc", "explicit"))
         _choice(f"{path}.mass_model", self.mass_model, ("auto", "cell", "sphere"))
+        _choice(f"{path}.order", self.order, ("given", "spatial"))
         _vec3(f"{path}.velocity", self.velocity)
         _vec3(f"{path}.angular_velocity", self.angular_velocity)
         if self.lattice == "explicit":
@@ -228,7 +237,8 @@ class Body:
                                      "so that the region holds one particle")
 
     def particles(self, material: Material) -> dict[str, np.ndarray]:
-        """Centres, radii and mass volumes of this body's particles."""
+        """Centres, radii and mass volumes of this body's particles, in the body's
+        ``order``, and the row of each in the body's input (``source_index``)."""
         if self.lattice == "explicit":
             pos = np.asarray(self.positions, dtype=np.float64)
             rad = self.radii if self.radii is not None else self.radius
@@ -244,7 +254,11 @@ class Body:
             vol = CELL_VOLUME[self.lattice] * (2.0 * rad) ** 3
         else:
             vol = np.pi * (2.0 * rad) ** 3 / 6.0
-        return {"position": pos, "radius": rad, "volume": vol}
+        src = np.arange(len(pos))
+        if self.order == "spatial" and len(pos):
+            src = spatial_order(pos, 2.0 * float(np.max(rad)))
+            pos, rad, vol = pos[src], rad[src], vol[src]
+        return {"position": pos, "radius": rad, "volume": vol, "source_index": src}
 
 
 @dataclass

@@ -503,7 +503,8 @@ def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_real
                              scenes=[scene_to_toml(s) for s in scenes],
                              particles={"radius": model.a["radius"], "mass": masses,
                                         "material": model.a["material"], "body": model.a["body"],
-                                        "initial_position": model.a["position"]},
+                                        "initial_position": model.a["position"],
+                                        "source_index": model.a["source_index"]},
                              bonds={"pairs": model.a["pairs"], "r_e": model.a["r_e"]},
                              boundary_names=model.boundary_names)
     frames_all, reac_all, reac_t_all = [], [], []
