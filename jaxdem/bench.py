@@ -13,8 +13,12 @@ Suites (N = the number of particles):
   (friction, gravity, extra walls): an unused term must cost nothing.
 
 Each case runs in its own Python process (so that peak memory is the case's own):
-build, allocate, compile ``Model.run`` for a block of steps (compile time), then the
-best of ``repeats`` timed blocks. Reported: particle-steps/s, bond-steps/s (intact
+build, allocate, compile ``Model.run`` for a block of steps (compile time), run it
+once (steps 0..S, warm-up), then time the next block (steps S..2S) ``repeats`` times
+from the same state and keep the best: the same steps each time, the steps the LAMMPS
+peer times (its second ``run``). The cost of a step depends on what happens in it
+(the bonded block's step costs more while bonds break), so blocks at other steps
+would not be comparable. Reported: particle-steps/s, bond-steps/s (intact
 bonds x steps / s), contact pairs, compile time, peak resident memory (ru_maxrss of
 the case's process), neighbour-list rebuilds in the timed block. The growth of the
 cost with N is fitted as time/step ~ N^k.
@@ -206,24 +210,39 @@ def run_case(suite: str, n: int, precision: str, steps: int, repeats: int) -> di
         compiled = fn.lower(params, state, steps).compile()
         t_compile = time.perf_counter() - t0
         best, best_cpu, rebuilds, grow = math.inf, math.inf, 0, 0
+
+        def grown(st):
+            nonlocal compiled, grow
+            grow += 1
+            if grow > 5:
+                raise RuntimeError("neighbour list kept overflowing")
+            st = model.with_neighbors(st, model.contact_list.grow(st.nbrs))   # slots follow
+            compiled = fn.lower(params, st, steps).compile()   # a new list shape
+            return st
+
+        # a warm-up block (steps 0..S), then the next block (S..2S), the steps LAMMPS's
+        # second run times (jaxdem.peer), run `repeats` times from the same state
         s = state
-        for _ in range(repeats + 1):           # the first block warms up
+        while True:
+            warm = jax.block_until_ready(compiled(params, s))
+            if not (model.features.contacts and bool(warm.nbrs.did_buffer_overflow)):
+                break
+            s = grown(s)
+        s1, done = warm, 0
+        while done < repeats:
             t0, c0 = time.perf_counter(), time.process_time()
-            new = jax.block_until_ready(compiled(params, s))
+            new = jax.block_until_ready(compiled(params, s1))
             el, cpu = time.perf_counter() - t0, time.process_time() - c0
             if model.features.contacts and bool(new.nbrs.did_buffer_overflow):
-                grow += 1
-                if grow > 5:
-                    raise RuntimeError("neighbour list kept overflowing")
-                s = dataclasses.replace(s, nbrs=model.contact_list.grow(s.nbrs))
-                compiled = fn.lower(params, s, steps).compile()   # a new list shape
+                s1 = grown(s1)
                 continue
-            if model.features.contacts:
-                rebuilds = int(np.sum(np.any(np.asarray(new.nbrs.reference_position)
-                                             != np.asarray(s.nbrs.reference_position), axis=1)) > 0)
             if el < best:
                 best, best_cpu = el, cpu
-            s = new
+            done += 1
+        s = new
+        if model.features.contacts:
+            rebuilds = int(np.any(np.asarray(new.nbrs.reference_position)
+                                  != np.asarray(s1.nbrs.reference_position)))
         x = np.asarray(s.x)
         finite = bool(np.all(np.isfinite(x)))
         intact = int(np.asarray(s.intact).sum()) if model.n_bonds else 0

@@ -839,21 +839,28 @@ class Model:
         their energy (their contact slot is masked while they hold) minus half their
         work over the last step, Phi(r_n) - Phi'(r_n) (r_n - r_{n-1}) / 2, of which the
         leapfrog kinetic energy has seen only half (the bond force is in F_{n-1}, not in
-        F_n)."""
+        F_n).
+
+        Evaluated only in the steps where a bond breaks. With the fused kernels, over
+        the bonds that broke (:func:`jaxdem.native.gone` lists them, up to
+        :func:`released_room`; more: over every bond): a pass over every bond cost
+        16 ns a bond in each such step, 3.5x the bonded block's step while it
+        fractured (docs/performance.md, step 16)."""
         b = d["bond"]
 
-        def released(_):
-            gone = st.intact & ~intact
-            i, j = b["i"], b["j"]
+        def booked(sel, gone):
+            """The sum over the bonds ``sel`` (None: all) where ``gone``."""
+            pick = (lambda a: a) if sel is None else (lambda a: a[sel])
+            i, j, r_e = pick(b["i"]), pick(b["j"]), pick(b["r_e"])
             dx = _rel(st.x0, st.u, i, j)
-            rn = jnp.sqrt(C.dot3(dx, dx)) if r is None else r
+            rn = jnp.sqrt(C.dot3(dx, dx)) if r is None else pick(r)
             ddx = dx - params.dt * (st.v[i] - st.v[j])   # v_{n-1/2}: x_n - x_{n-1} = dt v
             r_prev = jnp.sqrt(C.dot3(ddx, ddx))
             ok = rn > 0
-            r_use = jnp.where(ok, rn, b["r_e"])   # the energy of contacts.bond_pairs
-            geo = (r_use, b["r_e"], b["rbar"], b["alpha"], b["ae"])
+            r_use = jnp.where(ok, rn, r_e)   # the energy of contacts.bond_pairs
+            geo = (r_use, r_e, pick(b["rbar"]), pick(b["alpha"]), pick(b["ae"]))
             if self.features.damage_band:   # zero at eps >= eps_c: no half-step correction
-                soft = (b["eps_c"], b["band"])
+                soft = (pick(b["eps_c"]), pick(b["band"]))
                 dphi = potential.soft_bond_force(rn, *geo[1:], *soft)
                 energy = potential.soft_bond_energy(*geo, *soft)
             else:
@@ -861,9 +868,20 @@ class Model:
                 energy = potential.bond_energy(*geo)
             energy = jnp.where(ok, energy, 0.0)
             return jnp.sum(jnp.where(gone, energy - 0.5 * dphi * (rn - r_prev), 0.0))
-        # evaluated only in the steps where a bond breaks (most steps: none)
-        broke = jnp.any(st.intact & ~intact) if n_broken is None else n_broken > 0
-        return lax.cond(broke, released, lambda _: jnp.zeros((), st.u.dtype), None)
+
+        zero = lambda _: jnp.zeros((), st.u.dtype)
+        every = lambda _: booked(None, st.intact & ~intact)
+        if n_broken is None:
+            return lax.cond(jnp.any(st.intact & ~intact), every, zero, None)
+        room = released_room(self.n_bonds)
+        if not self.native or room >= self.n_bonds:
+            return lax.cond(n_broken > 0, every, zero, None)
+
+        def few(_):
+            sel, count = NV.gone(st.intact, intact, room)
+            return booked(sel, jnp.arange(room) < count)
+        branch = jnp.where(n_broken == 0, 0, jnp.where(n_broken <= room, 1, 2))
+        return lax.switch(branch, (zero, few, every), None)
 
     def _released_multibody(self, params, d, st, intact, dx, aux):
         """Energy the multibody term releases when bonds break at x_n: W_old(x_n) -
@@ -970,6 +988,12 @@ class Model:
 
         state, (frames, reac) = lax.scan(block, state, None, length=n_frames)
         return state, frames, reac.reshape((n_frames * n_sub,) + reac.shape[2:])
+
+
+def released_room(n_bonds: int) -> int:
+    """How many bonds breaking in one step :meth:`Model._released` books from a list of
+    them (more: a pass over every bond): 1/64 of the bonds, at least 64."""
+    return max(64, n_bonds // 64)
 
 
 def _rel(x0, u, i, j):

@@ -5,9 +5,10 @@ BPM packages), on the same machine, in the same command.
 Both codes start from the same particles (positions, radii, masses, velocities and,
 for the bonded block, the same bond list, all taken from the jaxdem model), run the
 same number of steps with the same time step, neighbour skin and rebuild rule (half
-the skin), and are timed on the stepping alone (LAMMPS: the "Loop time" of a second
-``run`` after a warm-up ``run``; jaxdem: a compiled block of steps, best of the
-repeats).
+the skin), and are timed on the stepping alone, on the same steps: LAMMPS the "Loop
+time" of a second ``run`` after a warm-up ``run``; jaxdem a compiled block of the same
+steps after a warm-up block, best of the repeats of that block
+(:func:`jaxdem.bench.run_case`).
 
 The interactions are the closest LAMMPS equivalents, not the same law (the cost is
 what is compared; docs/performance.md lists the differences):

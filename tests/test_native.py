@@ -166,3 +166,48 @@ def test_gradient_and_vmap_through_kernels(x64):
     batch = jax.jit(jax.vmap(lambda e: loss(fast, e)))(jnp.array([0.9, 1.1]))
     one = [float(jax.jit(lambda e: loss(ref, e))(e)) for e in (0.9, 1.1)]
     np.testing.assert_allclose(np.asarray(batch), one, rtol=1e-9)
+
+
+def test_gone_lists_the_bonds_that_broke():
+    """jaxdem.native.gone against NumPy's flatnonzero(before & ~after): the first
+    ``room`` indices in order, zeros after them, and the full count, for lengths that
+    are and are not multiples of the kernel's 8-flag words, a bond broken before the
+    step (before False) that must not be listed, and a room too small."""
+    rng = np.random.default_rng(4)
+    for nb, room in ((13, 8), (1000, 64), (1000, 3), (4099, 500)):
+        before = rng.random(nb) < 0.9
+        after = before & (rng.random(nb) < 0.95)
+        after[~before] = False
+        ref = np.flatnonzero(before & ~after)
+        idx, count = NV.gone(jnp.asarray(before), jnp.asarray(after), room)
+        idx = np.asarray(idx)
+        assert int(count) == len(ref) > 0
+        k = min(room, len(ref))
+        np.testing.assert_array_equal(idx[:k], ref[:k])
+        assert np.all(idx[k:] == 0)
+
+
+def test_released_energy_from_the_broken_list(x64):
+    """The fracture energy of a step (Model._released) booked from the list of bonds
+    that broke (the fused path: jaxdem.native.gone) against the pass over every bond
+    (the pure-JAX path), for 0, 1, a few, exactly the list's room and one more than it
+    (the fused path then passes over every bond), at a deformed state: equal to 1e-12
+    of the value (only the order of the sum differs)."""
+    from jaxdem.model import released_room
+    fast, ref = _pair()
+    p = fast.params()
+    s0 = fast.init_state(p)
+    s = jax.jit(fast.run, static_argnums=2)(p, s0, 150)
+    s = dataclasses.replace(s, intact=jnp.ones_like(s.intact))   # all intact before
+    nb, room = fast.n_bonds, released_room(fast.n_bonds)
+    assert room < nb
+    rng = np.random.default_rng(5)
+    d_fast, d_ref = fast.derived(p, s), ref.derived(p, s)
+    book = lambda m, d, after, k: jax.jit(lambda s, a: m._released(p, d, s, a, None, jnp.int32(k)))(s, after)
+    for k in (0, 1, 7, room, room + 1):
+        after = np.ones(nb, bool)
+        after[rng.choice(nb, k, replace=False)] = False
+        after = jnp.asarray(after)
+        a, b = float(book(fast, d_fast, after, k)), float(book(ref, d_ref, after, k))
+        assert (a == 0.0) == (k == 0) and (b == 0.0) == (k == 0)
+        assert abs(a - b) <= 1e-12 * abs(b), (k, a, b)

@@ -41,7 +41,7 @@ from .. import potential
 SOURCE = Path(__file__).with_name("kernels.cc")
 FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC"]
 DAMPING, FRICTION, EXCLUSIVE = 1, 2, 4
-_TARGETS = ("Contacts", "Bonds", "Walls", "Pairs")
+_TARGETS = ("Contacts", "Bonds", "Walls", "Pairs", "Gone")
 
 
 def _cache_dir() -> Path:
@@ -264,6 +264,16 @@ def walls(cfg, x0, u, v, radius, mass, material, mp, wp):
 @walls.defjvp
 def _walls_jvp(cfg, primals, tangents):
     return jax.jvp(functools.partial(walls_reference, cfg), primals, tangents)
+
+
+def gone(before, after, room: int):
+    """The bonds that broke in a step (``before & ~after``): the first ``room`` of their
+    indices in order, padded with 0 ((room,) int32), and how many broke (more than
+    ``room``: the list holds the first ones). What :meth:`jaxdem.model.Model._released`
+    books in a step where bonds break, instead of a pass over every bond."""
+    outs = (jax.ShapeDtypeStruct((int(room),), jnp.int32), jax.ShapeDtypeStruct((1,), jnp.int32))
+    idx, count = _call("Gone", outs, jnp.asarray(before, bool), jnp.asarray(after, bool))
+    return idx, count[0]
 
 
 # ------------------------------------------------------------ contact list

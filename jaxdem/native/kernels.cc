@@ -555,6 +555,38 @@ ffi::Error Pairs(ffi::Buffer<DT> xb, ffi::Buffer<DT> cutb, ffi::ResultBuffer<ffi
   return ffi::Error::Success();
 }
 
+// The bonds that broke in a step (before[k] and not after[k]): the first K of their
+// indices in order, the rest of the K slots 0, and how many broke (more than K: the
+// caller takes its path over all bonds). Words of 8 flags with no break are skipped
+// with one test (PRED flags are bytes 0 or 1, so a & ~b is nonzero exactly there).
+ffi::Error Gone(ffi::Buffer<ffi::PRED> beforeb, ffi::Buffer<ffi::PRED> afterb,
+                ffi::ResultBuffer<ffi::S32> idxb, ffi::ResultBuffer<ffi::S32> countb) {
+  const int64_t nb = beforeb.element_count(), room = idxb->element_count();
+  const bool* __restrict a = beforeb.typed_data();
+  const bool* __restrict b = afterb.typed_data();
+  int32_t* __restrict idx = idxb->typed_data();
+  int64_t c = 0, k = 0;
+  for (; k + 8 <= nb; k += 8) {
+    uint64_t wa, wb;
+    std::memcpy(&wa, a + k, 8);
+    std::memcpy(&wb, b + k, 8);
+    if ((wa & ~wb) == 0) continue;
+    for (int64_t q = k; q < k + 8; ++q)
+      if (a[q] && !b[q]) {
+        if (c < room) idx[c] = int32_t(q);
+        ++c;
+      }
+  }
+  for (; k < nb; ++k)
+    if (a[k] && !b[k]) {
+      if (c < room) idx[c] = int32_t(k);
+      ++c;
+    }
+  for (int64_t q = std::min(c, room); q < room; ++q) idx[q] = 0;
+  countb->typed_data()[0] = int32_t(std::min<int64_t>(c, INT32_MAX));
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 // FFI bindings: the argument and result buffers of each kernel, in order
@@ -592,3 +624,12 @@ JAXDEM_WALLS(JaxdemWallsF32, ffi::F32)
 JAXDEM_WALLS(JaxdemWallsF64, ffi::F64)
 JAXDEM_PAIRS(JaxdemPairsF32, ffi::F32)
 JAXDEM_PAIRS(JaxdemPairsF64, ffi::F64)
+// no float argument: one kernel under both of the names the Python side looks up
+#define JAXDEM_GONE(NAME)                                                                     \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, Gone,                                                   \
+                                ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::PRED>>()                \
+                                    .Arg<ffi::Buffer<ffi::PRED>>()                            \
+                                    .Ret<ffi::Buffer<ffi::S32>>()                             \
+                                    .Ret<ffi::Buffer<ffi::S32>>());
+JAXDEM_GONE(JaxdemGoneF32)
+JAXDEM_GONE(JaxdemGoneF64)
