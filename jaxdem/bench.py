@@ -367,7 +367,7 @@ def write_markdown(res: dict, path: Path) -> None:
 
 
 def bench(suites=("granular", "bonded", "cutting", "beam"), ns=(1000, 10000, 100000),
-          precisions=("float32", "float64"), quick=False, repeats=2, peer=None,
+          precisions=("float32", "float64"), quick=False, repeats=5, peer=None,
           out="bench.json", markdown_path=None, terms=True, log=print, kernels="auto") -> dict:
     """Run the suite; returns the results (also written as JSON to ``out``). ``kernels``:
     "auto" (the fused CPU kernels where they apply), "jax" (pure JAX) or "both"."""

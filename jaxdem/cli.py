@@ -202,7 +202,8 @@ def main(argv=None) -> int:
     bn.add_argument("--suite", help="comma-separated: granular,bonded,cutting,beam (default: all; quick: "
                     "granular,bonded)")
     bn.add_argument("--quick", action="store_true", help="fewer steps and cases (about a minute)")
-    bn.add_argument("--repeats", type=int, default=2, help="timed blocks per case (the best is kept)")
+    bn.add_argument("--repeats", type=int, default=5,
+                    help="timed runs of the same block per case (the best is kept)")
     bn.add_argument("--peer", choices=("lammps",), help="also run the granular and bonded cases in LAMMPS")
     bn.add_argument("--no-terms", action="store_true", help="skip the unused-terms cases of the beam scene")
     bn.add_argument("--kernels", choices=("auto", "jax", "both"), default="auto",

@@ -222,8 +222,10 @@ def run_lammps(inp: Path, procs: int = 1, timeout: float = 900) -> dict:
                 dangerous_builds=int(neigh[-1]) if neigh else None)
 
 
-def peer_compare(ns=(1000, 10000, 100000), quick=False, procs=1, repeats=2, log=print) -> list:
-    """Both codes, both benchmarks, every N: the rows of docs/performance.md's peer table."""
+def peer_compare(ns=(1000, 10000, 100000), quick=False, procs=1, repeats=3, log=print) -> list:
+    """Both codes, both benchmarks, every N: the rows of docs/performance.md's peer table.
+    Each code gets ``repeats`` tries and keeps its best: LAMMPS whole runs (each timed on
+    its second ``run``), jaxdem runs of the same compiled block."""
     import jaxdem as jd  # noqa: F401
     rows = []
     for suite, make in (("granular", granular_input), ("bonded", bonded_input)):
