@@ -180,9 +180,13 @@ def make_scene(suite: str, n: int, precision: str):
 
 
 def steps_for(n: int, quick: bool) -> int:
-    """Steps of a timed block: about 2e6 particle-steps (at least 20 steps)."""
-    target = 5e5 if quick else 2e6
-    return int(min(500, max(20, target // max(n, 1))))
+    """Steps of a timed block: about 2e6 particle-steps, at least 100 steps (20 with
+    ``quick``). A call of ``Model.run`` first computes the per-bond constants
+    (``Model.derived``: ~0.1 s for 1.5M bonds), once per call as the runner does once
+    per chunk of ``run.chunk_steps``; over 20 steps that alone was 6 ms of a 21 ms step
+    at 1e5 (docs/performance.md, step 17)."""
+    target, least = (5e5, 20) if quick else (2e6, 100)
+    return int(min(500, max(least, target // max(n, 1))))
 
 
 def run_case(suite: str, n: int, precision: str, steps: int, repeats: int) -> dict:
@@ -262,10 +266,16 @@ def run_case(suite: str, n: int, precision: str, steps: int, repeats: int) -> di
                 backend=jax.default_backend(), kernels="native" if model.native else "jax")
 
 
-def case_in_subprocess(suite, n, precision, steps, repeats, timeout=900, kernels="auto") -> dict:
+def case_in_subprocess(suite, n, precision, steps, repeats, timeout=1800, kernels="auto",
+                       cores: int | None = None) -> dict:
     """One case in a fresh process; ``kernels="jax"`` turns the fused CPU kernels off
-    (``JAXDEM_NATIVE=0``, :mod:`jaxdem.native`) to measure the pure-JAX step."""
-    code = ("import json,sys; from jaxdem.bench import run_case; "
+    (``JAXDEM_NATIVE=0``, :mod:`jaxdem.native`) to measure the pure-JAX step. ``cores``:
+    the process is held to that many CPUs (``os.sched_setaffinity``, set before JAX
+    starts): XLA otherwise runs its own ops on every core, which a comparison with one
+    LAMMPS rank must not allow (docs/performance.md, step 17)."""
+    pin = f"import os; os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[:{int(cores)}]); " \
+        if cores else ""
+    code = (pin + "import json,sys; from jaxdem.bench import run_case; "
             f"print('@@'+json.dumps(run_case({suite!r},{n},{precision!r},{steps},{repeats})))")
     env = dict(os.environ)
     if kernels == "jax":

@@ -265,7 +265,8 @@ class Model:
         """The scene's arrays that the step reads and never changes, as JAX arrays
         (:attr:`State.topology`): material index, radius and volume of every particle,
         the body of each particle (scenes with loads) and, with bonds, the bond pairs,
-        their host-side rest lengths and the initial positions they were found at."""
+        their material pairs, their host-side rest lengths and the initial positions
+        they were found at."""
         a, dt_ = self.a, self.dtype
         t = {"material": jnp.asarray(a["material"]), "radius": jnp.asarray(a["radius"], dt_),
              "volume": jnp.asarray(a["volume"], dt_)}
@@ -273,7 +274,7 @@ class Model:
             t["body"] = jnp.asarray(a["body"])
         if self.features.bonds:
             t.update(pairs=jnp.asarray(a["pairs"]), r_e=jnp.asarray(a["r_e"], dt_),
-                     position=jnp.asarray(a["position"], dt_))
+                     position=jnp.asarray(a["position"], dt_), bond_type=jnp.asarray(a["bond_type"]))
         return t
 
     def _arrays(self, state) -> dict:
@@ -325,32 +326,43 @@ class Model:
         if self.features.bonds:
             p = jnp.asarray(a["pairs"])
             i, j = p[:, 0], p[:, 1]
-            mi, mj = mat[i], mat[j]
-            a0 = potential.reference_area(2 * R[i], 2 * R[j])
-            af = jnp.minimum(params.area_factor[mi], params.area_factor[mj])
+            # per bond: one row gather per bond end and one row of a material-pair table
+            # (XLA's CPU gathers cost ~3 ns an element; 22 scalar gathers made this
+            # 72 ns a bond, 0.1 s for 1.5M bonds in every call of run: step 17)
+            rows = jnp.stack([R, mass], axis=1)
+            ri, rj = rows[i], rows[j]
+            Ri, Rj, m_i, m_j = ri[:, 0], rj[:, 0], ri[:, 1], rj[:, 1]
+            both = lambda f, q: f(q[:, None], q[None, :])
+            M = len(params.density)
+            table = jnp.stack([both(jnp.minimum, params.area_factor),
+                               both(lambda x, y: 0.5 * (x + y), params.area_exponent),
+                               both(jnp.minimum, params.tensile_strength / params.young),
+                               d["mix"]["e"], d["mix"]["alpha"], d["mix"]["lam"],
+                               both(jnp.maximum, params.damage_band)]).reshape(7, M * M)
+            bt = jnp.asarray(a["bond_type"])   # material pair m_i M + m_j
+            tb = [col[bt] for col in table]    # 1-D gathers: 2x faster than one of rows
+            a0 = potential.reference_area(2 * Ri, 2 * Rj)
             # bond-area shape (docs/calibration.md): a (r_e / 2 rbar)^p; p = 0 gives 1 exactly
-            p_shape = 0.5 * (params.area_exponent[mi] + params.area_exponent[mj])
-            af = af * (jnp.asarray(a["r_e"], dt_) / (R[i] + R[j])) ** p_shape
-            m_eff = mass[i] * mass[j] / (mass[i] + mass[j])
-            eps_c = jnp.minimum(params.tensile_strength[mi] / params.young[mi],
-                                params.tensile_strength[mj] / params.young[mj])
+            af = tb[0] * (jnp.asarray(a["r_e"], dt_) / (Ri + Rj)) ** tb[1]
+            m_eff = m_i * m_j / (m_i + m_j)
+            eps_c = tb[2]
             # r_e in the working precision, from the same arithmetic as the step's
             # x_i - x_j: a bond of the initial configuration carries exactly no force
             x0 = jnp.asarray(a["position"], dt_)
             dx0 = _rel(x0, jnp.zeros_like(x0), i, j)
-            r_e = jnp.sqrt(jnp.sum(dx0 * dx0, axis=-1))
+            r_e = jnp.sqrt(C.dot3(dx0, dx0))
             if self.features.multibody:
                 vol = 4.0 / 3.0 * jnp.pi * R ** 3   # the sphere's volume, whatever the mass model
                 shear = params.multibody_shear[mat] * ep[mat]
                 d["multibody"] = {"dX": dx0, **MB.setup(dx0, i, j, self.n, vol, shear, R, mat,
                                                          len(self.scene.materials))}
             d["bond"] = {"i": i, "j": j, "r_e": r_e,
-                         "rbar": 0.5 * (R[i] + R[j]),
-                         "ae": af * a0 * d["mix"]["e"][mi, mj],
-                         "alpha": d["mix"]["alpha"][mi, mj],
-                         "c": 2 * d["mix"]["lam"][mi, mj] * jnp.sqrt(m_eff),
+                         "rbar": 0.5 * (Ri + Rj),
+                         "ae": af * a0 * tb[3],
+                         "alpha": tb[4],
+                         "c": 2 * tb[5] * jnp.sqrt(m_eff),
                          "eps_c": eps_c,
-                         "band": jnp.maximum(params.damage_band[mi], params.damage_band[mj])}
+                         "band": tb[6]}
             if self.native:   # the dashpot coefficient of the fused bond kernel, once per run
                 b = d["bond"]
                 b["kd"] = NV.bond_constants(b["r_e"], b["ae"], b["c"])
@@ -1118,6 +1130,9 @@ def build(scene: Scene) -> Model:
     pairs, r_e = find_bonds(a["position"], a["radius"], a["body"], a["material"], r_infl,
                             bondable, tol=run.bond_tolerance)
     a["pairs"], a["r_e"] = pairs, r_e
+    # the material pair of each bond, m_i M + m_j (Model.derived's table row)
+    a["bond_type"] = (a["material"][pairs[:, 0]] * len(scene.materials)
+                      + a["material"][pairs[:, 1]]).astype(np.int32)
     B = scene.boundaries
     neg = lambda v: -1.0 if v is None else float(v)
     a["params"] = dict(

@@ -8,7 +8,9 @@ same number of steps with the same time step, neighbour skin and rebuild rule (h
 the skin), and are timed on the stepping alone, on the same steps: LAMMPS the "Loop
 time" of a second ``run`` after a warm-up ``run``; jaxdem a compiled block of the same
 steps after a warm-up block, best of the repeats of that block
-(:func:`jaxdem.bench.run_case`).
+(:func:`jaxdem.bench.run_case`). On the same cores: LAMMPS on ``procs`` MPI ranks
+(``OMP_NUM_THREADS=1``), the jaxdem process held to ``procs`` CPUs, since XLA would
+otherwise run its own ops on every core.
 
 The interactions are the closest LAMMPS equivalents, not the same law (the cost is
 what is compared; docs/performance.md lists the differences):
@@ -236,7 +238,7 @@ def peer_compare(ns=(1000, 10000, 100000), quick=False, procs=1, repeats=3, log=
                 for _ in range(repeats):
                     r = run_lammps(make(n, steps, Path(tmp)), procs=procs)
                     best = r if best is None or r["loop_s"] < best["loop_s"] else best
-            jx = case_in_subprocess(suite, n, "float32", steps, repeats)
+            jx = case_in_subprocess(suite, n, "float32", steps, repeats, cores=procs)
             if "error" in jx:
                 raise RuntimeError(jx["error"])
             row = dict(suite=suite, n=jx["n"], steps=steps, jaxdem=jx["particle_steps_per_s"],

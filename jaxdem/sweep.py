@@ -61,7 +61,6 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-from jax_md import partition, space
 
 from .config import apply_override, scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
@@ -205,13 +204,8 @@ class BatchContactList(ContactList):
     member's list when one needs it (see the module docstring)."""
 
     def __init__(self, base: ContactList):
+        # the base's functions, its unconditional rebuild (build()) included
         self.__dict__.update(base.__dict__)
-        # the same list function with dr_threshold 0 rebuilds unconditionally; its
-        # cutoff is the full list cutoff (jax-md's cut-off is r_cutoff + dr_threshold)
-        self._rebuild = partition.neighbor_list(
-            space.free()[0], jnp.asarray(self.box), self.cutoff + self.skin, dr_threshold=0.0,
-            capacity_multiplier=self.capacity_multiplier,
-            format=partition.NeighborListFormat.OrderedSparse)
 
     def update(self, x, nbrs, *, flag: bool = False):
         xs = x - jnp.asarray(self.origin, x.dtype)

@@ -211,3 +211,28 @@ def test_released_energy_from_the_broken_list(x64):
         a, b = float(book(fast, d_fast, after, k)), float(book(ref, d_ref, after, k))
         assert (a == 0.0) == (k == 0) and (b == 0.0) == (k == 0)
         assert abs(a - b) <= 1e-12 * abs(b), (k, a, b)
+
+
+def test_bonded_lattice_at_rest_carries_no_force():
+    """The paper's beam (float32, 2112 particles, 25k bonds, no gravity), every particle
+    at rest in its initial place: with the fused kernels every bond force is exactly 0
+    and so is the elastic energy, because Model.derived computes r_e with the same
+    arithmetic as the step's |x_i - x_j| (x0_i - x0_j, then the dot product written
+    out by component). Reference: the exact value 0. (Before session 6, derived
+    summed over the axis of 3 and r_e differed from the step's r by an ulp on some
+    bonds: residual forces up to 27 N in this scene.)"""
+    scene = jd.load_scene("beam-impact")
+    scene = dataclasses.replace(scene, bodies=[dataclasses.replace(b, velocity=(0.0, 0.0, 0.0))
+                                               for b in scene.bodies])
+    model = jd.build(scene)
+    assert model.native and model.n_bonds > 20000 and scene.run.precision == "float32"
+    p = model.params()
+    st = model.init_state(p)
+
+    def rest(p, s):
+        d = model.run_constants(model.derived(p, s), s)
+        return model.forces(p, d, s.x0, jnp.zeros_like(s.v), 0.0, s.intact, s.nbrs,
+                            u=jnp.zeros_like(s.u), fracture_test=model.fused_fracture())
+    F, aux = jax.jit(rest)(p, st)
+    assert float(jnp.max(jnp.abs(F))) == 0.0
+    assert float(aux["elastic"]) == 0.0
