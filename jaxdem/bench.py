@@ -353,7 +353,8 @@ def markdown(res: dict) -> str:
             lines.append(f"| {r['suite'].split(':', 1)[1]} | {r['time_per_step_s'] * 1e3:.3f} | "
                          f"{r['cpu_s_per_step'] * 1e3:.3f} | {r['compile_s']:.1f} |")
     if res.get("peer"):
-        lines += ["", "Peer run (same machine, same command; LAMMPS on one MPI rank):", "",
+        lines += ["", "Peer run (same machine, same command, the same steps; LAMMPS on one MPI rank, the "
+                  "jaxdem process held to one CPU):", "",
                   "| benchmark | N | jaxdem particle-steps/s | LAMMPS particle-steps/s | jaxdem / LAMMPS |",
                   "|---|---:|---:|---:|---:|"]
         for p in res["peer"]:
