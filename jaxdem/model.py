@@ -356,7 +356,7 @@ class Model:
                 shear = params.multibody_shear[mat] * ep[mat]
                 d["multibody"] = {"dX": dx0, **MB.setup(dx0, i, j, self.n, vol, shear, R, mat,
                                                          len(self.scene.materials))}
-            d["bond"] = {"i": i, "j": j, "r_e": r_e,
+            d["bond"] = {"pairs": p, "i": i, "j": j, "r_e": r_e,
                          "rbar": 0.5 * (Ri + Rj),
                          "ae": af * a0 * tb[3],
                          "alpha": tb[4],
@@ -650,7 +650,7 @@ class Model:
         vel = jnp.where(moving[..., None], params.wall_velocity[b], 0.0)
         return vel, params.wall_velocity[b] * (jnp.clip(t, t0, t1) - t0)[..., None]
 
-    def _granular_inputs(self, x, nbrs, granular, d=None):
+    def _granular_inputs(self, x, nbrs, granular, d):
         """What the granular terms read, zeros where ``granular`` does not give it
         (None when the scene uses none of them)."""
         ft = self.features
@@ -673,19 +673,15 @@ class Model:
             if g.get("wr") is None:
                 g["wr"] = z3(B, self.n)
         if ft.exclusive and g.get("bond") is None:
-            g["bond"] = self.slot_bonds(nbrs.idx, d)
+            g["bond"] = self.slot_bonds(nbrs.idx, d["bond"]["pairs"])
         return g
 
-    def slot_bonds(self, idx, d: dict | None = None):
-        """The bond of each contact-list slot (pairs (2, capacity)), -1 where none;
-        the bond pairs from ``d`` (:meth:`derived`) when given."""
-        if d is not None and "bond" in d:
-            bi, bj = d["bond"]["i"].astype(idx.dtype), d["bond"]["j"].astype(idx.dtype)
-        else:
-            p = jnp.asarray(self.a["pairs"], idx.dtype)
-            bi, bj = p[:, 0], p[:, 1]
-        # sorted by (i, j), i < j (find_bonds)
-        return G.lookup_pairs(bi, bj, idx[0], idx[1])
+    def slot_bonds(self, idx, pairs=None):
+        """The bond of each contact-list slot (pairs (2, capacity)), -1 where none.
+        ``pairs``: the bond pairs (n_b, 2) (the state's topology, ``d["bond"]``);
+        default the model's."""
+        p = jnp.asarray(self.a["pairs"] if pairs is None else pairs).astype(idx.dtype)
+        return G.lookup_pairs(p[:, 0], p[:, 1], idx[0], idx[1])   # sorted by (i, j), i < j
 
     def _wall(self, params, d, x, u, v, t, b, kind, gr=None):
         mat, R, mass = d["material"], d["radius"], d["mass"]
@@ -758,7 +754,8 @@ class Model:
         nbrs, rebuilt = self.contact_list.update(st.x, st.nbrs, flag=True) if ft.contacts else (None, None)
         slots = self._slot_arrays(st)
         if slots:   # a rebuilt list: the slots' springs follow their particle pairs
-            slots = lax.cond(rebuilt, lambda s: self._carry_slots(st.nbrs.idx, nbrs.idx, s, d),
+            pairs = d["bond"]["pairs"] if ft.bonds else None
+            slots = lax.cond(rebuilt, lambda s: self._carry_slots(st.nbrs.idx, nbrs.idx, s, pairs),
                              lambda s: s, slots)
         granular = None
         if ft.granular_terms:
@@ -814,7 +811,7 @@ class Model:
         return {k: getattr(st, k) for k in ("contact_tangential", "contact_rolling", "contact_bond")
                 if getattr(st, k) is not None}
 
-    def _carry_slots(self, old_idx, new_idx, slots: dict, d: dict | None = None) -> dict:
+    def _carry_slots(self, old_idx, new_idx, slots: dict, pairs=None) -> dict:
         """The per-slot arrays for the list ``new_idx``: a pair kept from ``old_idx``
         keeps its springs (matched by particle pair, not by slot), a new pair starts
         at zero; the bond of each slot is looked up again."""
@@ -823,7 +820,7 @@ class Model:
         out = {}
         for k, a in slots.items():
             if k == "contact_bond":
-                out[k] = self.slot_bonds(new_idx, d)
+                out[k] = self.slot_bonds(new_idx, pairs)
             else:
                 out[k] = jnp.where(valid[:, None], a[jnp.maximum(at, 0)], 0.0)
         return out
@@ -833,10 +830,8 @@ class Model:
         its per-slot springs carried over by particle pair."""
         slots = self._slot_arrays(st)
         if slots:
-            t = st.topology
-            bonds = {"bond": {"i": t["pairs"][:, 0], "j": t["pairs"][:, 1]}} \
-                if t is not None and "pairs" in t else None
-            slots = _carry_jit(self, st.nbrs.idx, nbrs.idx, slots, bonds)
+            pairs = jnp.asarray(self._arrays(st)["pairs"])   # an argument, not a constant
+            slots = _carry_jit(self, st.nbrs.idx, nbrs.idx, slots, pairs)
         return dataclasses.replace(st, nbrs=nbrs, **slots)
 
     def fused_fracture(self, stress: bool = False) -> bool:
@@ -1040,7 +1035,7 @@ def _start(model: Model, params: Params, st: State) -> State:
 
 # compiled: op-by-op dispatch of two force evaluations costs seconds in a large scene
 _start_jit = jax.jit(_start, static_argnums=0)
-_carry_jit = jax.jit(lambda model, old, new, slots, d: model._carry_slots(old, new, slots, d),
+_carry_jit = jax.jit(lambda model, old, new, slots, pairs: model._carry_slots(old, new, slots, pairs),
                      static_argnums=0)
 
 

@@ -90,14 +90,17 @@ class ContactList:
         cell list (``cell_list_capacity`` None); its ``update_fn`` is jax-md's."""
         n = len(x)
         y = x - jnp.asarray(self.origin, x.dtype)
-        r = self.cutoff + self.skin
-        found = int(NV.pairs(y, r, 1)[1])
-        if capacity is None:   # jax-md's rule for a sparse list
-            cap = int(found * self.capacity_multiplier + n * int(extra_capacity))
-        else:
-            cap = max(int(capacity), found)
-        cap = min(cap, n * (n - 1) // 2)
-        idx, _ = NV.pairs(y, r, cap)
+        r, most = self.cutoff + self.skin, n * (n - 1) // 2
+        if capacity is None:   # jax-md's rule for a sparse list: count first
+            found = int(NV.pairs(y, r, 1)[1])
+            cap = min(int(found * self.capacity_multiplier + n * int(extra_capacity)), most)
+            idx, _ = NV.pairs(y, r, cap)
+        else:   # the room asked for, listed at once; again only if the pairs do not fit
+            cap = min(int(capacity), most)
+            idx, found = NV.pairs(y, r, cap)
+            if int(found) > cap:
+                cap = min(int(found), most)
+                idx, _ = NV.pairs(y, r, cap)
         err = partition.PartitionError(jnp.zeros((), jnp.uint8))
         return partition.NeighborList(
             idx=idx, reference_position=y, error=err, cell_list_capacity=None, max_occupancy=cap,

@@ -29,6 +29,6 @@ def particle_stress(model, params, state, d=None):
 
 def mean_stress(model, params, state, d=None):
     """Volume-weighted mean of sigma_i over all particles: sum_i W_i / sum_i V_i [Pa]."""
+    d = model.derived(params, state) if d is None else d
     sig = particle_stress(model, params, state, d)
-    vol = jnp.asarray(model._arrays(state)["volume"], state.u.dtype)
-    return jnp.einsum("nij,n->ij", sig, vol) / jnp.sum(vol)
+    return jnp.einsum("nij,n->ij", sig, d["volume"]) / jnp.sum(d["volume"])
