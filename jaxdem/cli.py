@@ -126,7 +126,7 @@ def _plot(args) -> int:
 
 
 def _bench(args) -> int:
-    from .bench import bench
+    from .benchmarks.suite import bench
 
     ns = [int(float(v)) for v in args.n.split(",")] if args.n else \
         ([1000, 10000] if args.quick else [1000, 10000, 100000])

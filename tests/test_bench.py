@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from jaxdem import bench
-from jaxdem.peer import bonded_input, granular_input
+from jaxdem.benchmarks import suite as bench
+from jaxdem.benchmarks.peer import bonded_input, granular_input
 
 
 def test_granular_layout_is_n_loose_spheres_inside_the_box():

@@ -1,6 +1,6 @@
-"""Side-by-side peer run: the granular and bonded benchmarks of :mod:`jaxdem.bench` in
-LAMMPS (the PyPI wheel: ``pip install "jaxdem[peer]"``, which ships the GRANULAR and
-BPM packages), on the same machine, in the same command.
+"""Side-by-side peer run: the granular and bonded benchmarks of
+:mod:`jaxdem.benchmarks.suite` in LAMMPS (the PyPI wheel: ``pip install "jaxdem[peer]"``,
+which ships the GRANULAR and BPM packages), on the same machine, in the same command.
 
 Both codes start from the same particles (positions, radii, masses, velocities and,
 for the bonded block, the same bond list, all taken from the jaxdem model), run the
@@ -8,9 +8,9 @@ same number of steps with the same time step, neighbour skin and rebuild rule (h
 the skin), and are timed on the stepping alone, on the same steps: LAMMPS the "Loop
 time" of a second ``run`` after a warm-up ``run``; jaxdem a compiled block of the same
 steps after a warm-up block, best of the repeats of that block
-(:func:`jaxdem.bench.run_case`). On the same cores: LAMMPS on ``procs`` MPI ranks
-(``OMP_NUM_THREADS=1``), the jaxdem process held to ``procs`` CPUs, since XLA would
-otherwise run its own ops on every core.
+(:func:`jaxdem.benchmarks.suite.run_case`). On the same cores: LAMMPS on ``procs`` MPI
+ranks (``OMP_NUM_THREADS=1``), the jaxdem process held to ``procs`` CPUs, since XLA
+would otherwise run its own ops on every core.
 
 The interactions are the closest LAMMPS equivalents, not the same law (the cost is
 what is compared; docs/performance.md lists the differences):
@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bench import case_in_subprocess, granular_params, steps_for
+from .suite import case_in_subprocess, granular_params, steps_for
 
 
 def lammps_command(procs: int = 1):
@@ -64,7 +64,7 @@ def _env():
 def _model(suite: str, n: int):
     import jax  # noqa: F401
     import jaxdem as jd
-    from .bench import make_scene
+    from .suite import make_scene
     scene, vel = make_scene(suite, n, "float64")
     with jax.enable_x64(True):
         m = jd.build(scene)

@@ -25,7 +25,7 @@ cost with N is fitted as time/step ~ N^k.
 
 ``--peer lammps`` runs the same granular and bonded systems in LAMMPS (the PyPI wheel,
 ``pip install "jaxdem[peer]"``) in the same command on the same cores
-(:mod:`jaxdem.peer`) and prints the ratio jaxdem / LAMMPS.
+(:mod:`jaxdem.benchmarks.peer`) and prints the ratio jaxdem / LAMMPS.
 """
 from __future__ import annotations
 
@@ -225,7 +225,7 @@ def run_case(suite: str, n: int, precision: str, steps: int, repeats: int) -> di
             return st
 
         # a warm-up block (steps 0..S), then the next block (S..2S), the steps LAMMPS's
-        # second run times (jaxdem.peer), run `repeats` times from the same state
+        # second run times (jaxdem.benchmarks.peer), run `repeats` times from the same state
         s = state
         while True:
             warm = jax.block_until_ready(compiled(params, s))
@@ -275,7 +275,7 @@ def case_in_subprocess(suite, n, precision, steps, repeats, timeout=1800, kernel
     LAMMPS rank must not allow (docs/performance.md, step 17)."""
     pin = f"import os; os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[:{int(cores)}]); " \
         if cores else ""
-    code = (pin + "import json,sys; from jaxdem.bench import run_case; "
+    code = (pin + "import json,sys; from jaxdem.benchmarks.suite import run_case; "
             f"print('@@'+json.dumps(run_case({suite!r},{n},{precision!r},{steps},{repeats})))")
     env = dict(os.environ)
     if kernels == "jax":
