@@ -47,8 +47,8 @@ def spatial_order(points, cell: float) -> np.ndarray:
     x, the order of the lattices; stable within a cell. Points near in space end up
     near in memory, so the gathers of the pair kernels hit the cache
     (``Body.order = "spatial"``). Rows beat a Morton curve here: on the bonded block
-    at 1e5 a Morton order ran 19.1 ms a step against 16.8 ms in rows (docs/performance.md,
-    step 15)."""
+    at 1e5, given in random order, a Morton order runs 19.1 ms a step against 17.5 ms
+    in rows (docs/performance.md, "Particle order")."""
     p = np.asarray(points, np.float64).reshape(-1, 3)
     if len(p) == 0:
         return np.zeros(0, np.int64)

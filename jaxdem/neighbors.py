@@ -86,7 +86,8 @@ class ContactList:
         """:meth:`allocate` on the CPU: the fused kernel of :meth:`build` counts the
         pairs, then lists them in the room chosen as jax-md's allocate would choose it.
         (jax-md's first allocation evaluates a dense cell-list search on the host: at
-        N = 1e5 it took 3 s and 1 GB; docs/performance.md, step 14.) The list has no
+        N = 1e5 that costs 3 s and about 1 GB; docs/performance.md, "What each
+        optimisation buys".) The list has no
         cell list (``cell_list_capacity`` None); its ``update_fn`` is jax-md's."""
         n = len(x)
         y = x - jnp.asarray(self.origin, x.dtype)

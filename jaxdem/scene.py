@@ -178,7 +178,7 @@ class Body:
         rows: z, then y, then x); "spatial" sorts them in rows of cells of one diameter
         (:func:`jaxdem.lattice.spatial_order`), so that particles near in space are
         near in memory. A step in random order costs up to 2x more
-        (docs/performance.md, step 15). Frames and the state follow the sorted order;
+        (docs/performance.md, "Particle order"). Frames and the state follow the sorted order;
         the result's ``particles/source_index`` is each particle's row in the body's
         input.
     """

@@ -13,7 +13,8 @@ ranks (``OMP_NUM_THREADS=1``), the jaxdem process held to ``procs`` CPUs, since 
 would otherwise run its own ops on every core.
 
 The interactions are the closest LAMMPS equivalents, not the same law (the cost is
-what is compared; docs/performance.md lists the differences):
+what is compared; docs/performance.md, "Comparison with LAMMPS", lists the differences
+and what the ratio does not control):
 
 - granular: ``pair_style granular`` ``hooke`` with jaxdem's touching stiffness
   k_c = a A0 E' / 2R and dashpot 2 lambda sqrt(m_eff k_c) (``damping velocity``),

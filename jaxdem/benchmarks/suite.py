@@ -182,9 +182,10 @@ def make_scene(suite: str, n: int, precision: str):
 def steps_for(n: int, quick: bool) -> int:
     """Steps of a timed block: about 2e6 particle-steps, at least 100 steps (20 with
     ``quick``). A call of ``Model.run`` first computes the per-bond constants
-    (``Model.derived``: ~0.1 s for 1.5M bonds), once per call as the runner does once
-    per chunk of ``run.chunk_steps``; over 20 steps that alone was 6 ms of a 21 ms step
-    at 1e5 (docs/performance.md, step 17)."""
+    (``Model.derived``: 36 ms for 1.5M bonds), once per call, as the runner does once
+    per chunk of ``run.chunk_steps``; over 20 steps that alone is ~1.8 ms a step at 1e5,
+    over 100 steps it is below the timing scatter (docs/performance.md, "How a case is
+    timed")."""
     target, least = (5e5, 20) if quick else (2e6, 100)
     return int(min(500, max(least, target // max(n, 1))))
 
@@ -272,7 +273,7 @@ def case_in_subprocess(suite, n, precision, steps, repeats, timeout=1800, kernel
     (``JAXDEM_NATIVE=0``, :mod:`jaxdem.native`) to measure the pure-JAX step. ``cores``:
     the process is held to that many CPUs (``os.sched_setaffinity``, set before JAX
     starts): XLA otherwise runs its own ops on every core, which a comparison with one
-    LAMMPS rank must not allow (docs/performance.md, step 17)."""
+    LAMMPS rank must not allow (docs/performance.md, "How a case is timed")."""
     pin = f"import os; os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[:{int(cores)}]); " \
         if cores else ""
     code = (pin + "import json,sys; from jaxdem.benchmarks.suite import run_case; "
