@@ -1,4 +1,4 @@
-"""The calibrated materials of the paper's two examples (issue 4), as TOML the scenes
+"""The calibrated materials of the paper's two examples, as TOML the scenes
 load ([materials.<name>] fields) with the achieved values beside them:
 
 - concrete: E = 30 GPa, nu = 0.18, f_t = 2.7 MPa, rho = 2300, cubic, r_infl = 4 R (2d);

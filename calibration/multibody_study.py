@@ -1,5 +1,5 @@
 """The non-central multibody term (jaxdem.multibody) and strength on random packings
-(issue 4, items 1c and 3). Writes multibody_study.json, multibody_nu.png,
+(docs/calibration.md). Writes multibody_study.json, multibody_nu.png,
 random_strength.png, concrete_multibody.toml (cubic lattice, the beam's arrangement) and
 concrete_isotropic.toml (random packing) next to this file.
 

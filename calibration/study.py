@@ -1,4 +1,4 @@
-"""Maps of the central-bond model (issue 4): a(r_infl), nu(r_infl), the reachable nu
+"""Maps of the central-bond model (docs/calibration.md): a(r_infl), nu(r_infl), the reachable nu
 and the Zener ratio, for cubic, FCC and a random packing; and the finite-specimen
 surface effect. Writes study.json and the PNG plots next to this file.
 

@@ -1,4 +1,4 @@
-"""Gradient health in chaotic granular flow (issue 8, item 4; docs/inverse.md).
+"""Gradient health in chaotic granular flow (docs/inverse.md, "Gradient health").
 
 In the small cutting scene (examples/inverse_scenes.small_cutting: 150 grains, the
 blade cutting the top 2 layers at 0.5 m/s) the objective is the mean draft force over

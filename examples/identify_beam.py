@@ -1,5 +1,5 @@
 """Identify concrete's E and f_t from the support reaction history of a beam impact
-(issue 8, item 3a; docs/inverse.md).
+(docs/inverse.md, "Identifications").
 
 The scene is the paper's beam impact (Fig. 5) coarsened to 16 x 2 x 4 particles
 (examples/inverse_scenes.small_beam), struck at 0.5 m/s so that bonds break (about 100

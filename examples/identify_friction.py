@@ -1,5 +1,5 @@
-"""Identify the grain-grain friction mu_d (Eq. 5) from a blade's draft force (issue 8,
-item 3b; docs/inverse.md).
+"""Identify the grain-grain friction mu_d (Eq. 5) from a blade's draft force
+(docs/inverse.md, "Identifications").
 
 The scene is the paper's granular cutting (Fig. 4) coarsened: 150 grains
 (examples/inverse_scenes.small_cutting: a 10 x 3 x 5 cubic bed of d = 20 mm, rho = 855,

@@ -1,5 +1,5 @@
-"""Identify a(r_infl) of a bar's bonds from elastic-wave arrival times (issue 8, item 3c;
-docs/inverse.md).
+"""Identify a(r_infl) of a bar's bonds from elastic-wave arrival times
+(docs/inverse.md, "Identifications").
 
 A bar of 40 bonded particles in a row (examples/inverse_scenes.bar: nearest-neighbour
 bonds, E' = 1 GPa, rho = 2000 kg/m^3, R = 10 mm) is pushed at one end by a rigid piston

@@ -1,5 +1,5 @@
 """Memory and time of reverse-mode gradients through a run, with and without
-checkpointing (issue 8, item 1; docs/inverse.md).
+checkpointing (docs/inverse.md, "Memory and time of reverse mode").
 
 Memory: XLA's compiled memory analysis (``jaxdem.inverse.compiled_memory``: the temp
 bytes of the compiled program, where reverse mode keeps its residuals; deterministic,

@@ -1,4 +1,4 @@
-"""The speed/accuracy trade of the paper's two scenes (issue 7, item 3).
+"""The speed/accuracy trade of the paper's two scenes (docs/speed-accuracy.md).
 
 Runs the beam impact (v0 = 4 m/s) and the granular cutting scene, shortened to cover
 the quantity of interest, and sweeps one setting at a time from a base case:

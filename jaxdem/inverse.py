@@ -1,4 +1,4 @@
-"""Differentiable rollouts for inverse problems (issue 8): gradients of scene outputs
+"""Differentiable rollouts for inverse problems (docs/inverse.md): gradients of scene outputs
 with respect to the parameters, in reverse mode with checkpointing and in forward mode.
 
     from jaxdem import inverse as inv

@@ -1,4 +1,4 @@
-"""Calibration (issue 4): the periodic elastic tensor, the finite-specimen virtual
+"""Calibration: the periodic elastic tensor, the finite-specimen virtual
 tests, the optax fits and their errors. All float64 (x64 fixture)."""
 import dataclasses
 import itertools

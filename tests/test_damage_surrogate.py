@@ -1,4 +1,4 @@
-"""The smooth damage surrogate (Material.damage_band; issue 8, item 2): a bond's tensile
+"""The smooth damage surrogate (Material.damage_band): a bond's tensile
 force fades to zero over the strain band [(1 - band) eps_c, eps_c] so that gradients
 through fracture exist.
 

@@ -67,13 +67,14 @@ def constant_sizes(text):
 def test_compiled_run_takes_the_scene_arrays_as_arguments():
     """Compile cost must not grow with N: the scene's per-particle and per-bond arrays
     (materials, radii, volumes, bond pairs, initial positions) reach the compiled run as
-    arguments (State.topology), not as constants folded into the program. Before, a
-    bonded block of 1e5 particles lowered to 64 MB of program text and compiled in 7 s
-    (49 s at 1e6). Checked: no constant of the lowered run has as many elements as the
+    arguments (State.topology), not as constants folded into the program, where a
+    bonded block of 1e5 particles lowers to 64 MB of program text and compiles in 7 s
+    (49 s at 1e6; docs/performance.md, "Topology as arguments of the compiled run").
+    Checked: no constant of the lowered run has as many elements as the
     scene has particles, and from 64 to 512 particles (8x the particles and bonds) the
     program's text grows by less than 25 %: the shapes' digits, and the unrolled binary
     search of the slots' bond lookup, a few steps more per doubling of the bonds (11 %
-    here). With the arrays compiled in as constants it grew 2.2x."""
+    here). With the arrays compiled in as constants it grows 2.2x."""
     sizes = {}
     for k in (4, 8):
         model = jd.build(bonded_block(k))

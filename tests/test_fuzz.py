@@ -1,4 +1,4 @@
-"""Input fuzzing (issue 5, point 3): hypothesis mutates the built-in demo scene (as a
+"""Input fuzzing: hypothesis mutates the built-in demo scene (as a
 TOML document, as a Python dict and as Python dataclasses) with wrong types, missing
 keys, unknown keys, negative, zero, NaN and infinite values, empty bodies, overlapping
 bodies, particles outside the walls and scenes too large for memory. Every input

@@ -1,4 +1,4 @@
-"""Granular physics beyond Eq. 5 (issue 9; jaxdem.granular): the Cundall-Strack
+"""Granular physics beyond Eq. 5 (jaxdem.granular): the Cundall-Strack
 tangential spring with history, grain rotations and rolling resistance.
 
 References, all analytic for a rigid sphere or a rigid clump (I = 2/5 m R^2):

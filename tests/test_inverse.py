@@ -1,4 +1,4 @@
-"""Differentiable rollouts (jaxdem.inverse; issue 8, items 1 and 4).
+"""Differentiable rollouts (jaxdem.inverse): checkpointed gradients and gradient health.
 
 References: central finite differences in float64 (relative 1e-4: the step h is chosen
 where the FD truncation error, O(h^2 f'''), and its round-off, O(eps f / h), are both

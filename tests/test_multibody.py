@@ -1,4 +1,4 @@
-"""The optional non-central multibody term (jaxdem.multibody; issue 4, item 3).
+"""The optional non-central multibody term (jaxdem.multibody).
 
 References: the term's own energy by autodiff (forces = -grad W), objectivity (a rigid
 rotation stores no energy), the analytic isotropic shear phi G it adds to the Cauchy-

@@ -1,4 +1,4 @@
-"""Reliability and data safety (issue 5): checkpoint and bit-for-bit resume, a run
+"""Reliability and data safety: checkpoint and bit-for-bit resume, a run
 killed with SIGKILL, non-finite states, memory refusal, overwrite protection, a
 full disk and result-format versions."""
 import os

@@ -146,7 +146,8 @@ def paper_scene(name: str, n: int | None, precision: str = "float32"):
 
 
 def beam_variant(variant: str, precision: str = "float32"):
-    """The beam-impact scene with terms it does not use added (item 5)."""
+    """The beam-impact scene with terms it does not use added: an unused term must cost
+    nothing (docs/performance.md, "Unused terms cost nothing")."""
     import jaxdem as jd
     scene, _ = paper_scene("beam-impact", None, precision)
     run = scene.run

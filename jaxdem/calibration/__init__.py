@@ -1,5 +1,5 @@
 """Calibration of the particle model by gradient descent through virtual tests
-(issue 4; docs/calibration.md).
+(docs/calibration.md).
 
 - :mod:`.arrangements`: cubic, FCC and random periodic cells (units of d).
 - :mod:`.elastic`: the exact small-strain tensor of a periodic arrangement and its
