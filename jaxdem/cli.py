@@ -97,9 +97,9 @@ def _calibrate(args) -> int:
 
 
 def _info(args) -> int:
-    from .results import load, summary
+    from .results import describe
 
-    print(summary(load(args.result)))
+    print(describe(args.result))
     return 0
 
 
@@ -212,7 +212,8 @@ def main(argv=None) -> int:
     bn.add_argument("--out", default="bench.json", help="JSON results (default bench.json)")
     bn.add_argument("--markdown", help="write the table into this markdown file (e.g. docs/performance.md)")
     sub.add_parser("scenes", help="list the built-in scenes")
-    i = sub.add_parser("info", help="summarise a result file")
+    i = sub.add_parser("info", help="summarise a result file (a run or a sweep, .h5) or a "
+                       "calibration file (.toml of jaxdem calibrate)")
     i.add_argument("result")
     pl = sub.add_parser("plot", help="standard figures of a result file, or an animation")
     pl.add_argument("result")

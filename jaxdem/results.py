@@ -51,27 +51,52 @@ def load(path) -> dict:
             out[g] = {k: f[g][k][()] for k in f[g]} if g in f else {}
         out["boundaries"] = {name: {k: f["boundaries"][name][k][()] for k in f["boundaries"][name]}
                              for name in f["boundaries"]}
+        if "parameters" in f:   # a sweep file (jaxdem.sweep): the swept values [S] or [S, 3]
+            g = f["parameters"]
+            out["parameters"] = {str(n): g[str(n)][()] for n in g.attrs["names"]}
     out["scene"] = tomllib.loads(out["attrs"]["scene"])
     return out
 
 
-def summary(res: dict) -> str:
-    """Text summary of a loaded result (``jaxdem info``)."""
-    a, fr, e = res["attrs"], res["frames"], res["energy"]
+def describe(path) -> str:
+    """What ``jaxdem info`` prints: the summary of a run or sweep file (.h5), or of
+    a calibration file (the .toml that ``jaxdem calibrate`` writes)."""
+    if Path(path).suffix == ".toml":
+        return calibration_summary(path)
+    return summary(load(path))
+
+
+def _head(res: dict, what: str) -> list[str]:
+    a = res["attrs"]
     n = len(res["particles"]["radius"])
     nb = len(res["bonds"].get("pairs", []))
-    lines = [f"{res['path']}: scene {res['scene'].get('name', '?')!r}, jaxdem {a['jaxdem_version']}, "
-             f"format {a['format_version']}, {a['precision']}, units {a['units']}",
-             f"particles {n}, bonds {nb}, boundaries {len(res['boundaries'])}",
-             f"dt {a['dt']:.4g} s (stability limit {a['dt_limit']:.4g} s, {a.get('dt_limited_by', '?')})"]
+    return [f"{res['path']}: {what}, jaxdem {a['jaxdem_version']}, "
+            f"format {a['format_version']}, {a['precision']}, units {a['units']}",
+            f"particles {n}, bonds {nb}, boundaries {len(res['boundaries'])}",
+            f"dt {a['dt']:.4g} s (stability limit {a['dt_limit']:.4g} s, {a.get('dt_limited_by', '?')})"]
+
+
+def _frames_line(res: dict) -> list[str]:
+    a, t = res["attrs"], res["frames"].get("time", np.zeros(0))
+    if not len(t):
+        return []
+    steps = int(round(t[-1] / a["dt"]))
+    return [f"frames {len(t)}, t = {t[0]:.4g} .. {t[-1]:.4g} s ({steps} steps), "
+            f"wall time {a.get('wall_time', float('nan')):.1f} s, reallocations {a.get('reallocations', 0)}"]
+
+
+def summary(res: dict) -> str:
+    """Text summary of a loaded result (``jaxdem info``); a sweep file gets one line
+    per scenario."""
+    if res["attrs"].get("kind") == "sweep":
+        return _sweep_summary(res)
+    a, fr, e = res["attrs"], res["frames"], res["energy"]
+    nb = len(res["bonds"].get("pairs", []))
+    lines = _head(res, f"scene {res['scene'].get('name', '?')!r}")
     if "complete" in a and not bool(a["complete"]):
         lines.append(f"incomplete run (stopped or killed): continue it with "
                      f"`jaxdem run --resume {res['path']}`")
-    t = fr.get("time", np.zeros(0))
-    if len(t):
-        steps = int(round(t[-1] / a["dt"]))
-        lines.append(f"frames {len(t)}, t = {t[0]:.4g} .. {t[-1]:.4g} s ({steps} steps), "
-                     f"wall time {a.get('wall_time', float('nan')):.1f} s, reallocations {a.get('reallocations', 0)}")
+    lines += _frames_line(res)
     if len(e.get("time", [])) and all(k in e for k in ENERGY_KEYS):
         tot = total_energy(e)
         scale = max(np.abs(tot).max(), 1e-300)
@@ -89,4 +114,83 @@ def summary(res: dict) -> str:
             k = int(np.argmax(mag))
             lines.append(f"boundary {name}: peak reaction {mag[k]:.4g} N at t = {b['time'][k]:.4g} s "
                          f"(F = [{', '.join(f'{c:.4g}' for c in b['force'][k])}] N)")
+    return "\n".join(lines)
+
+
+def _value(v) -> str:
+    return f"{v:g}" if np.ndim(v) == 0 else "[" + ", ".join(f"{x:g}" for x in v) + "]"
+
+
+def _sweep_summary(res: dict) -> str:
+    """A sweep file (jaxdem.sweep): the shared settings, then per scenario its values,
+    energy balance, broken bonds and peak reaction of every boundary."""
+    a, fr, e = res["attrs"], res["frames"], res["energy"]
+    params = res.get("parameters", {})
+    S = int(a["n_scenarios"])
+    nb = len(res["bonds"].get("pairs", []))
+    lines = _head(res, f"sweep of scene {res['scene'].get('name', '?')!r} over "
+                       f"{', '.join(params) or '?'} ({S} scenarios, {a.get('devices', '?')} device(s))")
+    lines += _frames_line(res)
+    energy = len(e.get("time", [])) and all(k in e for k in ENERGY_KEYS)
+    for k in range(S):
+        parts = []
+        if energy:
+            tot = total_energy({key: e[key][k] for key in ENERGY_KEYS})
+            scale = max(np.abs(tot).max(), 1e-300)
+            parts.append(f"energy balance {tot[0]:.6g} -> {tot[-1]:.6g} J "
+                         f"(drift {(tot[-1] - tot[0]) / scale:+.2e})")
+        if nb and "bond_intact" in fr and fr["bond_intact"].shape[1]:
+            parts.append(f"broken bonds {int(nb - fr['bond_intact'][k, -1].sum())} of {nb}")
+        for name, b in res["boundaries"].items():
+            F = b.get("force", np.zeros((S, 0, 3)))
+            if F.shape[1]:
+                mag = np.linalg.norm(F[k], axis=1)
+                j = int(np.argmax(mag))
+                parts.append(f"{name} peak reaction {mag[j]:.4g} N at t = {b['time'][j]:.4g} s")
+        values = ", ".join(f"{n} = {_value(v[k])}" for n, v in params.items())
+        lines.append(f"  [{k}] {values}: " + "; ".join(parts))
+    return "\n".join(lines)
+
+
+def calibration_summary(path) -> str:
+    """Text summary of a calibration file written by ``jaxdem calibrate``
+    (jaxdem.calibration.write_toml): per material its fitted parameters, the targets
+    and what the periodic cell and the specimen achieve."""
+    path = Path(path)
+    if not path.is_file():
+        raise SceneError("result", str(path), "an existing jaxdem .h5 result file or calibration .toml")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise SceneError("result", str(path), f"valid TOML ({e})") from None
+    cals = doc.get("calibration")
+    if not isinstance(cals, dict) or not cals:
+        raise SceneError("result", str(path), "a .h5 result or sweep file, or a calibration .toml "
+                         "written by jaxdem calibrate (this TOML has no [calibration.<name>] table; "
+                         "a scene is run with jaxdem run)")
+    g = lambda d, *keys: next((d[k] for k in keys if isinstance(d, dict) and k in d), None)
+    num = lambda v, f=".6g": format(v, f) if isinstance(v, (int, float)) else "?"
+    lines = [f"{path}: calibration of {len(cals)} material(s): {', '.join(cals)}"]
+    for name, c in cals.items():
+        m = doc.get("materials", {}).get(name, {})
+        fit = c.get("elastic_fit", {})
+        lines.append(f"[{name}] {c.get('lattice', '?')}, r_infl = {num(c.get('r_infl'), 'g')} R, "
+                     f"fit {c.get('fit', '?')} ({num(fit.get('iterations'), 'g')} iterations)")
+        mat = ", ".join(f"{k} = {num(m[k])}" for k in ("area_factor", "area_exponent", "bar_modulus",
+                                                         "multibody_shear", "tensile_strength")
+                        if k in m)
+        lines.append(f"  material: {mat}")
+        tg, per, sp = c.get("target", {}), c.get("periodic", {}), c.get("specimen", {})
+        lines.append("  target: " + ", ".join(f"{k} = {num(tg[k])}" for k in ("young", "poisson",
+                                                                                "tensile_strength") if k in tg))
+        reach = c.get("reachable_poisson")
+        lines.append(f"  periodic: E = {num(g(per, 'young'))} Pa, nu = {num(g(per, 'poisson'), '.5f')}, "
+                     f"Zener = {num(g(per, 'zener'), '.4f')}"
+                     + (f"; reachable nu {num(reach[0], '.4f')}..{num(reach[1], '.4f')}"
+                        if isinstance(reach, list) and len(reach) == 2 else ""))
+        line = (f"  specimen ({num(sp.get('particles'), 'g')} particles): E = {num(sp.get('young'))} Pa, "
+                f"nu = {num(sp.get('poisson'), '.5f')}")
+        if "tensile_strength" in sp:
+            line += f", f_t = {num(sp['tensile_strength'])} Pa"
+        lines.append(line)
     return "\n".join(lines)
