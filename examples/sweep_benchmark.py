@@ -7,7 +7,7 @@ spends tracing, lowering and compiling (jitted programs and the eager primitives
 the runner's initial step) is "compilation", the rest "execution" (stepping,
 host transfers, HDF5 writes, neighbour-list allocation on the host).
 
-    python examples/sweep_benchmark.py [--t-end 0.004] [--out docs/figures/sweep_benchmark.json]
+    python examples/sweep_benchmark.py [--t-end 0.005] [--out docs/figures/sweep_benchmark.json]
 
 Also writes the sweep file examples/output/beam_sweep.h5 and draws its Fig. 5c with
 `jaxdem plot` (docs/figures/beam_sweep_reactions.png).
@@ -80,7 +80,7 @@ def child(mode: str, t_end: float, velocities: list[float]) -> dict:
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--t-end", type=float, default=0.004)
+    ap.add_argument("--t-end", type=float, default=0.005)
     ap.add_argument("--velocities", default="2,4,6,8")
     ap.add_argument("--out", default=str(ROOT / "docs" / "figures" / "sweep_benchmark.json"))
     ap.add_argument("--child", choices=("sequential", "batched"))

@@ -74,15 +74,38 @@ class Result(RunRecord):
     resumed_from: int = 0
 
 
+def frame_count(run) -> tuple[int, float]:
+    """(number of frame intervals, frame interval [s]) of a run: t_end must be a whole
+    number of ``run.frame_interval`` (default t_end / 50; one longer than t_end is
+    t_end), so that the last frame is at t_end. A t_end between two frames is refused
+    rather than run on to the next frame or given a shorter last block, which would
+    compile a second chunk program."""
+    fi = min(run.frame_interval or run.t_end / 50, run.t_end)
+    ratio = run.t_end / fi
+    if not math.isfinite(ratio):
+        raise SceneError("run.frame_interval", run.frame_interval,
+                         f"an interval that gives a finite number of frames in run.t_end = {run.t_end:g} s")
+    n = max(1, round(ratio))
+    if abs(ratio - n) > 1e-6 * n:
+        lo, hi = math.floor(ratio) * fi, math.ceil(ratio) * fi
+        raise SceneError("run.t_end", run.t_end,
+                         f"a whole number of run.frame_interval ({fi:g} s): {lo:g} or {hi:g}, "
+                         "or set run.frame_interval (the last frame is at t_end)")
+    return n, fi
+
+
 def _plan(model: Model) -> dict:
+    """Steps of a run: ``n_blocks`` frame intervals (:func:`frame_count`) of ``spf``
+    steps, each of ``spf / spr`` reaction samples of ``spr`` steps. The last frame is
+    at n_blocks x spf x dt: t_end when the frame interval is a whole number of
+    reaction intervals of whole steps (a run.dt that divides them), else the nearest
+    such time (an estimated dt: within (spr + 1) / 2 steps per frame)."""
     run, dt = model.scene.run, model.dt
-    n_steps = max(1, int(round(run.t_end / dt)))
-    frame_interval = run.frame_interval or run.t_end / 50
+    n_blocks, frame_interval = frame_count(run)
     spf = max(1, int(round(frame_interval / dt)))
     reaction_interval = run.reaction_interval or frame_interval / 10
     spr = max(1, min(spf, int(round(reaction_interval / dt))))
     spf = max(1, int(round(spf / spr))) * spr   # nearest multiple of the reaction interval
-    n_blocks = int(math.ceil(n_steps / spf))
     per_chunk = max(1, run.chunk_steps // spf)
     return dict(n_steps=n_blocks * spf, spf=spf, spr=spr, n_blocks=n_blocks, per_chunk=per_chunk)
 
@@ -97,7 +120,9 @@ def simulate(scene: Scene, out: str | Path | None = None, *, precision: str | No
     """Run ``scene`` to ``scene.run.t_end``.
 
     Frames are recorded every ``run.frame_interval`` and boundary reactions every
-    ``run.reaction_interval`` (averaged over the interval); with ``out`` they are
+    ``run.reaction_interval`` (averaged over the interval); t_end must be a whole
+    number of frame intervals (:func:`frame_count`: the last frame is at t_end, and a
+    frame_interval longer than t_end is t_end). With ``out`` they are
     written to HDF5 after every chunk of ``run.chunk_steps`` steps, followed by a
     checkpoint of the whole state. After each chunk
     the contact neighbour list is checked for overflow; on overflow it is reallocated
@@ -119,6 +144,7 @@ def simulate(scene: Scene, out: str | Path | None = None, *, precision: str | No
     if precision is not None:
         scene = dataclasses.replace(scene, run=dataclasses.replace(scene.run, precision=precision))
     scene.validate()
+    frame_count(scene.run)
     if max_chunks is not None and (isinstance(max_chunks, bool) or not isinstance(max_chunks, int)
                                    or max_chunks < 1):
         raise SceneError("max_chunks", max_chunks, "an integer >= 1")

@@ -67,7 +67,7 @@ from .errors import SceneError
 from .io import ENERGY_KEYS, FORMAT_VERSION, FRAME_KEYS
 from .model import Features, Model, build
 from .neighbors import ContactList
-from .runner import RunRecord, SimulationError, _check_out, _plan
+from .runner import RunRecord, SimulationError, _check_out, _plan, frame_count
 from .runner import _attrs as _run_attrs
 from .scene import Scene
 
@@ -425,6 +425,7 @@ def sweep(scene: Scene, grid, out: str | Path | None = None, *, precision: str |
     if precision is not None:
         scene = dataclasses.replace(scene, run=dataclasses.replace(scene.run, precision=precision))
     scene.validate()
+    frame_count(scene.run)
     keys, combos, scenes = member_scenes(scene, grid)
     if out is not None:
         _check_out(scene, Path(out), False, overwrite)

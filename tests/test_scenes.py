@@ -89,7 +89,8 @@ def beams():
     out = {}
     for v0 in (2.0, 8.0):
         t_imp = 0.001 / v0                      # the hammer starts 1 mm above the beam
-        sc = jd.load_scene("beam-impact", [f"hammer.velocity={v0}", f"run.t_end={t_imp + 0.0012}",
+        t_end = round(np.ceil((t_imp + 0.0012) / 2e-5 - 1e-6) * 2e-5, 12)   # whole frames
+        sc = jd.load_scene("beam-impact", [f"hammer.velocity={v0}", f"run.t_end={t_end}",
                                            "run.frame_interval=2e-5", "run.reaction_interval=1e-5"])
         out[v0] = (jd.simulate(sc), t_imp)
     return out
