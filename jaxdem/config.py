@@ -131,8 +131,9 @@ def apply_override(d: dict, item: str) -> None:
     Keys: ``run.t_end``, ``materials.<m>.<field>``, ``bodies.<name>.<field>``,
     ``boundaries.<name>.<field>``, or ``<body or boundary name>.<field>``. The value
     is read as TOML (``4``, ``[0, 0, -9.81]``, ``"fcc"``, ``true``). A number given for
-    a vector field (e.g. ``hammer.velocity=4``) keeps the vector's direction and sets
-    its magnitude.
+    a vector field (e.g. ``hammer.velocity=4``) is a magnitude >= 0 along the vector's
+    current direction; a negative number is refused (it would reverse the direction:
+    give the vector, e.g. ``hammer.velocity=[0, 0, 3]``).
     """
     if "=" not in item:
         raise SceneError("--set", item, "key=value")
@@ -170,6 +171,10 @@ def apply_override(d: dict, item: str) -> None:
     if isinstance(value, (int, float)) and not isinstance(value, bool) and isinstance(old, list) and len(old) == 3:
         v = np.asarray(old, float)
         nrm = np.linalg.norm(v)
+        if not value >= 0:
+            raise SceneError(key, value, f"a list of 3 numbers [x, y, z], or a magnitude >= 0 (a speed) "
+                             f"along the current direction {old} (a negative number would reverse "
+                             "it: give the vector)")
         if nrm == 0:
             raise SceneError(key, value, "a vector [x, y, z]: the current value has no direction")
         value = (v / nrm * float(value)).tolist()

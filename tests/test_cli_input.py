@@ -1,0 +1,29 @@
+"""The CLI's handling of its input: a negative number for a vector field. Bad input
+exits 2 with a message naming the key and the value, before anything is compiled."""
+import numpy as np
+import pytest
+
+import jaxdem as jd
+import jaxdem.runner
+from jaxdem.cli import main
+from jaxdem.config import apply_override, read_scene_dict
+
+
+@pytest.fixture
+def no_compile(monkeypatch):
+    def trap(*a, **k):
+        raise AssertionError("jax.jit was called before the input was refused")
+    monkeypatch.setattr(jaxdem.runner.jax, "jit", trap)
+
+
+def test_a_negative_number_for_a_vector_is_refused(no_compile, tmp_path, capsys):
+    d = read_scene_dict("demo")
+    with pytest.raises(jd.SceneError) as e:
+        apply_override(d, "block.velocity=-3")
+    assert str(e.value).startswith("block.velocity = -3: expected a list of 3 numbers")
+    apply_override(d, "block.velocity=3")                     # a speed along [0, 0, -1]
+    apply_override(d, "run.gravity=[0, 0, 9.81]")             # a reversal, given as the vector
+    sc = jd.scene_from_dict(d)
+    assert np.allclose(sc.bodies[1].velocity, [0, 0, -3.0]) and np.allclose(sc.run.gravity, [0, 0, 9.81])
+    assert main(["run", "demo", "--set", "block.velocity=-3", "--out", str(tmp_path / "x.h5")]) == 2
+    assert "block.velocity = -3" in capsys.readouterr().err
