@@ -147,7 +147,14 @@ def _sweep(args) -> int:
     from .sweep import parse_param, sweep
 
     scene = load_scene(args.scene, args.set or [])
-    grid = dict(parse_param(item) for item in args.param)
+    grid, given = {}, {}
+    for item in args.param:
+        key, values = parse_param(item)
+        if key in grid:
+            raise SceneError(f"--param {key}", [given[key], item],
+                             f"one --param per key (the sweep is the product of the keys' lists): "
+                             f"{key} is given twice, by {given[key]!r} and {item!r}")
+        grid[key], given[key] = values, item
     out = Path(args.out) if args.out else Path(f"{scene.name}-sweep.h5")
     print(f"jaxdem: sweep of scene {scene.name!r} over {', '.join(grid)} -> {out}", file=sys.stderr)
     try:

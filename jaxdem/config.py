@@ -118,15 +118,23 @@ def read_scene_dict(source: str | Path) -> dict:
 
 
 def load_scene(source: str | Path, overrides: list[str] | tuple = ()) -> Scene:
-    """Read a scene (file or built-in name) and apply ``key=value`` overrides."""
+    """Read a scene (file or built-in name) and apply ``key=value`` overrides; a key
+    given twice (also as ``hammer.velocity`` and ``bodies.hammer.velocity``) is refused
+    with both values."""
     d = read_scene_dict(source)
+    seen = {}
     for item in overrides:
-        apply_override(d, item)
+        key = apply_override(d, item)
+        if key in seen:
+            raise SceneError(f"--set {key}", [seen[key], item],
+                             f"one value per key: {key} is set twice, by {seen[key]!r} and {item!r}")
+        seen[key] = item
     return scene_from_dict(d)
 
 
-def apply_override(d: dict, item: str) -> None:
-    """Apply one ``--set key=value`` to a scene dict in place.
+def apply_override(d: dict, item: str) -> str:
+    """Apply one ``--set key=value`` to a scene dict in place; returns the key in full
+    (``run.<f>``, ``materials.<m>.<f>``, ``bodies.<b>.<f>`` or ``boundaries.<b>.<f>``).
 
     Keys: ``run.t_end``, ``materials.<m>.<field>``, ``bodies.<name>.<field>``,
     ``boundaries.<name>.<field>``, or ``<body or boundary name>.<field>``. The value
@@ -149,11 +157,13 @@ def apply_override(d: dict, item: str) -> None:
     head = parts[0]
     if head == "run" and len(parts) == 2:
         table = d.setdefault("run", {})
+        full = key
     elif head == "materials" and len(parts) == 3:
         table = d.get("materials", {}).get(parts[1])
         if table is None:
             raise SceneError("--set", key, "a material of the scene: " + ", ".join(d.get("materials", {})))
         parts = parts[1:]
+        full = key
     else:
         if head in ("bodies", "boundaries") and len(parts) == 3:
             groups, parts = [head], parts[1:]
@@ -161,11 +171,12 @@ def apply_override(d: dict, item: str) -> None:
             groups = ["bodies", "boundaries"]
         else:
             raise SceneError("--set", key, "run.<field>, materials.<m>.<field>, or <name>.<field>")
-        hits = [t for g in groups for t in d.get(g, []) if isinstance(t, dict) and t.get("name") == parts[0]]
+        hits = [(g, t) for g in groups for t in d.get(g, []) if isinstance(t, dict) and t.get("name") == parts[0]]
         if not hits:
             names = [t.get("name") for g in groups for t in d.get(g, []) if isinstance(t, dict)]
             raise SceneError("--set", key, "a body or boundary name: " + ", ".join(map(str, names)))
-        table = hits[0]
+        group, table = hits[0]
+        full = f"{group}.{parts[0]}.{parts[-1]}"
     field = parts[-1]
     old = table.get(field)
     if isinstance(value, (int, float)) and not isinstance(value, bool) and isinstance(old, list) and len(old) == 3:
@@ -179,6 +190,7 @@ def apply_override(d: dict, item: str) -> None:
             raise SceneError(key, value, "a vector [x, y, z]: the current value has no direction")
         value = (v / nrm * float(value)).tolist()
     table[field] = value
+    return full
 
 
 def scene_to_dict(scene: Scene) -> dict:

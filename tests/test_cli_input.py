@@ -1,5 +1,6 @@
-"""The CLI's handling of its input: a negative number for a vector field. Bad input
-exits 2 with a message naming the key and the value, before anything is compiled."""
+"""The CLI's handling of its input: a key given twice to --set or --param, and a
+negative number for a vector field. Bad input exits 2 with a message naming the key
+and the values, before anything is compiled."""
 import numpy as np
 import pytest
 
@@ -14,6 +15,25 @@ def no_compile(monkeypatch):
     def trap(*a, **k):
         raise AssertionError("jax.jit was called before the input was refused")
     monkeypatch.setattr(jaxdem.runner.jax, "jit", trap)
+
+
+def test_a_key_set_twice_is_refused_with_both_values(no_compile, tmp_path, capsys):
+    out = str(tmp_path / "x.h5")
+    assert main(["run", "demo", "--set", "run.t_end=0.01", "--set", "run.t_end=0.02", "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert "--set run.t_end" in err and "'run.t_end=0.01'" in err and "'run.t_end=0.02'" in err
+    # the same field by its short and its full name
+    assert main(["run", "demo", "--set", "block.velocity=2", "--set", "bodies.block.velocity=3",
+                 "--out", out]) == 2
+    assert "bodies.block.velocity is set twice" in capsys.readouterr().err
+    assert main(["sweep", "demo", "--param", "block.velocity=1,2", "--set", "run.t_end=0.01",
+                 "--set", "run.t_end=0.02", "--out", out]) == 2
+    assert "run.t_end is set twice" in capsys.readouterr().err
+    assert main(["sweep", "demo", "--param", "block.velocity=1,2", "--param", "block.velocity=3,4",
+                 "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert "--param block.velocity" in err and "'block.velocity=1,2'" in err and "'block.velocity=3,4'" in err
+    assert "Traceback" not in err and not (tmp_path / "x.h5").exists()
 
 
 def test_a_negative_number_for_a_vector_is_refused(no_compile, tmp_path, capsys):
