@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import enum
 import functools
 import hashlib
 import os
@@ -40,7 +41,34 @@ from .. import potential
 
 SOURCE = Path(__file__).with_name("kernels.cc")
 FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC"]
-DAMPING, FRICTION, EXCLUSIVE = 1, 2, 4
+
+
+class ContactFlag(enum.IntFlag):
+    """The bits of the contact kernel's ``flags`` (``contact_flag`` in kernels.cc)."""
+    DAMPING = 1     # the pair dashpot of Eq. 10
+    FRICTION = 2    # the tangential force of Eq. 5
+    EXCLUSIVE = 4   # an intact bond masks its slot of the contact list
+
+
+class BondFlag(enum.IntFlag):
+    """The bits of the bond kernel's ``flags`` (``bond_flag`` in kernels.cc). DAMPING
+    has the value of ContactFlag.DAMPING: callers build either set from ``DAMPING``."""
+    DAMPING = 1     # the bond dashpot
+    FRACTURE = 2    # the fracture test (bonds.break_bonds) first
+    HAS_D0 = 4      # d0 = x0_i - x0_j is given (set by :func:`bonds` from d0's shape)
+
+
+class WallFlag(enum.IntFlag):
+    """The bits of the walls kernel's per-boundary flags (``wall_flag`` in kernels.cc)."""
+    DAMPING = 1     # the dashpot of Eq. 10 against the boundary
+    FRICTION = 2    # the tangential force of Eq. 5
+    BOX = 4         # a box (else a plane)
+
+
+# the names callers (jaxdem.model) combine into the contact and bond kernels' flags:
+# DAMPING serves both, as BondFlag.DAMPING == ContactFlag.DAMPING (tests/test_native_flags.py)
+DAMPING, FRICTION, EXCLUSIVE = ContactFlag.DAMPING, ContactFlag.FRICTION, ContactFlag.EXCLUSIVE
+FRACTURE = BondFlag.FRACTURE   # the bond kernel makes the fracture test first
 _TARGETS = ("Contacts", "Bonds", "Walls", "Pairs", "Gone")
 
 
@@ -110,7 +138,7 @@ def _tag(dtype) -> str:
 
 def _call(name, outs, *args, **attrs):
     _load()
-    attrs = {k: np.int64(v) for k, v in attrs.items()}
+    attrs = {k: np.int64(int(v)) for k, v in attrs.items()}   # IntFlag members as plain ints
     return jax.ffi.ffi_call(f"jaxdem_{name}_{_tag(args[0].dtype)}", outs,
                             vmap_method="sequential")(*args, **attrs)
 
@@ -134,13 +162,14 @@ def _scatter(n, i, j, f):
 # ----------------------------------------------------------------- contacts
 def contacts_reference(flags, x0, u, v, idx, radius, mass, material, tables, slot, intact):
     """Granular contacts over a contact list, in pure JAX (what the kernel computes):
-    (force (N, 3), its dissipative part (N, 3), elastic energy). ``tables`` (6, nm^2)
-    holds the pair-type coefficients e, ac, alpha, lam, zt, mu; with ``EXCLUSIVE`` a
-    slot whose bond (``slot``, -1 none) is intact is skipped."""
+    (force (N, 3), its dissipative part (N, 3), elastic energy). ``flags`` is a
+    :class:`ContactFlag` set; ``tables`` (6, nm^2) holds the pair-type coefficients e,
+    ac, alpha, lam, zt, mu; with ``EXCLUSIVE`` a slot whose bond (``slot``, -1 none) is
+    intact is skipped."""
     n = radius.shape[0]
     i, j = idx[0], idx[1]
     mask = (i < n) & (j < n)
-    if flags & EXCLUSIVE:
+    if flags & ContactFlag.EXCLUSIVE:
         mask = mask & ~((slot >= 0) & intact.astype(bool)[jnp.maximum(slot, 0)])
     ic, jc = jnp.where(mask, i, 0), jnp.where(mask, j, 0)
     dx = (x0[ic] - x0[jc]) + (u[ic] - u[jc])
@@ -153,7 +182,8 @@ def contacts_reference(flags, x0, u, v, idx, radius, mass, material, tables, slo
     a0 = jnp.pi * (2 * Ri + 2 * Rj) ** 2 / 8.0
     sm = jnp.sqrt(mi * mj / (mi + mj))
     f, en, fd = C.contact_pairs(dx, dv, rbar, ac * a0 * e, alpha, 2 * lam * sm, 2 * zt * sm, mu, mask,
-                                damping=bool(flags & DAMPING), friction=bool(flags & FRICTION))
+                                damping=bool(flags & ContactFlag.DAMPING),
+                                friction=bool(flags & ContactFlag.FRICTION))
     iw, jw = jnp.where(mask, i, n), jnp.where(mask, j, n)
     return _scatter(n, iw, jw, f), _scatter(n, iw, jw, fd), jnp.sum(en)
 
@@ -176,17 +206,15 @@ def _contacts_jvp(flags, primals, tangents):
 
 
 # -------------------------------------------------------------------- bonds
-FRACTURE = 2   # the bond kernel makes the fracture test (bonds.break_bonds) first
-
-
 def bond_constants(r_e, ae, c):
     """c sqrt(ae / r_e), the bond dashpot coefficient: what the kernel takes precomputed."""
     return c * jnp.sqrt(ae / r_e)
 
 
 def bonds_reference(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, eps_c, kd, d0):
-    """Bonds (sharp criterion), in pure JAX: with ``FRACTURE`` a bond intact before
-    (``w``, bool) stays intact while its strain is below ``eps_c`` (bonds.break_bonds);
+    """Bonds (sharp criterion), in pure JAX (``flags`` a :class:`BondFlag` set; HAS_D0
+    matters to the kernel alone): with ``FRACTURE`` a bond intact before (``w``, bool)
+    stays intact while its strain is below ``eps_c`` (bonds.break_bonds);
     the intact ones act. Returns (force (N, 3), dissipative part (N, 3), energy of the
     intact bonds, status after the test (bool), number of bonds the test broke).
     ``kd`` (:func:`bond_constants`) and ``d0`` (x0_i - x0_j, (3, nb), or (3, 0)) are
@@ -195,12 +223,12 @@ def bonds_reference(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, eps_c, kd
     dx = (x0[i] - x0[j]) + (u[i] - u[j])
     dv = v[i] - v[j]
     on = w
-    if flags & FRACTURE:
+    if flags & BondFlag.FRACTURE:
         r = jnp.sqrt(C.dot3(dx, dx))
         on = w & (potential.bar_strain(r, r_e) < eps_c)
     wf = on.astype(x0.dtype)[:, None]
     f, e, fd = C.bond_pairs(dx, dv, r_e, rbar, ae, alpha, c, jnp.ones(i.shape, bool),
-                            damping=bool(flags & DAMPING))
+                            damping=bool(flags & BondFlag.DAMPING))
     return (_scatter(n, i, j, f * wf), _scatter(n, i, j, fd * wf), jnp.sum(e * wf[:, 0]), on,
             jnp.sum(w & ~on, dtype=jnp.int32))
 
@@ -213,9 +241,10 @@ def bonds(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, eps_c, kd, d0):
         raise ValueError(f"bonds: {n} particles; the kernel's 32-bit offsets need 3 N < 2^31")
     outs = (jax.ShapeDtypeStruct((n, 8), dt), jax.ShapeDtypeStruct((1,), dt),
             jax.ShapeDtypeStruct(i.shape, jnp.bool_), jax.ShapeDtypeStruct((1,), jnp.int32))
-    has_d0 = 4 if d0.shape[-1] == i.shape[0] and i.shape[0] > 0 else 0
+    has_d0 = BondFlag.HAS_D0 if d0.shape[-1] == i.shape[0] and i.shape[0] > 0 else BondFlag(0)
     G, e, on, broken = _call("Bonds", outs, x0, u, v, i.astype(jnp.int32), j.astype(jnp.int32),
-                             r_e, rbar, ae, alpha, w.astype(bool), eps_c, kd, d0, flags=flags | has_d0)
+                             r_e, rbar, ae, alpha, w.astype(bool), eps_c, kd, d0,
+                             flags=BondFlag(flags) | has_d0)
     return G[:, 0:3], G[:, 4:7], e[0], on, broken[0]   # rows (F, 0, F_d, 0)
 
 
@@ -225,6 +254,13 @@ def _bonds_jvp(flags, primals, tangents):
 
 
 # -------------------------------------------------------------- boundaries
+def wall_flags(cfg) -> np.ndarray:
+    """The walls kernel's per-boundary :class:`WallFlag` ints ((B,) int32) of ``cfg``
+    ((kind, dashpot, friction) per boundary)."""
+    return np.array([(WallFlag.DAMPING if damp else 0) | (WallFlag.FRICTION if fric else 0)
+                     | (WallFlag.BOX if kind == "box" else 0) for kind, damp, fric in cfg], np.int32)
+
+
 def walls_reference(cfg, x0, u, v, radius, mass, material, mp, wp):
     """Every rigid boundary of ``cfg`` ((kind, dashpot, friction) per boundary) in pure
     JAX, as :meth:`jaxdem.model.Model._wall`: (force (N, 3), dissipative part (N, 3),
@@ -253,8 +289,7 @@ def walls_reference(cfg, x0, u, v, radius, mass, material, mp, wp):
 def walls(cfg, x0, u, v, radius, mass, material, mp, wp):
     """:func:`walls_reference` by the fused kernel."""
     n, dt = x0.shape[0], x0.dtype
-    wf = np.array([(1 if damp else 0) | (2 if fric else 0) | (4 if kind == "box" else 0)
-                   for kind, damp, fric in cfg], np.int32)
+    wf = wall_flags(cfg)
     outs = (jax.ShapeDtypeStruct((n, 3), dt), jax.ShapeDtypeStruct((n, 3), dt),
             jax.ShapeDtypeStruct((len(cfg), 3), dt), jax.ShapeDtypeStruct((3,), dt))
     return tuple(_call("Walls", outs, x0, u, v, radius, mass, material.astype(jnp.int32), mp, wp,

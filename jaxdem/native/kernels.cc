@@ -25,6 +25,31 @@ namespace {
 
 constexpr double kBarrierLinear = 1e-2;  // potential.BARRIER_LINEAR_FRACTION
 
+// The bits of each kernel's flags (the int64 attribute "flags" of the contact and bond
+// kernels, the int32 per boundary wf of the walls kernel): a bit means something
+// different in each kernel, so each has its own names. jaxdem/native/__init__.py
+// holds the same values as ContactFlag, BondFlag and WallFlag (kDamping there is
+// DAMPING); tests/test_native_flags.py checks that the two sides agree and that no bit
+// is tested here by its number. They are int, the type of an integer literal, so a
+// test by name compiles to the instructions of the literal one.
+namespace contact_flag {
+constexpr int kDamping = 1;    // the pair dashpot of Eq. 10
+constexpr int kFriction = 2;   // the tangential force of Eq. 5
+constexpr int kExclusive = 4;  // an intact bond masks its slot of the contact list
+}  // namespace contact_flag
+
+namespace bond_flag {
+constexpr int kDamping = 1;    // the bond dashpot
+constexpr int kFracture = 2;   // the fracture test (bonds.break_bonds) first
+constexpr int kHasD0 = 4;      // d0 = x0_i - x0_j is given (not gathered from x0)
+}  // namespace bond_flag
+
+namespace wall_flag {
+constexpr int kDamping = 1;    // the dashpot of Eq. 10 against the boundary
+constexpr int kFriction = 2;   // the tangential force of Eq. 5
+constexpr int kBox = 4;        // a box (else a plane)
+}  // namespace wall_flag
+
 // Barrier force dPhi_b/dr and energy Phi_b (potential.barrier_force/barrier_energy);
 // zero for s >= s_b, the usual case.
 template <typename T>
@@ -105,7 +130,7 @@ struct Accumulator {
 };
 
 // Granular contacts over the slots of a contact list (contacts.contact_pairs).
-// flags: 1 dashpot, 2 Eq. 5 friction, 4 intact bonds mask their slot (exclusive).
+// flags: contact_flag (dashpot, Eq. 5 friction, intact bonds mask their slot).
 // tables: (6, nm * nm) pair-type coefficients e, ac, alpha, lam, zt, mu.
 template <ffi::DataType DT>
 ffi::Error Contacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
@@ -118,7 +143,8 @@ ffi::Error Contacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
   const int64_t cap = idxb.element_count() / 2;
   const int64_t nt = tabb.element_count() / 6;
   const int nm = static_cast<int>(std::lround(std::sqrt(double(nt))));
-  const bool damping = flags & 1, friction = flags & 2, exclusive = flags & 4;
+  const bool damping = flags & contact_flag::kDamping, friction = flags & contact_flag::kFriction,
+             exclusive = flags & contact_flag::kExclusive;
   const T *__restrict x0 = x0b.typed_data(), *__restrict u = ub.typed_data(),
           *__restrict v = vb.typed_data();
   const int32_t *__restrict I = idxb.typed_data(), *__restrict J = I + cap;
@@ -278,10 +304,14 @@ void bonds_pass1(BondBlock<T>& p, int64_t b0, int m) {
   p.broken = broken;
 }
 
-// pass 1 for flags F (1 dashpot, 2 fracture test, 4 d0 given), chosen once per call
+// pass 1 for the bond_flag set F (dashpot, fracture test, d0 given), chosen once per
+// call from kPass1, which has one entry per subset of the three flags
+static_assert((bond_flag::kDamping | bond_flag::kFracture | bond_flag::kHasD0) == 7,
+              "kPass1 is indexed by the bond flags: they must be the bits 1, 2 and 4");
 template <typename T, int F>
 void bonds_pass1_f(BondBlock<T>& p, int64_t b0, int m) {
-  bonds_pass1<T, (F & 1) != 0, (F & 2) != 0, (F & 4) != 0>(p, b0, m);
+  bonds_pass1<T, (F & bond_flag::kDamping) != 0, (F & bond_flag::kFracture) != 0,
+              (F & bond_flag::kHasD0) != 0>(p, b0, m);
 }
 template <typename T>
 constexpr void (*kPass1[8])(BondBlock<T>&, int64_t, int) = {
@@ -290,9 +320,10 @@ constexpr void (*kPass1[8])(BondBlock<T>&, int64_t, int) = {
 
 // Bonds (contacts.bond_pairs, sharp criterion) with the fracture test of
 // bonds.break_bonds: a bond intact before (w_prev = 1) stays intact while its strain
-// eps = u + u^2/2 < eps_c (flag 2), and only intact bonds act. flags: 1 dashpot,
-// 2 fracture test, 4 d0 given. kd = c sqrt(ae / r_e) (the dashpot) is a constant of
-// the bond; d0 (3, nb) = x0_i - x0_j, constant over a run, saves the gathers of x0.
+// eps = u + u^2/2 < eps_c (bond_flag::kFracture), and only intact bonds act. flags:
+// bond_flag (dashpot, fracture test, d0 given). kd = c sqrt(ae / r_e) (the dashpot)
+// is a constant of the bond; d0 (3, nb) = x0_i - x0_j, constant over a run, saves the
+// gathers of x0.
 // Pass 1 (vectorised, blocks of 256 bonds) evaluates the bar, pass 2 adds the forces to
 // the particles and redoes, scalar, the rare bonds the barrier acts on. Returns the
 // force and its dissipative part on every particle as (N, 8) rows (F, 0, F_d, 0),
@@ -309,7 +340,8 @@ ffi::Error Bonds(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
   using T = ffi::NativeType<DT>;
   const int64_t n = x0b.element_count() / 3;
   const int64_t nb = ib.element_count();
-  const bool damping = flags & 1, fracture = flags & 2, has_d0 = flags & 4;
+  const bool damping = flags & bond_flag::kDamping, fracture = flags & bond_flag::kFracture,
+             has_d0 = flags & bond_flag::kHasD0;
   const T *__restrict x0 = x0b.typed_data(), *__restrict u = ub.typed_data(),
           *__restrict v = vb.typed_data();
   const int32_t *__restrict I = ib.typed_data(), *__restrict J = jb.typed_data();
@@ -329,7 +361,8 @@ ffi::Error Bonds(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
   V8<T> acc = {};
   int64_t cur = -1;
   int32_t broken = 0;
-  const auto pass1 = kPass1<T>[(damping ? 1 : 0) | (fracture ? 2 : 0) | (has_d0 ? 4 : 0)];
+  const auto pass1 = kPass1<T>[(damping ? bond_flag::kDamping : 0) | (fracture ? bond_flag::kFracture : 0) |
+                               (has_d0 ? bond_flag::kHasD0 : 0)];
   double energy = 0.0;
   for (int64_t b0 = 0; b0 < nb; b0 += kBlock) {
     const int m = nb - b0 < kBlock ? int(nb - b0) : kBlock;
@@ -368,9 +401,10 @@ ffi::Error Bonds(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
 // them in one pass. mp: (5, nm) per material e_prime, contact_area_factor, alpha,
 // damping_ratio, viscosity_ratio. wp: (B, 16) per boundary origin (3), shift (3),
 // shape (3: the unit normal of a plane, the half size of a box), velocity (3), young,
-// damping, viscosity (negative: the material's), friction. wf: (B) flags 1 dashpot,
-// 2 Eq. 5 friction, 4 box. Returns the force and its dissipative part on every
-// particle, each boundary's reaction, and (elastic energy, sum f . V_b, sum f_d . V_b).
+// damping, viscosity (negative: the material's), friction. wf: (B) wall_flag per
+// boundary (dashpot, Eq. 5 friction, box). Returns the force and its dissipative part
+// on every particle, each boundary's reaction, and (elastic energy, sum f . V_b,
+// sum f_d . V_b).
 template <ffi::DataType DT>
 ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ffi::Buffer<DT> radb,
                  ffi::Buffer<DT> massb, ffi::Buffer<ffi::S32> matb, ffi::Buffer<DT> mpb,
@@ -396,7 +430,8 @@ ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ff
   for (int64_t b = 0; b < nw; ++b) {
     T w[16];   // a local copy: the stores to F cannot alias it
     std::memcpy(w, wp + 16 * b, sizeof(w));
-    const bool damping = wf[b] & 1, friction = wf[b] & 2, box = wf[b] & 4;
+    const bool damping = wf[b] & wall_flag::kDamping, friction = wf[b] & wall_flag::kFriction,
+               box = wf[b] & wall_flag::kBox;
     double rx = 0.0, ry = 0.0, rz = 0.0;
     for (int64_t i = 0; i < n; ++i) {
       T rel[3], nrm[3], h;
