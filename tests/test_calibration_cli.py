@@ -35,12 +35,14 @@ def test_cli_unreachable_target_is_a_clear_error(tmp_path, capsys):
                "--out", str(tmp_path / "p.toml")])
     err = capsys.readouterr().err
     assert rc == 2 and "poisson = 0.3" in err and "reachable" in err and "[0.04" in err
+    assert "a nu above it needs another lattice or r_infl" in err   # not the term, which lowers nu
     assert not (tmp_path / "p.toml").exists()
     # with the multibody term nu below the central range is reachable, above it is not
     rc = main(["calibrate", "--lattice", "cubic", "--r-infl", "4", "--young", "30e9", "--poisson", "0.3",
                "--multibody", "--out", str(tmp_path / "p.toml")])
     err = capsys.readouterr().err
     assert rc == 2 and "with the multibody term" in err and "0.2217]" in err
+    assert "central bonds reach at most 0.2218 here" in err
 
 
 def test_calibrated_concrete_reproduces_targets(x64):

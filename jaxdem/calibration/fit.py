@@ -92,24 +92,39 @@ class Fit:
         return abs(self.poisson - self.target_poisson)
 
 
-def _check_target(kind, r_infl, measure, young, poisson, lo, hi, multibody=False):
+def _check_target(kind, r_infl, measure, young, poisson, lo, hi, multibody=False, central=None):
+    """Refuse a target outside the reachable nu range [lo, hi] with the way to move it:
+    the multibody term lowers nu, central bonds (p) reach what ``central()`` (their
+    range) gives, other nu need another arrangement or r_infl."""
     if not (np.isfinite(young) and young > 0):
         raise SceneError("young", young, "a Young's modulus > 0 [Pa]")
     if not np.isfinite(lo):
         raise SceneError("r_infl", r_infl, f"an influence radius at which the {kind} arrangement "
                          "with central bonds is stable (at this r_infl it has no shear stiffness)")
-    if multibody and poisson is not None and not (lo - 1e-12 <= poisson <= hi + 1e-12):
+    if poisson is None or lo - 1e-12 <= poisson <= hi + 1e-12:
+        return
+    where = f"the {kind} arrangement at r_infl = {r_infl:g}"
+    other = "another lattice or r_infl (the reachable range depends on both: docs/calibration.md)"
+    if multibody:
+        if poisson < lo:
+            hint = (f"below it the term's shear would exceed {G_MB_MAX:g}x the bonds': "
+                    f"{other}")
+        else:   # the term only lowers nu: above its top only central bonds (p) can help
+            c_lo, c_hi = central()
+            hint = ("its top is the central-bond value and the term only lowers nu; "
+                    + (f"central bonds reach it: fit area_exponent without the multibody term "
+                       f"(range [{c_lo:.4f}, {c_hi:.4f}])" if c_lo - 1e-12 <= poisson <= c_hi + 1e-12
+                       else f"central bonds reach at most {c_hi:.4f} here: {other}"))
         raise SceneError("poisson", poisson,
-                         f"a value in the range [{lo:.4f}, {hi:.4f}] reachable on the {kind} "
-                         f"arrangement at r_infl = {r_infl:g} with the multibody term ({measure} nu; "
-                         f"its top is the central-bond value, above it fit area_exponent without "
-                         f"the multibody term)")
-    if poisson is not None and not (lo - 1e-12 <= poisson <= hi + 1e-12):
-        raise SceneError("poisson", poisson,
-                         f"a value in the range [{lo:.4f}, {hi:.4f}] reachable by central bonds on the "
-                         f"{kind} arrangement at r_infl = {r_infl:g} ({measure} nu, area_exponent in "
-                         f"[-{P_MAX:g}, {P_MAX:g}]); a nu below it needs the non-central term "
-                         f"(multibody=True, --multibody)")
+                         f"a value in the range [{lo:.4f}, {hi:.4f}] reachable on {where} with the "
+                         f"multibody term ({measure} nu); {hint}")
+    if poisson < lo:
+        hint = "a nu below it needs the non-central term (multibody=True, --multibody), which lowers nu"
+    else:
+        hint = f"the non-central term (--multibody) only lowers nu: a nu above it needs {other}"
+    raise SceneError("poisson", poisson,
+                     f"a value in the range [{lo:.4f}, {hi:.4f}] reachable by central bonds on {where} "
+                     f"({measure} nu, area_exponent in [-{P_MAX:g}, {P_MAX:g}]); {hint}")
 
 
 def fit_elastic(kind: str, r_infl: float, young: float, poisson: float | None = None, *,
@@ -136,7 +151,8 @@ def fit_elastic(kind: str, r_infl: float, young: float, poisson: float | None = 
         if poisson is None:
             raise SceneError("poisson", None, "a target nu for the multibody term to fit")
         lo, hi, g_max = reachable_nu_multibody(pb, measure, area_exponent)
-        _check_target(kind, r_infl, measure, young, poisson, lo, hi, multibody=True)
+        _check_target(kind, r_infl, measure, young, poisson, lo, hi, multibody=True,
+                      central=lambda: reachable_nu(pb, measure)[:2])
     else:
         lo, hi, pg, nug = reachable_nu(pb, measure)
         _check_target(kind, r_infl, measure, young, poisson, lo, hi)

@@ -1,0 +1,24 @@
+"""`jaxdem calibrate` refuses bad input before any fit: a Poisson ratio outside the
+reachable range, with a hint that points the way the range can be moved."""
+import pytest
+
+from jaxdem.calibration.fit import _check_target
+from jaxdem.errors import SceneError
+
+
+def test_poisson_hint_points_the_way_the_range_moves():
+    # the range [0.046, 0.222] of central bonds on cubic at r_infl = 4 (test_calibration_cli
+    # runs the CLI on it); the multibody term only lowers nu
+    check = lambda nu, **kw: _check_target("cubic", 4.0, "axis", 30e9, nu, 0.046, 0.222, **kw)
+    with pytest.raises(SceneError) as e:
+        check(0.3)
+    assert "only lowers nu: a nu above it needs another lattice or r_infl" in str(e.value)
+    assert "below it needs" not in str(e.value)
+    with pytest.raises(SceneError, match=r"a nu below it needs the non-central term \(multibody=True"):
+        check(0.02)
+    with pytest.raises(SceneError) as e:    # above the multibody top: central bonds cannot either
+        check(0.3, multibody=True, central=lambda: (0.046, 0.2218))
+    assert "the term only lowers nu; central bonds reach at most 0.2218 here: another lattice" in str(e.value)
+    with pytest.raises(SceneError) as e:    # above the multibody top, within the central range
+        _check_target("cubic", 4.0, "axis", 30e9, 0.2, 0.1, 0.15, multibody=True, central=lambda: (0.05, 0.25))
+    assert "central bonds reach it: fit area_exponent without the multibody term" in str(e.value)
