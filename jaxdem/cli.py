@@ -70,6 +70,15 @@ def _run(args) -> int:
 
 
 def _calibrate(args) -> int:
+    out = Path(args.out)
+    if out.is_dir():
+        raise SceneError("--out", args.out, "a file path, not a folder")
+    if out.exists() and not args.overwrite:
+        raise SceneError("--out", args.out, "a path with no file yet: pass --overwrite to replace it")
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise SceneError("--out", args.out, f"a path in an existing folder ({parent} does not exist)")
+
     import jax
 
     from .calibration import calibrate, write_toml
@@ -243,6 +252,7 @@ def main(argv=None) -> int:
     c.add_argument("--multibody", action="store_true",
                    help="fit the non-central multibody term (reaches nu below the central-bond value)")
     c.add_argument("--out", default="params.toml")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     args = p.parse_args(argv)
     try:
         if args.cmd == "run":

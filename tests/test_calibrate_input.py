@@ -1,9 +1,32 @@
-"""`jaxdem calibrate` refuses bad input before any fit: a Poisson ratio outside the
-reachable range, with a hint that points the way the range can be moved."""
+"""`jaxdem calibrate` refuses bad input before any fit: an --out that exists without
+--overwrite, and a Poisson ratio outside the reachable range with a hint that points
+the way the range can be moved."""
+import sys
+
 import pytest
 
+import jaxdem.calibration
 from jaxdem.calibration.fit import _check_target
+from jaxdem.cli import main
 from jaxdem.errors import SceneError
+
+
+@pytest.fixture
+def no_fit(monkeypatch):
+    def trap(*a, **k):
+        raise AssertionError("the elastic fit started before the input was refused")
+    monkeypatch.setattr(sys.modules["jaxdem.calibration.calibrate"], "fit_elastic", trap)
+
+
+def test_an_existing_out_needs_overwrite(no_fit, tmp_path, capsys):
+    out = tmp_path / "p.toml"
+    out.write_text("kept = true\n")
+    rc = main(["calibrate", "--young", "30e9", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"--out = '{out}'" in err and "--overwrite" in err
+    assert out.read_text() == "kept = true\n"
+    assert main(["calibrate", "--young", "30e9", "--out", str(tmp_path / "no" / "p.toml")]) == 2
+    assert "does not exist" in capsys.readouterr().err
 
 
 def test_poisson_hint_points_the_way_the_range_moves():
