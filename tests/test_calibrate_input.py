@@ -1,6 +1,7 @@
-"""`jaxdem calibrate` refuses bad input before any fit: an --out that exists without
---overwrite, and a Poisson ratio outside the reachable range with a hint that points
-the way the range can be moved."""
+"""`jaxdem calibrate` refuses bad input before any fit: a specimen too small for the
+virtual tests (every size it will need), an --out that exists without --overwrite,
+and a Poisson ratio outside the reachable range with a hint that points the way the
+range can be moved."""
 import sys
 
 import pytest
@@ -16,6 +17,16 @@ def no_fit(monkeypatch):
     def trap(*a, **k):
         raise AssertionError("the elastic fit started before the input was refused")
     monkeypatch.setattr(sys.modules["jaxdem.calibration.calibrate"], "fit_elastic", trap)
+
+
+def test_a_specimen_too_small_for_its_core_is_refused_before_the_fit(no_fit, tmp_path, capsys):
+    out = tmp_path / "p.toml"
+    rc = main(["calibrate", "--lattice", "cubic", "--r-infl", "3", "--size", "5", "--young", "30e9",
+               "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("jaxdem: error: size = 5: expected a specimen whose measured core")
+    assert "the 5 x 5 x 5 cubic specimen has 3" in err and "--size 6 or more" in err
+    assert not out.exists()
 
 
 def test_an_existing_out_needs_overwrite(no_fit, tmp_path, capsys):

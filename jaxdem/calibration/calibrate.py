@@ -26,7 +26,7 @@ from ..errors import SceneError
 from ..scene import Material
 from .arrangements import make_cell
 from .fit import fit_elastic, gradient_check
-from .specimen import specimen_model, specimen_neighbors, tension_to_failure, uniaxial
+from .specimen import check_size, specimen_model, specimen_neighbors, tension_to_failure, uniaxial
 
 
 def fit_strength(model, params, v_cell, target: float, *, margin=None, max_iter: int = 50,
@@ -66,21 +66,24 @@ def calibrate(lattice: str, r_infl: float, young: float, poisson: float | None =
     ``jax.enable_x64(True)``. ``multibody`` fits the non-central term's g instead of the
     bond-area exponent (:func:`.fit.fit_elastic`); ``cell`` replaces the periodic cell
     of the elastic fit (default for "random": the n^3-sphere packing the specimen is cut
-    from, so that both tests see one packing). Returns a dict with "material" (Material fields) and
-    "calibration" (targets, achieved values, iterations, checks)."""
+    from, so that both tests see one packing). The specimen's size is checked before
+    any fit (:func:`.specimen.check_size`). Returns a dict with "material" (Material
+    fields) and "calibration" (targets, achieved values, iterations, checks)."""
     if tensile_strength is not None and not (np.isfinite(tensile_strength) and tensile_strength > 0):
         raise SceneError("tensile_strength", tensile_strength, "a tensile strength > 0 [Pa]")
     if not isinstance(n, (int, np.integer)) or n < r_infl + 2:
         raise SceneError("size", n, f"a specimen edge of at least r_infl + 2 = {r_infl + 2:g} particles, "
                          "so that its core (the bond reach from every face) holds particles")
+    n_z = n_z or (2 * n if tensile_strength else n)
+    packing = make_cell("random", n_random=n ** 3, seed=0) if lattice == "random" else None
+    check_size(lattice, n, n_z, r_infl, cell=packing, tension=tensile_strength is not None)
     if cell is None and lattice == "random":   # the packing the specimen is cut from
-        cell = make_cell("random", n_random=n ** 3, seed=0)
+        cell = packing
     f = fit_elastic(lattice, r_infl, young, poisson, fit=fit, start=start, multibody=multibody, cell=cell)
     mat = Material(name=name, density=density or 1000.0, young=float(young), bar_modulus=f.bar_modulus,
                    area_factor=f.area_factor, area_exponent=f.area_exponent,
                    multibody_shear=f.multibody_shear,
                    tensile_strength=float(tensile_strength or 1.0), r_infl=float(r_infl))
-    n_z = n_z or (2 * n if tensile_strength else n)
     model, v_cell = specimen_model(lattice, n, mat, n_z=n_z)
     params = model.params()
     nb = specimen_neighbors(model)

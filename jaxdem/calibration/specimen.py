@@ -30,10 +30,67 @@ import jax.numpy as jnp
 from jax.scipy.sparse.linalg import cg
 
 from .. import Body, Material, Run, Scene, build
-from ..lattice import CELL_VOLUME
+from ..errors import SceneError
+from ..lattice import CELL_VOLUME, lattice_points
 from .arrangements import make_cell
 
 STRAIN = 1e-6  # applied strain of the elastic solve (the force law's nonlinearity is O(strain))
+MIN_CORE = 4   # particles the measured core must hold (the affine fit of its strain)
+
+
+def specimen_positions(kind: str, n: int, n_z: int | None = None, *, seed: int = 0, cell=None):
+    """The particle centres (d = 1) of the specimen :func:`specimen_model` builds,
+    without building it (``cell``: the random packing it is cut from, if made)."""
+    n_z = n if n_z is None else n_z
+    if kind in ("cubic", "fcc"):
+        a = 1.0 if kind == "cubic" else np.sqrt(2.0)
+        return lattice_points(kind, (0.0, 0.0, 0.0), (a * n, a * n, a * n_z), 1.0)
+    cell = cell if cell is not None else make_cell("random", n_random=n ** 3, seed=seed)
+    reps = max(1, int(round(n_z / n)))
+    return np.concatenate([cell.position + np.array([0.0, 0.0, k * cell.L]) for k in range(reps)])
+
+
+def core(position, slab: float = 0.5, margin: float = 0.0):
+    """The measured particles: the middle slab of the length (|z - z_mid| <= slab L / 2),
+    at least ``margin`` from the lateral faces."""
+    position = np.asarray(position)
+    z = position[:, 2]
+    lo, hi = z.min(), z.max()
+    in_slab = np.abs(z - 0.5 * (lo + hi)) <= 0.5 * slab * (hi - lo) + 1e-9
+    if margin:
+        xy = position[:, :2]
+        in_slab &= np.all((xy >= xy.min(0) + margin - 1e-9) & (xy <= xy.max(0) - margin + 1e-9), axis=1)
+    return in_slab
+
+
+def check_size(kind: str, n: int, n_z: int, r_infl: float, *, cell=None, tension: bool = False) -> None:
+    """Refuse, before any fit, a specimen whose measured core (the middle half of its
+    length, the bond reach r_infl R from the lateral faces: :func:`uniaxial` and
+    :func:`tension_to_failure`) holds fewer than MIN_CORE particles; with ``tension``,
+    also one whose gauge length (beyond the grips of :func:`tension_to_failure`) holds
+    no two layers, so no bond that may break."""
+    margin = 0.5 * float(r_infl)
+    pos = specimen_positions(kind, n, n_z, cell=cell)
+    if tension:
+        z, grip = pos[:, 2], margin + 1.0
+        zg = z[(z >= z.min() + grip - 1e-9) & (z <= z.max() - grip + 1e-9)]
+        if len(zg) < 2 or np.ptp(zg) < 1e-9:
+            raise SceneError("size", n, f"a specimen long enough for the tension test: its length "
+                             f"{float(np.ptp(z)):g} d leaves no gauge length between grips of "
+                             f"r_infl R + d = {grip:g} d at each end (n_z = {n_z}; a longer n_z)")
+    held = int(core(pos, margin=margin).sum())
+    if held >= MIN_CORE:
+        return
+    hint = "a larger --size"
+    if kind in ("cubic", "fcc"):   # the lattice's smallest size that passes (geometry only)
+        for m in range(n + 1, n + 64):
+            if core(specimen_positions(kind, m, max(m, n_z * m // n)), margin=margin).sum() >= MIN_CORE:
+                hint = f"--size {m} or more"
+                break
+    raise SceneError("size", n, f"a specimen whose measured core holds at least {MIN_CORE} particles: "
+                     f"the {n} x {n} x {n_z} {kind} specimen has {held} in the middle half of its "
+                     f"length at least r_infl R = {margin:g} d from the lateral faces at "
+                     f"r_infl = {r_infl:g}; {hint}")
 
 
 def specimen_model(kind: str, n: int, material: Material, *, seed: int = 0, n_z: int | None = None):
@@ -52,8 +109,7 @@ def specimen_model(kind: str, n: int, material: Material, *, seed: int = 0, n_z:
         v_cell = float(CELL_VOLUME[kind])
     else:   # the periodic cell tiled round(n_z / n) times along z (exact: it is periodic)
         cell = make_cell("random", n_random=n ** 3, seed=seed)
-        reps = max(1, int(round(n_z / n)))
-        pos = np.concatenate([cell.position + np.array([0.0, 0.0, k * cell.L]) for k in range(reps)])
+        pos = specimen_positions(kind, n, n_z, cell=cell)
         body = Body("block", "specimen", lattice="explicit", positions=pos, radius=0.5)
         v_cell = cell.volume / n ** 3
     return build(Scene([mat], [body], run=run)), v_cell
@@ -68,7 +124,6 @@ def _setup(model, strain, slab, margin):
     x0 = jnp.asarray(model.a["position"])
     z = np.asarray(model.a["position"][:, 2])
     lo, hi = z.min(), z.max()
-    L = hi - lo
     # the grips: the end layers of a lattice; for an explicit (random) packing, whose
     # ends are single particles, every centre within half a diameter of an end
     depth = 1e-6 if model.scene.bodies[0].lattice != "explicit" else 0.5
@@ -81,13 +136,8 @@ def _setup(model, strain, slab, margin):
     gauge = jnp.stack([jnp.zeros_like(x0).at[:, 0].set(1.0), jnp.zeros_like(x0).at[:, 1].set(1.0),
                        jnp.stack([-c[:, 1], c[:, 0], jnp.zeros_like(c[:, 0])], 1)])
     gauge = gauge / jnp.linalg.norm(gauge.reshape(3, -1), axis=1)[:, None, None]
-    mid = 0.5 * (lo + hi)
-    in_slab = np.abs(z - mid) <= 0.5 * slab * L + 1e-9
-    if margin:
-        xy = np.asarray(model.a["position"][:, :2])
-        inside = np.all((xy >= xy.min(0) + margin - 1e-9) & (xy <= xy.max(0) - margin + 1e-9), axis=1)
-        in_slab &= inside
-    if in_slab.sum() < 4:
+    in_slab = core(model.a["position"], slab, margin)
+    if in_slab.sum() < MIN_CORE:
         raise ValueError(f"margin = {margin:g}: the measured core of this specimen holds "
                          f"{int(in_slab.sum())} particles; use a wider specimen or margin=0")
     return x0, jnp.asarray(fixed), jnp.asarray(uc), gauge, in_slab
