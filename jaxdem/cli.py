@@ -83,10 +83,11 @@ def _calibrate(args) -> int:
 
     from .calibration import calibrate, write_toml
 
+    log = None if args.quiet else (lambda line: print(f"jaxdem: calibrate: {line}", file=sys.stderr, flush=True))
     with jax.enable_x64(True):
         rec = calibrate(args.lattice, args.r_infl, args.young, args.poisson, args.tensile_strength,
                         name=args.name, density=args.density, n=args.size, fit=args.fit,
-                        multibody=args.multibody)
+                        multibody=args.multibody, log=log)
     m, c = rec["material"], rec["calibration"]
     print(f"{args.name}: {args.lattice}, r_infl = {args.r_infl:g} R: a = {m['area_factor']:.6g}, "
           f"area_exponent = {m['area_exponent']:.6g}, E' = {m['bar_modulus']:.6g} Pa"
@@ -253,6 +254,7 @@ def main(argv=None) -> int:
                    help="fit the non-central multibody term (reaches nu below the central-bond value)")
     c.add_argument("--out", default="params.toml")
     c.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    c.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     args = p.parse_args(argv)
     try:
         if args.cmd == "run":

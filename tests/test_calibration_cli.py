@@ -19,6 +19,9 @@ def test_cli_calibrate_writes_a_loadable_material(tmp_path, capsys):
     out = tmp_path / "p.toml"
     assert main(["calibrate", "--lattice", "cubic", "--r-infl", "4", "--young", "30e9", "--poisson", "0.2",
                  "--size", "6", "--out", str(out)]) == 0
+    err = capsys.readouterr().err    # one progress line per stage on stderr
+    assert "jaxdem: calibrate: elastic fit on the periodic cubic cell" in err
+    assert "jaxdem: calibrate: uniaxial test of the 6 x 6 x 6 specimen" in err
     doc = tomllib.loads(out.read_text())
     mat = read_material(out, "material", density=2300.0)
     mat.validate("materials.material")

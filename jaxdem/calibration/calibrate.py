@@ -12,6 +12,7 @@ iterations, gradient checks).
 from __future__ import annotations
 
 import dataclasses
+import time
 import tomllib
 from pathlib import Path
 
@@ -30,12 +31,13 @@ from .specimen import check_size, specimen_model, specimen_neighbors, tension_to
 
 
 def fit_strength(model, params, v_cell, target: float, *, margin=None, max_iter: int = 50,
-                 tol: float = 1e-12):
+                 tol: float = 1e-12, log=None):
     """Fit the bond tensile strength (log-parametrised, optax L-BFGS) so that the
     specimen's tension test gives ``target`` [Pa]; the damage sequence is that of the
     starting value (it does not change when eps_c of one material is scaled).
-    Returns (fitted tensile_strength, iterations, gradient check, first record)."""
-    _, at_peak, rec = tension_to_failure(model, params, v_cell, margin=margin)
+    Returns (fitted tensile_strength, iterations, gradient check, first record).
+    ``log`` (a callable taking a line) hears the stages and every iteration."""
+    _, at_peak, rec = tension_to_failure(model, params, v_cell, margin=margin, log=log)
     with_ft = lambda th: dataclasses.replace(params, tensile_strength=jnp.exp(th))
     loss = lambda th: 0.5 * jnp.sum(jnp.log(at_peak(with_ft(th)) / target) ** 2)
     theta = jnp.log(params.tensile_strength)
@@ -53,6 +55,8 @@ def fit_strength(model, params, v_cell, target: float, *, margin=None, max_iter:
     it = 0
     for it in range(1, max_iter + 1):
         theta, state, value = step(theta, state)
+        if log is not None:
+            log(f"strength fit: iteration {it}, loss {float(value):.3g}")
         if float(value) < tol:
             break
     return float(jnp.exp(theta)[0]), it, gradient_check(loss, theta * 1.01, h=1e-6), rec
@@ -61,25 +65,35 @@ def fit_strength(model, params, v_cell, target: float, *, margin=None, max_iter:
 def calibrate(lattice: str, r_infl: float, young: float, poisson: float | None = None,
               tensile_strength: float | None = None, *, name: str = "material",
               density: float | None = None, n: int = 8, n_z: int | None = None,
-              fit: str = "area_factor", start=None, multibody: bool = False, cell=None) -> dict:
+              fit: str = "area_factor", start=None, multibody: bool = False, cell=None,
+              log=None) -> dict:
     """Calibrate a material on ``lattice`` at ``r_infl`` (units of R). Run inside
     ``jax.enable_x64(True)``. ``multibody`` fits the non-central term's g instead of the
     bond-area exponent (:func:`.fit.fit_elastic`); ``cell`` replaces the periodic cell
     of the elastic fit (default for "random": the n^3-sphere packing the specimen is cut
     from, so that both tests see one packing). The specimen's size is checked before
-    any fit (:func:`.specimen.check_size`). Returns a dict with "material" (Material
-    fields) and "calibration" (targets, achieved values, iterations, checks)."""
+    any fit (:func:`.specimen.check_size`). ``log`` (a callable taking a line, e.g.
+    print to stderr) hears each stage and the fits' iterations. Returns a dict with
+    "material" (Material fields) and "calibration" (targets, achieved values,
+    iterations, checks)."""
     if tensile_strength is not None and not (np.isfinite(tensile_strength) and tensile_strength > 0):
         raise SceneError("tensile_strength", tensile_strength, "a tensile strength > 0 [Pa]")
     if not isinstance(n, (int, np.integer)) or n < r_infl + 2:
         raise SceneError("size", n, f"a specimen edge of at least r_infl + 2 = {r_infl + 2:g} particles, "
                          "so that its core (the bond reach from every face) holds particles")
+    t0 = time.perf_counter()
+    say = (lambda line: log(f"{line} ({time.perf_counter() - t0:.0f} s)")) if log is not None else None
     n_z = n_z or (2 * n if tensile_strength else n)
     packing = make_cell("random", n_random=n ** 3, seed=0) if lattice == "random" else None
     check_size(lattice, n, n_z, r_infl, cell=packing, tension=tensile_strength is not None)
     if cell is None and lattice == "random":   # the packing the specimen is cut from
         cell = packing
-    f = fit_elastic(lattice, r_infl, young, poisson, fit=fit, start=start, multibody=multibody, cell=cell)
+    if say:
+        say(f"elastic fit on the periodic {lattice} cell, r_infl = {r_infl:g} R")
+    f = fit_elastic(lattice, r_infl, young, poisson, fit=fit, start=start, multibody=multibody, cell=cell,
+                    log=say)
+    if say:
+        say(f"elastic fit: {f.iterations} iterations, E = {f.young:.6g} Pa, nu = {f.poisson:.5f}")
     mat = Material(name=name, density=density or 1000.0, young=float(young), bar_modulus=f.bar_modulus,
                    area_factor=f.area_factor, area_exponent=f.area_exponent,
                    multibody_shear=f.multibody_shear,
@@ -87,7 +101,11 @@ def calibrate(lattice: str, r_infl: float, young: float, poisson: float | None =
     model, v_cell = specimen_model(lattice, n, mat, n_z=n_z)
     params = model.params()
     nb = specimen_neighbors(model)
+    if say:
+        say(f"uniaxial test of the {n} x {n} x {n_z} specimen ({model.n} particles, {model.n_bonds} bonds)")
     spec = jax.jit(lambda p: uniaxial(model, p, v_cell, nbrs=nb))(params)
+    if say:
+        say(f"specimen: E = {float(spec['E']):.6g} Pa, nu = {float(spec['nu']):.5f}")
     cal = {"lattice": lattice, "r_infl": float(r_infl), "fit": fit,
            "target": {"young": float(young)},
            "periodic": {"young": f.young, "poisson": f.poisson, "zener": f.moduli["zener"],
@@ -109,9 +127,15 @@ def calibrate(lattice: str, r_infl: float, young: float, poisson: float | None =
         out["density"] = float(density)
     if tensile_strength is not None:
         cal["target"]["tensile_strength"] = float(tensile_strength)
-        ft, it, gc, rec0 = fit_strength(model, params, v_cell, tensile_strength)
+        if say:
+            say("strength fit: tension to failure of the specimen")
+        ft, it, gc, rec0 = fit_strength(model, params, v_cell, tensile_strength, log=say)
         p2 = dataclasses.replace(params, tensile_strength=jnp.asarray([ft]))
-        achieved, _, rec = tension_to_failure(model, p2, v_cell)
+        if say:
+            say(f"strength fit: {it} iterations, bond tensile_strength {ft:.6g} Pa; tension to failure again")
+        achieved, _, rec = tension_to_failure(model, p2, v_cell, log=say)
+        if say:
+            say(f"specimen: f_t = {float(achieved):.6g} Pa")
         cal["strength_fit"] = {"iterations": it, "start_strength": rec0["events"][rec0["peak_event"]]["stress"],
                                "gradient_check": gc, "bond_critical_strain": ft / young}
         cal["specimen"]["tensile_strength"] = float(achieved)

@@ -131,7 +131,7 @@ def fit_elastic(kind: str, r_infl: float, young: float, poisson: float | None = 
                 measure: str | None = None, fit: str = "area_factor", bar_modulus: float | None = None,
                 area_factor: float = 1.0, start: tuple | None = None, cell=None,
                 max_iter: int = 200, tol: float = 1e-14, multibody: bool = False,
-                area_exponent: float = 0.0) -> Fit:
+                area_exponent: float = 0.0, log=None) -> Fit:
     """Fit (a or E', p) so that the arrangement has Young's modulus ``young`` and Poisson
     ratio ``poisson`` (None: keep p = 0, fit the scale only); with ``multibody`` fit
     (a or E', g) at p = ``area_exponent`` (``start`` = (scale, g)).
@@ -139,6 +139,7 @@ def fit_elastic(kind: str, r_infl: float, young: float, poisson: float | None = 
     ``fit`` = "area_factor" (E' = ``bar_modulus`` or ``young``) or "bar_modulus" (a =
     ``area_factor``). ``start`` = (scale, p) starts the fit there; by default the scale
     is the exact one at the p of the grid point whose nu is nearest the target.
+    ``log`` (a callable taking a line) hears every 10th iteration.
     Run it inside ``jax.enable_x64(True)``."""
     if fit not in ("area_factor", "bar_modulus"):
         raise SceneError("fit", fit, "'area_factor' or 'bar_modulus'")
@@ -207,6 +208,8 @@ def fit_elastic(kind: str, r_infl: float, young: float, poisson: float | None = 
         hist.append(float(value))
         if float(loss_m(theta)) < tol:
             break
+        if log is not None and it % 10 == 0:
+            log(f"elastic fit: iteration {it}, loss {hist[-1]:.3g}")
     E, nu = (float(v) for v in forward(theta))
     a, p, ep, g = (float(v) if v is not None else None for v in unpack(theta))
     m = {k: float(v) for k, v in moduli(elastic_tensor(pb, a, p, ep, multibody_shear=g)).items()}

@@ -226,11 +226,12 @@ def _event(model, params, v_cell, intact, nbrs, breakable, margin=0.0):
 
 
 def tension_to_failure(model, params, v_cell, *, grip: float | None = None, margin=None,
-                       max_events: int = 200, stop_fraction: float = 0.8):
+                       max_events: int = 200, stop_fraction: float = 0.8, log=None):
     """Tensile strength [Pa] of the specimen: the peak of the sequentially linear
     event sequence, bonds breaking only in the gauge length (``grip``: depth of the
     glued end zones, default the bond reach r_infl R + d). Returns (strength (jnp,
-    the same as a function of params at the peak's damage state, record)."""
+    the same as a function of params at the peak's damage state, record). ``log`` (a
+    callable taking a line) hears every 10th event."""
     intact = jnp.ones(model.n_bonds, bool)
     nbrs = specimen_neighbors(model)
     if grip is None:
@@ -249,6 +250,8 @@ def tension_to_failure(model, params, v_cell, *, grip: float | None = None, marg
         peak = max(h[0] for h in hist)
         if s < stop_fraction * peak:
             break
+        if log is not None and len(hist) % 10 == 0:
+            log(f"tension to failure: event {len(hist)}, stress {s:.4g} Pa (peak so far {peak:.4g} Pa)")
         intact = intact & ~brk
     if not hist:
         raise ValueError(f"tension_to_failure: no bond of the gauge length is stretched (grip = {grip:g} "
