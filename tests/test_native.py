@@ -1,13 +1,17 @@
 """The fused CPU pair kernels (jaxdem.native) against their pure-JAX reference.
 
-Reference: the same pair laws in pure JAX (jaxdem.contacts, jaxdem.potential), the
-path autodiff and accelerators use. In float64 the two differ only by rounding: the
-kernel multiplies by 1/r_e where the reference divides, and sums the forces in the
-same pair order; 1e-12 of the largest force leaves room for that (the observed
-differences are ~1e-15). Whole runs are compared over a few hundred steps, where
+Reference: the same pair laws in pure JAX (jaxdem.contacts, jaxdem.potential,
+jaxdem.boundaries), the path autodiff and accelerators use. The two differ only by
+rounding: the kernel multiplies by 1/r_e where the reference divides, and sums the
+forces in the same pair order (its energies and reactions in double). In float64 1e-12
+of the largest force leaves room for that (the observed differences are ~1e-15); the
+float32 tolerances, CONTACT_TOL32 and WALL_TOL32, say why below. Whole runs are compared over a few hundred steps, where
 rounding differences grow but stay far below 1e-9 m.
 """
 import dataclasses
+import functools
+import itertools
+import operator
 
 import numpy as np
 import pytest
@@ -20,6 +24,32 @@ import jaxdem as jd
 from jaxdem import native as NV
 
 pytestmark = pytest.mark.skipif(not NV.available(), reason="no C++ compiler: pure-JAX path only")
+
+# float32 tolerances of a kernel against its reference (float32 eps 6e-8; float64: 1e-12).
+# Contacts, of the largest force: the gap of the barrier s = r - r_ref + 2 delta cancels
+# to ~1e-2 of r near its clamp and carries there ~1e2 ulps of r (observed 1.5e-6).
+CONTACT_TOL32 = 1e-5
+# Walls, of each particle's own force: a light touch (h = 0.995 R, its force 0.5% of
+# A E') carries the rounding of its gap, eps |x - x_b| ~ 4e-9 m at 0.07 m from the
+# boundary's point, ~1e-4 of its force where the two round differently (observed 5e-5
+# against the reference run op by op, 2e-7 against the jitted one).
+WALL_TOL32 = 3e-4
+
+
+@pytest.fixture(params=["float32", "float64"])
+def dtype(request):
+    """Both precisions of a kernel: float64 inside jax.enable_x64, float32 with x64
+    off (how a float32 run calls the kernel)."""
+    if request.param == "float64":
+        with jax.enable_x64(True):
+            yield jnp.float64
+    else:
+        with jax.enable_x64(False):
+            yield jnp.float32
+
+
+def _tol(dtype, tol32):
+    return 1e-12 if dtype == jnp.float64 else tol32
 
 
 def _cloud(n=600, seed=0, spacing=1.9):
@@ -34,7 +64,7 @@ def _cloud(n=600, seed=0, spacing=1.9):
     return x, pairs, rng
 
 
-def _contact_inputs(x, pairs, rng):
+def _contact_inputs(x, pairs, rng, dtype=jnp.float64):
     n, P = len(x), len(pairs)
     cap = P + 40
     idx = np.full((2, cap), n, np.int32)
@@ -49,30 +79,50 @@ def _contact_inputs(x, pairs, rng):
     intact = rng.integers(0, 2, nb).astype(bool)
     u = rng.normal(0, 1e-4, (n, 3))
     v = rng.normal(0, 0.1, (n, 3))
-    f = lambda a: jnp.asarray(a, jnp.float64)
+    f = lambda a: jnp.asarray(a, dtype)
     return (f(x), f(u), f(v), jnp.asarray(idx), f(R), f(mass), jnp.asarray(mat), f(tab.reshape(6, 4)),
             jnp.asarray(slot), jnp.asarray(intact))
 
 
-def _close(a, b, tol=1e-12):
-    a, b = np.asarray(a), np.asarray(b)
-    scale = max(float(np.max(np.abs(b))), 1e-300)
+def _close(a, b, tol=1e-12, scale=None):
+    """|a - b| <= tol * scale, the scale by default the largest |b|."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    scale = max(float(np.max(np.abs(b))) if scale is None else scale, 1e-300)
     assert np.max(np.abs(a - b)) <= tol * scale, (np.max(np.abs(a - b)), scale)
 
 
-@pytest.mark.parametrize("flags", [0, NV.DAMPING, NV.DAMPING | NV.FRICTION,
-                                   NV.DAMPING | NV.FRICTION | NV.EXCLUSIVE])
-def test_contact_kernel_equals_reference(x64, flags):
+CONTACT_FLAG_SETS = [functools.reduce(operator.or_, c, NV.ContactFlag(0))
+                     for k in range(4) for c in itertools.combinations(NV.ContactFlag, k)]
+
+
+@pytest.mark.parametrize("flags", CONTACT_FLAG_SETS, ids=lambda f: "+".join(m.name for m in f) or "none")
+def test_contact_kernel_equals_reference(dtype, flags):
     """Contacts of Eqs. 3-5 and 10 (compression, barrier, dashpot, Eq. 5 friction,
-    bond-masked slots, padding): force, dissipative part and energy."""
-    args = _contact_inputs(*_cloud())
+    bond-masked slots, padding) by the kernel against NV.contacts_reference, for every
+    subset of ContactFlag and both precisions: force, dissipative part and energy, to
+    1e-12 (float64) or CONTACT_TOL32 (float32) of the largest force. Each flag of the
+    set changes the reference's force by more than 1e-3 of the largest here (observed
+    8e-3 at least), so a kernel that ignored it would fail."""
+    args = _contact_inputs(*_cloud(), dtype=dtype)
+    ref_of = jax.jit(NV.contacts_reference, static_argnums=0)
     got = jax.jit(NV.contacts, static_argnums=0)(flags, *args)
-    ref = jax.jit(NV.contacts_reference, static_argnums=0)(flags, *args)
-    _close(got[0], ref[0])
+    ref = ref_of(flags, *args)
+    assert got[0].dtype == dtype and ref[0].dtype == dtype
+    tol = _tol(dtype, CONTACT_TOL32)
+    _close(got[0], ref[0], tol)
+    # the dissipative part f - p_el n is a difference of forces: to tol of the force
+    _close(got[1], ref[1], tol, scale=float(jnp.max(jnp.abs(ref[0]))))
+    big = float(jnp.max(jnp.abs(ref[0])))
     if flags & (NV.DAMPING | NV.FRICTION):
-        _close(got[1], ref[1])
-    _close(got[2], ref[2])
-    assert float(ref[2]) > 0 and float(jnp.max(jnp.abs(ref[0]))) > 0   # the cloud overlaps
+        assert float(jnp.max(jnp.abs(ref[1]))) > 1e-3 * big
+    else:   # no dissipative part: in either only the rounding of f - p_el n
+        assert float(jnp.max(jnp.abs(ref[1]))) <= tol * big
+    _close(got[2], ref[2], tol)
+    assert float(ref[2]) > 0 and big > 0   # the cloud overlaps
+    if dtype == jnp.float64:   # each flag acts on these inputs (their property: once is enough)
+        for bit in flags:
+            other = ref_of(flags & ~bit, *args)
+            assert float(jnp.max(jnp.abs(ref[0] - other[0]))) > 1e-3 * big, bit
 
 
 def test_bond_kernel_equals_reference(x64):
@@ -104,6 +154,216 @@ def test_bond_kernel_equals_reference(x64):
     broke = ~np.asarray(ref[3]) & np.asarray(w)
     assert broke.any() and np.asarray(ref[3]).any()   # the test broke some, kept some
     assert int(ref[4]) == int(broke.sum())
+
+
+# the boundaries of the walls tests: four planes (the inner faces of a 1 m container,
+# tilted normals) and four boxes inside it, far enough apart that a particle placed
+# near one boundary is far from the others (behind no plane, in no other box)
+WALL_PLANES = [((0.5, 0.5, 0.0), (0.05, -0.03, 1.0)), ((0.5, 0.5, 1.0), (0.02, 0.04, -1.0)),
+               ((0.0, 0.5, 0.5), (1.0, 0.03, -0.02)), ((1.0, 0.5, 0.5), (-1.0, 0.05, 0.04))]
+WALL_BOXES = [((0.3, 0.3, 0.5), (0.05, 0.04, 0.03)), ((0.7, 0.3, 0.5), (0.03, 0.05, 0.04)),
+              ((0.3, 0.7, 0.5), (0.04, 0.03, 0.05)), ((0.7, 0.7, 0.5), (0.05, 0.05, 0.035))]
+WALL_CONFIGS = list(itertools.product(("plane", "box"), (False, True), (False, True)))
+
+
+def _wall_inputs(dtype, seed=3):
+    """Particles of three materials (radii 0.008-0.012) about each boundary of
+    WALL_PLANES and WALL_BOXES, displaced (u) and moving, and the boundaries shifted
+    and moving: per plane gaps h from behind it (-0.3 R) through the barrier and a
+    light touch (0.995 R) to near (1.05, 1.3 R) and far (2-8 R); per box particles
+    deep inside, inside near a face, outside a face, an edge and a corner (touching or
+    not) and far. The first 256 (200 far from every boundary, then the boxes') touch
+    no plane, so that the kernel's vectorised gap pass of a plane skips that whole
+    block of 256 and works on the partial block of the planes' particles after it.
+    Returns (x0, u, v, radius, mass, material, mp, wp), wp (8, 16) the rows of
+    WALL_PLANES (0-3) and WALL_BOXES (4-7)."""
+    rng = np.random.default_rng(seed)
+    groups, radii = [], []
+
+    def radius(k):
+        mat = rng.integers(0, 3, k)
+        return mat, np.array([0.008, 0.01, 0.012])[mat] * rng.uniform(0.97, 1.03, k)
+
+    shift = rng.normal(0, 3e-3, (8, 3))
+    for b, (point, normal) in enumerate(WALL_PLANES):
+        nrm = np.asarray(normal) / np.linalg.norm(normal)
+        t1 = np.cross(nrm, [0.3, 0.5, 0.7])
+        t1 /= np.linalg.norm(t1)
+        t2 = np.cross(nrm, t1)
+        h = np.array([-0.3, 0.21, 0.47, 0.69, 0.83, 0.91, 0.953, 0.99, 0.995, 1.05, 1.3, 2.0, 4.0, 8.0])
+        mat, R = radius(len(h))
+        a, c = rng.uniform(-0.05, 0.05, (2, len(h)))
+        groups.append(np.asarray(point) + shift[b] + (h * R)[:, None] * nrm + a[:, None] * t1 + c[:, None] * t2)
+        radii.append((mat, R))
+    for b, (center, half) in enumerate(WALL_BOXES):
+        half = np.asarray(half)
+        # per particle, its distances (in R) outside the faces it is moved to, on
+        # consecutive axes from a random one: none deep inside, one < 0 inside near a
+        # face, one a face, two an edge, three a corner
+        gaps = [[], [-0.3], [-0.5], [-0.2], [0.3], [0.6], [0.86], [0.97], [0.5, 0.5],
+                [0.45, 0.4, 0.3], [1.2], [1.1, 1.1], [3.0], [4.0, 3.0, 2.0]]
+        mat, R = radius(len(gaps))
+        rows = []
+        for q, out in enumerate(gaps):
+            rel = rng.uniform(-0.5, 0.5, 3) * half   # inside, well away from the faces
+            k = rng.integers(0, 3)
+            for m, g in enumerate(out):
+                ax = (k + m) % 3
+                rel[ax] = rng.choice([-1.0, 1.0]) * (half[ax] + g * R[q])
+            rows.append(rel)
+        groups.append(np.asarray(center) + shift[4 + b] + np.array(rows))
+        radii.append((mat, R))
+    filler = rng.uniform(0.42, 0.58, (200, 3))   # the container's centre: far from all
+    fmat, fR = radius(200)
+    order = [8] + [4, 5, 6, 7] + [0, 1, 2, 3]   # the filler, the boxes', the planes' particles
+    groups.append(filler)
+    radii.append((fmat, fR))
+    x = np.concatenate([groups[g] for g in order])
+    mat = np.concatenate([radii[g][0] for g in order]).astype(np.int32)
+    R = np.concatenate([radii[g][1] for g in order])
+    n = len(x)
+    u = rng.normal(0, 1e-4, (n, 3))
+    x0 = x - u
+    v = rng.normal(0, 0.5, (n, 3))
+    mass = 2500 * 4 / 3 * np.pi * R ** 3 * np.array([1.0, 1.5, 0.8])[mat]
+    mp = np.array([[1e7, 3e7, 5e7],        # E'
+                   [0.6, 0.8, 0.5],        # contact area factor
+                   [0.25, 0.2, 0.3],       # alpha
+                   [0.2, 0.1, 0.3],        # damping ratio
+                   [0.1, 0.2, 0.05]])      # viscosity ratio
+    wp = np.zeros((8, 16))
+    for b, (point, shape) in enumerate(WALL_PLANES + WALL_BOXES):
+        shape = np.asarray(shape, float)
+        wp[b, 0:3], wp[b, 3:6] = point, shift[b]
+        wp[b, 6:9] = shape / np.linalg.norm(shape) if b < 4 else shape   # as Model._native_walls
+        wp[b, 9:12] = rng.normal(0, 0.3, 3)                              # the boundary's velocity
+        # young, damping and viscosity ratios (< 0: the material's), friction
+        wp[b, 12:16] = [(1e8, 2e8, 5e7, 1e9)[b % 4], (-1.0, 0.35)[b % 2], (0.2, -1.0)[b % 2],
+                        (0.3, 0.5, 0.2, 0.4)[b % 4]]
+    f = lambda a: jnp.asarray(a, dtype)
+    return f(x0), f(u), f(v), f(R), f(mass), jnp.asarray(mat), f(mp), f(wp)
+
+
+def _rows_close(a, b, tol, scale_rows):
+    """Per particle: max_k |a_ik - b_ik| <= tol * scale_i, scale_i the particle's own
+    force magnitude (a deep overlap's barrier force does not hide the others')."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    err = np.max(np.abs(a - b), axis=1)
+    bad = err > tol * scale_rows
+    assert not bad.any(), (np.flatnonzero(bad)[:5], err[bad][:5], scale_rows[bad][:5])
+
+
+def _check_walls(got, ref, dtype, cfg, wp):
+    """The walls kernel's results ``got`` against the reference's ``ref``: forces and
+    dissipative parts per particle to tol of the particle's force (the dissipative part
+    is a difference of forces: f - p_el n), reactions and the three scalars to tol of
+    the sum of the magnitudes they add up (float64: 1e-12; float32: WALL_TOL32, the
+    kernel summing in double, the reference in float32)."""
+    tol = _tol(dtype, WALL_TOL32)
+    F, Fd, react, sc = (np.asarray(a, np.float64) for a in ref)
+    row = np.maximum(np.max(np.abs(F), axis=1), np.max(np.abs(Fd), axis=1))
+    scale = np.where(row > 0, row, 1e-300)
+    _rows_close(got[0], F, tol, scale)
+    _rows_close(got[1], Fd, tol, scale)
+    assert np.all(np.asarray(got[0])[row == 0] == 0) and np.all(np.asarray(got[1])[row == 0] == 0)
+    total = float(np.sum(row))
+    _close(got[2], react, tol, scale=total)
+    speed = float(np.max(np.linalg.norm(np.asarray(wp, np.float64)[:, 9:12], axis=1)))
+    _close(got[3][0], sc[0], tol, scale=abs(float(sc[0])))
+    _close(got[3][1:], sc[1:], tol, scale=total * speed)   # sums of f . V_b
+    # the comparison is not vacuous: some particles touch and some do not, each
+    # boundary pushes, the boundaries' motion does work, the dashpot and friction act
+    touching = row > 0
+    assert 5 <= touching.sum() < len(row) // 2, touching.sum()
+    assert np.all(np.max(np.abs(react), axis=1) > 0) and sc[0] > 0 and sc[1] != 0
+    if any(d or f for _, d, f in cfg):   # a sizeable part of some particle's force
+        assert np.max(np.max(np.abs(Fd), axis=1) / scale) > 10 * WALL_TOL32 and sc[2] != 0
+    else:   # no dissipative part: in either only the rounding of f - p_el n
+        assert np.all(np.max(np.abs(Fd), axis=1) <= tol * scale)
+
+
+@pytest.mark.parametrize("kind,damping,friction", WALL_CONFIGS)
+def test_walls_kernel_equals_reference(dtype, kind, damping, friction):
+    """One rigid boundary of each per-boundary config (plane or box, dashpot on or off,
+    Eq. 5 friction on or off), moving and shifted, by the kernel (NV.walls) against
+    NV.walls_reference in both precisions: force, dissipative part, reaction and
+    (energy, sum f . V_b, sum f_d . V_b), tolerances of _check_walls. Each of the
+    config's terms changes some particle's force in the reference by more than 10
+    WALL_TOL32 of it here (observed 1e-2 at least), so a kernel that ignored its flag
+    would fail."""
+    cfg = ((kind, damping, friction),)
+    args = _wall_inputs(dtype)
+    kern = jax.jit(NV.walls, static_argnums=0)
+    ref_of = jax.jit(NV.walls_reference, static_argnums=0)
+    for b in range(4) if kind == "plane" else range(4, 8):   # each plane or box of the scene
+        a = (*args[:7], args[7][b:b + 1])
+        got, ref = kern(cfg, *a), ref_of(cfg, *a)
+        assert got[0].dtype == dtype and ref[0].dtype == dtype
+        _check_walls(got, ref, dtype, cfg, a[7])
+        if dtype == jnp.float64:   # (the inputs' property: once is enough)
+            row = np.maximum(np.max(np.abs(np.asarray(ref[0])), axis=1), 1e-300)
+            for on, off in ((damping, (kind, False, friction)), (friction, (kind, damping, False))):
+                if on:
+                    diff = np.max(np.abs(np.asarray(ref[0] - ref_of((off,), *a)[0])), axis=1)
+                    assert np.max(diff / row) > 10 * WALL_TOL32, (b, off)
+
+
+# four boundaries for one call, planes and boxes alternating, each differing from the
+# next in every flag: (rows of _wall_inputs' wp, configs)
+WALL_MIX = ([0, 4, 1, 5], (("plane", False, False), ("box", True, True), ("plane", True, False),
+                           ("box", False, True)))
+
+
+def test_walls_kernel_several_boundaries_at_once(dtype):
+    """Four boundaries in one call (WALL_MIX: planes and boxes, the flags differing from
+    one boundary to the next), kernel against NV.walls_reference: each boundary reads
+    its own flags, the boundaries' forces add up and each reaction is its own;
+    tolerances of _check_walls."""
+    rows, cfg = WALL_MIX
+    args = _wall_inputs(dtype)
+    args = (*args[:7], args[7][jnp.asarray(rows)])
+    got = jax.jit(NV.walls, static_argnums=0)(cfg, *args)
+    ref = jax.jit(NV.walls_reference, static_argnums=0)(cfg, *args)
+    _check_walls(got, ref, dtype, cfg, args[7])
+
+
+def test_walls_jvp_equals_finite_difference_of_reference(x64):
+    """The jvp of the walls kernel (its custom_jvp: the jvp of NV.walls_reference)
+    against a central finite difference of NV.walls_reference, float64, a plane and a
+    box with dashpot and friction (every term of the law), a random tangent of every float input (positions, displacements,
+    velocities, radii, masses, material and boundary parameters). Step 1e-5 of the
+    tangent (1e-8 m in position): no particle of _wall_inputs is that close to a kink
+    (contact onset, barrier onset and clamp, Coulomb switch, the box's nearest face).
+    Tolerance per output: 1e-6 of its largest tangent for the truncation (observed
+    <1e-7) plus 4 eps of the largest value it is computed from (the force for the force
+    and its dissipative part, the output itself otherwise) over the step, the rounding
+    of the difference: the barrier forces of the deep overlaps (~1e7 N) round to ~1e-9,
+    which the difference quotient turns into ~1e-4."""
+    cfg = (("plane", True, True), ("box", True, True))
+    x0, u, v, R, mass, mat, mp, wp = _wall_inputs(jnp.float64)
+    wp = wp[jnp.asarray([0, 4])]
+    rng = np.random.default_rng(8)
+    prim = (x0, u, v, R, mass, mp, wp)
+    tang = tuple(jnp.asarray(rng.normal(0, 1, p.shape)) * s for p, s in
+                 zip(prim[:5], (1e-3, 1e-3, 0.5, 1e-4, 1e-3)))
+    tang = tang + (jnp.asarray(rng.normal(0, 0.01, mp.shape)) * mp,
+                   jnp.asarray(rng.normal(0, 0.01, wp.shape)) * (jnp.abs(wp) + 1e-3))
+    kern = lambda *p: NV.walls(cfg, *p[:5], mat, *p[5:])
+    refn = jax.jit(lambda *p: NV.walls_reference(cfg, *p[:5], mat, *p[5:]))
+    out, dout = jax.jit(lambda p, t: jax.jvp(kern, p, t))(prim, tang)
+    _check_walls(out, refn(*prim), jnp.float64, cfg, wp)   # the primal by the kernel
+    eps = 1e-5
+    plus = refn(*(p + eps * t for p, t in zip(prim, tang)))
+    minus = refn(*(p - eps * t for p, t in zip(prim, tang)))
+    big = lambda a: float(np.max(np.abs(np.asarray(a))))
+    values = (big(out[0]), big(out[0]), big(out[2]), big(out[3]))
+    for name, d, hi, lo, value in zip(("force", "dissipative", "reactions", "scalars"), dout, plus,
+                                      minus, values):
+        fd = (np.asarray(hi) - np.asarray(lo)) / (2 * eps)
+        tol = 1e-6 * big(fd) + 4 * np.finfo(np.float64).eps * value / eps
+        assert tol < 1e-3 * big(fd), name   # resolves an error of 0.1% of the tangent
+        err = float(np.max(np.abs(np.asarray(d) - fd)))
+        assert err <= tol, (name, err, tol)
 
 
 def _scene(precision="float64"):
