@@ -1,14 +1,49 @@
 """jaxdem: a differentiable particle simulator in JAX for the fracture of solids and
-the flow of granular materials (Brighenti, Carpinteri & Corbari 2015)."""
+the flow of granular materials (Brighenti, Carpinteri & Corbari 2015).
+
+The public names below are imported from their modules on first use, so that
+``import jaxdem`` (and ``jaxdem --version``, ``jaxdem --help``) loads neither JAX nor
+the model."""
+import importlib
+import sys
+import types
+
 __version__ = "0.1.0"
 
-from .errors import SceneError  # noqa: E402
-from .scene import Body, Box, Load, Material, Plane, Run, Scene  # noqa: E402
-from .config import load_scene, scene_from_dict, scene_to_toml  # noqa: E402
-from .model import Model, Params, State, build  # noqa: E402
-from .runner import OutputError, Result, SimulationError, resume, simulate  # noqa: E402
-from .sweep import SweepResult, load_sweep, sweep  # noqa: E402
+#: each public name and the module it lives in
+_EXPORTS = {
+    "SceneError": "errors",
+    **dict.fromkeys(("Body", "Box", "Load", "Material", "Plane", "Run", "Scene"), "scene"),
+    **dict.fromkeys(("load_scene", "scene_from_dict", "scene_to_toml"), "config"),
+    **dict.fromkeys(("Model", "Params", "State", "build"), "model"),
+    **dict.fromkeys(("OutputError", "Result", "SimulationError", "resume", "simulate"), "runner"),
+    **dict.fromkeys(("SweepResult", "load_sweep", "sweep"), "sweep"),
+}
+__all__ = list(_EXPORTS)
 
-__all__ = ["SceneError", "Body", "Box", "Load", "Material", "Plane", "Run", "Scene",
-           "load_scene", "scene_from_dict", "scene_to_toml", "Model", "Params", "State",
-           "build", "Result", "SimulationError", "OutputError", "simulate", "resume", "sweep", "SweepResult", "load_sweep"]
+
+def __getattr__(name):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))
+
+
+class _Package(types.ModuleType):
+    """``jaxdem.sweep`` (and any public name that is also a module's name) stays the
+    function when its module is imported: the import system binds a submodule to its
+    parent's attribute of that name; the module stays in ``sys.modules``."""
+
+    def __setattr__(self, name, value):
+        if isinstance(value, types.ModuleType) and _EXPORTS.get(name) == name:
+            return
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

@@ -189,6 +189,8 @@ def _sweep(args) -> int:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="jaxdem", description="Differentiable particle simulator "
                                 "(Brighenti, Carpinteri & Corbari 2015) in JAX.")
+    from . import __version__
+    p.add_argument("--version", action="version", version=f"jaxdem {__version__}")
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="run a scene (a .toml file or a built-in scene name)")
     r.add_argument("scene", nargs="?", help="omit with --resume to use the scene stored in the file")

@@ -1,6 +1,9 @@
-"""The CLI's handling of its input: a key given twice to --set or --param, and a
-negative number for a vector field. Bad input exits 2 with a message naming the key
-and the values, before anything is compiled."""
+"""The CLI's handling of its input: --version, a key given twice to --set or --param,
+and a negative number for a vector field. Bad input exits 2 with a message naming
+the key and the values, before anything is compiled."""
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -15,6 +18,16 @@ def no_compile(monkeypatch):
     def trap(*a, **k):
         raise AssertionError("jax.jit was called before the input was refused")
     monkeypatch.setattr(jaxdem.runner.jax, "jit", trap)
+
+
+def test_version_prints_the_version_without_importing_jax(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out == f"jaxdem {jd.__version__}\n"
+    code = ("import sys\nfrom jaxdem.cli import main\ntry:\n    main(['--version'])\n"
+            "except SystemExit as e:\n    print(e.code, 'jax' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.splitlines()[-1] == "0 False"
 
 
 def test_a_key_set_twice_is_refused_with_both_values(no_compile, tmp_path, capsys):
