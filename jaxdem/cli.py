@@ -8,7 +8,15 @@ from pathlib import Path
 from .errors import SceneError
 
 
+def _cache_switch(args) -> None:
+    """JAX's persistent compilation cache (jaxdem.cache), switched on before the first
+    import that compiles (jax_md compiles a hundred small programs as it is imported)."""
+    from .cache import use_compilation_cache
+    use_compilation_cache(False if args.no_compilation_cache else None)
+
+
 def _run(args) -> int:
+    _cache_switch(args)
     from .config import load_scene
     from .io import total_energy
     from .runner import OutputError, SimulationError, simulate, stored_scene
@@ -150,6 +158,7 @@ def _bench(args) -> int:
 
 
 def _sweep(args) -> int:
+    _cache_switch(args)
     import numpy as np
 
     from .config import load_scene
@@ -204,6 +213,9 @@ def main(argv=None) -> int:
                    help="override a scene value, e.g. run.t_end=0.1 (repeatable)")
     r.add_argument("--precision", choices=("float32", "float64"))
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--no-compilation-cache", action="store_true",
+                   help="compile every program anew: no persistent compilation cache "
+                        "(default: on, in $JAXDEM_CACHE_DIR/xla or ~/.cache/jaxdem/xla)")
     sw = sub.add_parser("sweep", help="run many variants of a scene as one batched, sharded program")
     sw.add_argument("scene")
     sw.add_argument("--param", action="append", required=True, metavar="KEY=V1,V2,...",
@@ -215,6 +227,8 @@ def main(argv=None) -> int:
     sw.add_argument("--precision", choices=("float32", "float64"))
     sw.add_argument("--quiet", action="store_true", help="no progress bar")
     sw.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    sw.add_argument("--no-compilation-cache", action="store_true",
+                    help="no persistent compilation cache (as for run)")
     bn = sub.add_parser("bench", help="the performance suite (docs/performance.md)")
     bn.add_argument("--n", help="comma-separated particle counts (default 1e3,1e4,1e5; quick: 1e3,1e4)")
     bn.add_argument("--precision", choices=("float32", "float64", "both"), default="both")

@@ -81,8 +81,12 @@ def _frames_line(res: dict) -> list[str]:
     if not len(t):
         return []
     steps = int(round(t[-1] / a["dt"]))
-    return [f"frames {len(t)}, t = {t[0]:.4g} .. {t[-1]:.4g} s ({steps} steps), "
-            f"wall time {a.get('wall_time', float('nan')):.1f} s, reallocations {a.get('reallocations', 0)}"]
+    lines = [f"frames {len(t)}, t = {t[0]:.4g} .. {t[-1]:.4g} s ({steps} steps), "
+             f"wall time {a.get('wall_time', float('nan')):.1f} s, reallocations {a.get('reallocations', 0)}"]
+    if "time_total" in a:   # the phases of the run (of its last session when resumed)
+        from .timing import line
+        lines.append(line(a))
+    return lines
 
 
 def summary(res: dict) -> str:

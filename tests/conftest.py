@@ -4,12 +4,19 @@ Physics tests that compare against analytic values run in float64 inside
 ``jax.enable_x64(True)`` (jaxdem never flips x64 globally)."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
 import jax
 
 import jaxdem as jd
+
+# the suite runs without the persistent compilation cache that jaxdem.simulate switches
+# on (jaxdem.cache; tests/test_compilation_cache.py tests it): nothing is written to
+# ~/.cache/jaxdem/xla. JAXDEM_COMPILATION_CACHE=1 runs the suite with it.
+os.environ.setdefault("JAXDEM_COMPILATION_CACHE", "0")
 
 
 @pytest.fixture
