@@ -15,7 +15,8 @@ _EXPORTS = {
     "SceneError": "errors",
     **dict.fromkeys(("Body", "Box", "Load", "Material", "Plane", "Run", "Scene"), "scene"),
     **dict.fromkeys(("load_scene", "scene_from_dict", "scene_to_toml"), "config"),
-    **dict.fromkeys(("Model", "Params", "State", "build"), "model"),
+    **dict.fromkeys(("Model", "Params", "State"), "model"),
+    "build": "build",
     **dict.fromkeys(("OutputError", "Result", "SimulationError", "resume", "simulate"), "runner"),
     **dict.fromkeys(("SweepResult", "load_sweep", "sweep"), "sweep"),
 }

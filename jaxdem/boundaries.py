@@ -13,6 +13,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from . import potential
+from .coefficients import stiffness
 from .contacts import dot3, normal_and_friction, safe_norm
 
 
@@ -46,15 +47,6 @@ def wall_geometry(kind, rel, shape):
     return box_distance(rel, zero, shape)
 
 
-def wall_coefficients(e_prime, area_factor, lam_m, zt_m, radius, young, damping, viscosity):
-    """(A E', lambda_d, zeta_t) of particles against a boundary: the series modulus of
-    E' and the wall's E, the area a pi (2 d)^2 / 8, and the wall's damping and Eq. 5
-    viscosity ratios where set (>= 0), else the particle material's."""
-    e = potential.series_modulus(e_prime, young)
-    ae = area_factor * potential.reference_area(2 * radius, 2 * radius) * e
-    return ae, jnp.where(damping < 0, lam_m, damping), jnp.where(viscosity < 0, zt_m, viscosity)
-
-
 def wall_forces(h, n, dv, radius, ae, alpha, c_coef, eta_coef, mu, *, damping, friction):
     """Force of one boundary on every particle, its elastic energy and the
     dissipative part of the force. ``dv`` is the particle velocity relative to the
@@ -63,7 +55,7 @@ def wall_forces(h, n, dv, radius, ae, alpha, c_coef, eta_coef, mu, *, damping, f
     p_el = -potential.contact_force(2.0 * h_use, radius, alpha, ae)
     energy = 0.5 * potential.contact_energy(2.0 * h_use, radius, alpha, ae)
     active = h < radius
-    k = ae / radius
+    k = stiffness(ae, radius)
     f, f_diss = normal_and_friction(p_el, active, k, dv, n, c_coef, eta_coef, mu,
                                     damping=damping, friction=friction)
     return f, jnp.where(active, energy, 0.0), f_diss

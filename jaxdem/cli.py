@@ -20,6 +20,7 @@ def _run(args) -> int:
     from .config import load_scene
     from .io import total_energy
     from .runner import OutputError, SimulationError, simulate, stored_scene
+    from .timing import line
 
     if args.resume:
         if args.out and Path(args.out) != Path(args.resume):
@@ -59,6 +60,7 @@ def _run(args) -> int:
         print(f"jaxdem: stopped after {args.max_chunks} chunks ({len(res.frames['time'])} frames); "
               f"continue with `jaxdem run --resume {out}`", file=sys.stderr)
         print(f"wrote {out} (incomplete)")
+        print(line(res.timings))
         return 0
     m = res.model
     e = res.energy
@@ -74,6 +76,7 @@ def _run(args) -> int:
             mag = (r["force"] ** 2).sum(-1) ** 0.5
             print(f"boundary {name}: peak reaction {mag.max():.4g} N")
     print(f"wrote {out}")
+    print(line(res.timings))
     return 0
 
 

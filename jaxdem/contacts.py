@@ -21,6 +21,23 @@ import jax
 import jax.numpy as jnp
 
 from . import potential
+from .coefficients import damper, stiffness
+
+
+def relative_position(x0, u, i, j):
+    """x_i - x_j from reference positions and displacements: (x0_i - x0_j) + (u_i - u_j).
+    The first difference is a constant of the pair, so its float rounding does not
+    change from step to step (no round-off heating of stiff bonds)."""
+    return (x0[i] - x0[j]) + (u[i] - u[j])
+
+
+def pair_vectors(x0, u, v, i, j):
+    """(x_i - x_j, v_i - v_j) with the arithmetic of :func:`relative_position`, from one
+    gather per side of the packed (N, 9) block [x0, u, v]; the fracture test and the
+    bond term make the identical gather, which XLA's common-subexpression pass merges."""
+    s = jnp.concatenate([x0, u, v], axis=1)
+    si, sj = s[i], s[j]
+    return (si[:, 0:3] - sj[:, 0:3]) + (si[:, 3:6] - sj[:, 3:6]), si[:, 6:9] - sj[:, 6:9]
 
 
 def dot3(a, b):
@@ -49,14 +66,14 @@ def normal_and_friction(p_el, active, k, dv, n, c_coef, eta_coef, mu, *, damping
     vn = dot3(dv, n)
     if damping:
         with jax.named_scope("pair_damping"):
-            p = p - c_coef * jnp.sqrt(k) * vn
+            p = p - damper(c_coef, k) * vn
     p = jnp.where(active, jnp.maximum(p, 0.0), 0.0)
     f = p[..., None] * n
     if friction:
         with jax.named_scope("friction_eq5"):
             ut = dv - vn[..., None] * n
             ut_abs, moving = safe_norm(ut)
-            eta = eta_coef * jnp.sqrt(k)
+            eta = damper(eta_coef, k)
             coulomb = mu * p / jnp.where(moving, ut_abs, 1.0)
             gain = jnp.where(moving, jnp.minimum(eta, coulomb), 0.0)
             f = f - jnp.where(active, gain, 0.0)[..., None] * ut
@@ -74,7 +91,7 @@ def contact_pairs(dx, dv, rbar, ae, alpha, c_coef, eta_coef, mu, mask, *, dampin
     p_el = -potential.contact_force(r_use, rbar, alpha, ae)
     energy = jnp.where(ok, potential.contact_energy(r_use, rbar, alpha, ae), 0.0)
     active = ok & (r_use < 2.0 * rbar)
-    k = ae / (2.0 * rbar)
+    k = stiffness(ae, 2.0 * rbar)
     f, f_diss = normal_and_friction(p_el, active, k, dv, n, c_coef, eta_coef, mu,
                                     damping=damping, friction=friction)
     return f, energy, f_diss
@@ -100,5 +117,5 @@ def bond_pairs(dx, dv, r_e, rbar, ae, alpha, c_coef, mask, *, damping, soft=None
     if damping:
         with jax.named_scope("pair_damping"):
             vn = dot3(dv, n)
-            fd = jnp.where(ok, -c_coef * jnp.sqrt(ae / r_e) * vn, 0.0)
+            fd = jnp.where(ok, -damper(c_coef, stiffness(ae, r_e)) * vn, 0.0)
     return (fmag + fd)[..., None] * n, energy, fd[..., None] * n

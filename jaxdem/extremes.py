@@ -22,12 +22,9 @@ import math
 
 import numpy as np
 
+from . import coefficients as K
 from .errors import SceneError
 from .potential import BARRIER_LINEAR_FRACTION
-
-
-def _series(e1, e2):
-    return 2.0 * e1 * e2 / (e1 + e2)
 
 
 def barrier_absorption(v_rel, m_eff, R, alpha, ae):
@@ -36,7 +33,7 @@ def barrier_absorption(v_rel, m_eff, R, alpha, ae):
     rbar = R
     delta = alpha * rbar
     s_b = delta
-    k_b = 0.5 * s_b * ae / (2.0 * rbar)
+    k_b = 0.5 * s_b * K.stiffness(ae, 2.0 * rbar)
     s_m = BARRIER_LINEAR_FRACTION * s_b
     phi_m = k_b * (s_b - s_m) ** 2 / s_m
     f_m = k_b * (s_b * s_b - s_m * s_m) / (s_m * s_m)
@@ -73,9 +70,9 @@ def impact_limit(mass, radius, material, velocity, mat_table, walls, alpha) -> d
                 sa, sb = mat == a, mat == b
                 r = float(min(R[sa].min(), R[sb].min()))
                 me = float(min(m[sa].min(), m[sb].min())) / 2.0
-                e = _series(ep[a], ep[b])
-                ae = 0.5 * (ac[a] + ac[b]) * math.pi * (4 * r) ** 2 / 8 * e
-                al = 0.5 * (alpha[a] + alpha[b])
+                ae = K.contact_ae(K.mixed("contact_area_factor", ac[a], ac[b]),
+                                  K.mixed("e_prime", ep[a], ep[b]), r, r)
+                al = K.mixed("penetration_fraction", alpha[a], alpha[b])
                 cases.append((2.0 * vmax, me, r, al, ae))
     for w in walls:
         vw = float(np.linalg.norm(w["velocity"]))
@@ -84,9 +81,8 @@ def impact_limit(mass, radius, material, velocity, mat_table, walls, alpha) -> d
         for a in np.unique(mat):
             sa = mat == a
             r = float(R[sa].min())
-            e = _series(ep[a], w["young"])
             # the wall is the mirror image: a pair of radius R and mass 2m closing at 2v
-            ae = ac[a] * math.pi * (4 * r) ** 2 / 8 * e
+            ae = K.contact_ae(ac[a], K.series_modulus(ep[a], w["young"]), r, r)
             cases.append((2.0 * (vmax + vw), float(m[sa].min()), r, float(alpha[a]), ae))
     for v, me, r, al, ae in cases:
         s, k, cap = barrier_absorption(v, me, r, al, ae)
@@ -109,7 +105,7 @@ def check_scales(scene, radius, mass, body, mat_table, dtype_name: str) -> None:
     R = np.asarray(radius, np.float64)
     m = np.asarray(mass, np.float64)
     e_max = float(np.max(mat_table["e_prime"]))
-    k = math.pi * (4 * R) ** 2 / 8 * e_max / (2 * R)
+    k = K.stiffness(K.contact_ae(1.0, e_max, R, R), 2 * R)
     checks = {"R^3": R ** 3, "m": m, "1/m": 1.0 / m, "k": k, "k/m": k / m}
     for name, q in checks.items():
         bad = np.flatnonzero(~((q > lo) & (q < hi)))

@@ -20,9 +20,9 @@ for about one extra forward pass of compute. Without checkpointing (``checkpoint
 reverse mode stores every step's residuals: O(n). Measured in docs/inverse.md.
 
 Outputs are recorded every ``every`` steps by a function
-``record(params, d, state, aux) -> pytree`` of the state after a step, the step's aux
-(forces at the state before it: reactions, elastic energy) and ``d =
-model.derived(params)``; the recorded value is the mean over the ``every`` steps
+``record(params, d, state, aux) -> pytree`` of the state after a step, the step's
+:class:`~jaxdem.model.StepOutput` ``aux`` (the terms at the state before it:
+``aux.reaction``, ``aux.totals.elastic``, ...) and ``d = model.derived(params)``; the recorded value is the mean over the ``every`` steps
 (``reduce="mean"``, what the runner does for reactions) or the value at the last of
 them (``reduce="last"``). Ready-made records: :func:`reaction`, :func:`draft`,
 :func:`energies`, :func:`positions`, :func:`velocities`, :func:`broken_bonds`; combine
@@ -54,6 +54,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import potential
+from .contacts import dot3, relative_position
 
 Record = Callable[[Any, dict, Any, dict], Any]
 
@@ -208,8 +209,8 @@ def reaction(model, name: str, component: int | None = None) -> Record:
     or one."""
     b = model.boundary_names.index(name)
     if component is None:
-        return lambda p, d, s, aux: aux["reaction"][b]
-    return lambda p, d, s, aux: aux["reaction"][b, component]
+        return lambda p, d, s, aux: aux.reaction[b]
+    return lambda p, d, s, aux: aux.reaction[b, component]
 
 
 def draft(model, name: str = "blade", axis: int = 0, sign: float = -1.0) -> Record:
@@ -245,8 +246,8 @@ def energies(model) -> Record:
     For the exactly balanced frame energies record ``Model.observe`` instead (it costs a
     second force evaluation per recorded step)."""
     def f(p, d, s, aux):
-        return {"kinetic": 0.5 * jnp.sum(d["mass"][:, None] * s.v * s.v),
-                "elastic": aux["elastic"], "dissipated": s.dissipated,
+        return {"kinetic": 0.5 * jnp.sum(d.mass[:, None] * s.v * s.v),
+                "elastic": aux.totals.elastic, "dissipated": s.dissipated,
                 "boundary_work": s.boundary_work, "external_work": s.external_work,
                 "fracture": s.fracture}
     return f
@@ -254,10 +255,9 @@ def energies(model) -> Record:
 
 def bond_strain(model, d, state):
     """eps of every bond at the state's positions (Eq. 3's r-form bar strain)."""
-    b = d["bond"]
-    i, j = b["i"], b["j"]
-    dx = (state.x0[i] - state.x0[j]) + (state.u[i] - state.u[j])
-    return potential.bar_strain(jnp.sqrt(jnp.sum(dx * dx, axis=-1)), b["r_e"])
+    b = d.bond
+    dx = relative_position(state.x0, state.u, b.i, b.j)
+    return potential.bar_strain(jnp.sqrt(dot3(dx, dx)), b.r_e)
 
 
 def broken_bonds(model) -> Record:
@@ -270,8 +270,8 @@ def broken_bonds(model) -> Record:
     def f(p, d, s, aux):
         if not model.features.bonds:
             return jnp.zeros((), s.u.dtype)
-        b = d["bond"]
-        h = potential.softening(bond_strain(model, d, s), b["eps_c"], b["band"])
+        b = d.bond
+        h = potential.softening(bond_strain(model, d, s), b.eps_c, b.band)
         return jnp.sum(jnp.where(s.intact, 1.0 - h, 1.0))
     return f
 

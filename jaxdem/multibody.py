@@ -33,6 +33,8 @@ bonds' index pairs (not along the bond lines):
 """
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -66,7 +68,16 @@ def shape_tensor(dX, i, j, w, n):
     return _outer_sum(dX, dX, w, i, j, n)
 
 
-def setup(dX, i, j, n, vol, shear, radius, group, n_groups):
+class Constants(NamedTuple):
+    """Per-run constants of the term: the reference bond vectors dX = X_i - X_j, det K_p
+    of the full bond set and c_p V_p G_p [J] (:func:`setup`)."""
+
+    dX: Any
+    det0: Any
+    vg: Any
+
+
+def setup(dX, i, j, n, vol, shear, radius, group, n_groups) -> Constants:
     """Per-particle constants: det K_p of the full bond set (the fade and activity
     reference; inf where the bonds do not span 3D) and c_p V_p G_p (``shear`` = g E' per
     particle [Pa]), with c_p = (tr K_p,0 / R_p^2) / max over p's ``group`` (material) of
@@ -83,24 +94,25 @@ def setup(dX, i, j, n, vol, shear, radius, group, n_groups):
     t = tr / radius ** 2
     full = jax.ops.segment_max(t, group, num_segments=n_groups)
     c = t / jnp.where(full[group] > 0, full[group], 1.0)
-    return {"det0": jnp.where(spans, det0, jnp.inf), "vg": c * vol * shear}
+    return Constants(dX=dX, det0=jnp.where(spans, det0, jnp.inf), vg=c * vol * shear)
 
 
-def terms(dx, dX, i, j, w, const, n):
+def terms(dx, i, j, w, const: Constants, n):
     """(pair forces f [B, 3] on i (minus on j), energy per particle W [N]) of the term.
 
-    ``dx``, ``dX``: current and reference bond vectors x_i - x_j; ``w`` in [0, 1] the
-    bond weights (intact flags); ``const`` from :func:`setup`."""
+    ``dx``: current bond vectors x_i - x_j; ``w`` in [0, 1] the bond weights (intact
+    flags); ``const`` from :func:`setup` (its ``dX`` the reference bond vectors)."""
+    dX = const.dX
     K = shape_tensor(dX, i, j, w, n)
-    ratio = det3(K) / const["det0"]
+    ratio = det3(K) / const.det0
     active = ratio > DET_MIN
     eye = jnp.eye(3, dtype=dx.dtype)
     Kinv = jnp.where(active[:, None, None],
-                     adjugate3(K) / jnp.where(active, ratio * const["det0"], 1.0)[:, None, None], 0.0)
+                     adjugate3(K) / jnp.where(active, ratio * const.det0, 1.0)[:, None, None], 0.0)
     F = _outer_sum(dx, dX, w, i, j, n) @ Kinv
     E = 0.5 * (jnp.swapaxes(F, 1, 2) @ F - eye)
     dev = E - jnp.trace(E, axis1=1, axis2=2)[:, None, None] / 3.0 * eye
-    coef = jnp.where(active, const["vg"] * ratio * ratio, 0.0)
+    coef = jnp.where(active, const.vg * ratio * ratio, 0.0)
     W = coef * jnp.sum(dev * dev, axis=(1, 2))
     Q = F @ (2.0 * coef[:, None, None] * dev) @ Kinv          # P K^-1
     f = -w[:, None] * jnp.einsum("bkl,bl->bk", Q[i] + Q[j], dX)

@@ -38,10 +38,12 @@ class ContactList:
     """Neighbour-list functions for one scene: ``allocate`` (host) and ``update``
     (inside jit). Positions are shifted by ``origin`` so that the cell list's box
     [0, box) covers the scene; particles that leave it are still found (jax-md wraps
-    cell indices), only less efficiently."""
+    cell indices), only less efficiently. ``native``: the list is built by the fused
+    kernel (:func:`jaxdem.native.pairs`), the model's choice (:func:`jaxdem.build.build`)."""
 
-    def __init__(self, cutoff: float, skin: float, lo, hi, capacity_multiplier: float = 1.25):
-        self.cutoff, self.skin = float(cutoff), float(skin)
+    def __init__(self, cutoff: float, skin: float, lo, hi, capacity_multiplier: float = 1.25,
+                 native: bool = False):
+        self.cutoff, self.skin, self.native = float(cutoff), float(skin), bool(native)
         self.capacity_multiplier = float(capacity_multiplier)
         # room around the scene for heaps, splashes and fragments: particles that
         # leave the box are still found, but fold onto cells of the far side
@@ -68,7 +70,7 @@ class ContactList:
         (never fewer than found) when that is given."""
         x = jnp.asarray(x)
         n = len(x)
-        if NV.available():
+        if self.native:
             return self._allocate_native(x, extra_capacity, capacity)
         nb = self._fn.allocate(x - jnp.asarray(self.origin, x.dtype), extra_capacity=int(extra_capacity))
         idx = canonical(nb.idx, n)
@@ -123,7 +125,7 @@ class ContactList:
         canonical order, the overflow flag set when its pairs do not fit. On the CPU
         the fused kernel (:func:`jaxdem.native.pairs`: a counting sort into cells, the
         27 neighbour cells of each particle) builds it; elsewhere jax-md's cell list."""
-        if NV.available():
+        if self.native:
             cap = nb.idx.shape[1]
             idx, count = NV.pairs(y, self.cutoff + self.skin, cap)
             err = nb.error.update(partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW, count > cap)

@@ -154,13 +154,3 @@ def contact_force(r, rbar, alpha, ae):
     r_e = 2.0 * rbar
     el = jnp.where(r < r_e, ae * bar_strain(r, r_e), 0.0)
     return el + barrier_force(r, r_e, rbar, alpha, ae)
-
-
-def series_modulus(e1, e2):
-    """Modulus of a pair of two materials: the series value 2 E1 E2 / (E1 + E2)."""
-    return 2.0 * e1 * e2 / (e1 + e2)
-
-
-def reference_area(d_i, d_j):
-    """Reference bar cross-section A0_ij = pi (d_i + d_j)^2 / 8 (text after Eq. 4)."""
-    return jnp.pi * (d_i + d_j) ** 2 / 8.0

@@ -21,12 +21,15 @@ import jax
 import jax.numpy as jnp
 
 from . import __version__
+from .cache import use_compilation_cache
 from .checks import check_memory
 from .config import scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
 from .io import ENERGY_KEYS, FRAME_KEYS, ResultWriter, read_checkpoint
-from .model import Model, State, build
+from .build import build
+from .model import Model, State
 from .scene import Scene
+from .timing import PhaseClock
 
 
 class SimulationError(RuntimeError):
@@ -72,6 +75,7 @@ class Result(RunRecord):
     reallocations: int = 0
     complete: bool = True
     resumed_from: int = 0
+    timings: dict | None = None   # jaxdem.timing.PhaseClock.summary: time_build, ..., step_rate
 
 
 def frame_count(run) -> tuple[int, float]:
@@ -141,6 +145,8 @@ def simulate(scene: Scene, out: str | Path | None = None, *, precision: str | No
     and the first bad particle; a failed write raises :class:`OutputError`. Both keep
     every good frame.
     """
+    use_compilation_cache()   # JAX's persistent cache, once per process (jaxdem.cache)
+    clock = PhaseClock()
     if precision is not None:
         scene = dataclasses.replace(scene, run=dataclasses.replace(scene.run, precision=precision))
     scene.validate()
@@ -154,6 +160,12 @@ def simulate(scene: Scene, out: str | Path | None = None, *, precision: str | No
         raise SceneError("resume", True, "a result file to resume (out)")
     with jax.enable_x64(scene.run.precision == "float64"):
         model = build(scene)
+        clock.lap("build")
+        if params is not None and float(params.dt) != model.dt:
+            # model.dt sets the step count and the times of frames and reactions
+            raise SceneError("params.dt", float(params.dt),
+                             f"the scene's time step {model.dt!r} s (the step count and every "
+                             "recorded time follow it): set run.dt in the scene instead")
         plan = _plan(model)
         if plan["n_steps"] > MAX_STEPS:
             raise SceneError("run.t_end", scene.run.t_end,
@@ -162,7 +174,7 @@ def simulate(scene: Scene, out: str | Path | None = None, *, precision: str | No
         check_memory(scene, n_frames=plan["n_blocks"] + 1,
                      frames_per_chunk=min(plan["per_chunk"], plan["n_blocks"]))
         return _simulate(model, out, progress, params, max_reallocations, neighbor_capacity,
-                         resume, max_chunks)
+                         resume, max_chunks, clock)
 
 
 def resume(path, **kw) -> Result:
@@ -327,8 +339,9 @@ def _nonfinite_error(model, where, frames_kept, out, fallback_step, frame_step=N
 
 
 def _simulate(model: Model, out, progress, params, max_reallocations, capacity, resume=False,
-              max_chunks=None) -> Result:
+              max_chunks=None, clock=None) -> Result:
     t0 = time.perf_counter()
+    clock = clock or PhaseClock()
     plan = _plan(model)
     params = model.params() if params is None else params
     out = Path(out) if out is not None else None
@@ -380,8 +393,10 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                 break
             k = min(plan["per_chunk"], plan["n_blocks"] - done)
             tc = time.perf_counter()
+            clock.lap()
             new_state, frames, reac = chunk_fn(params, state, k, plan["spf"], plan["spr"])
             blown = bool(_nonfinite(new_state.x, new_state.v).any())
+            clock.lap("stepping")   # the chunk's compilation goes to "compile"
             # a state gone non-finite overflows the list too: redo once with more room,
             # then report the non-finite state rather than grow the list for ever
             if (model.features.contacts and bool(new_state.nbrs.did_buffer_overflow)
@@ -428,6 +443,7 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                 meta.update(blocks_done=done, reallocations=reallocs, n_frames=n_fr, n_reactions=n_re,
                             spf=plan["spf"], spr=plan["spr"], n_blocks=plan["n_blocks"])
                 _guard(writer, n_fr, lambda: writer.write_checkpoint(arrays, meta))
+            clock.lap("output", particle_steps=k * plan["spf"] * model.n)
             if bar is not None:
                 bar.update(k * plan["spf"])
         if done >= plan["n_blocks"]:
@@ -435,8 +451,10 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
             nb = len(model.boundary_names)
             _store(writer, frames_all, reac_all, reac_t_all, last, np.zeros((0, nb, 3)), np.zeros(0))
             complete = True
+            clock.lap("output")
         finished = True
     finally:
+        timings = clock.summary()
         if bar is not None:
             bar.close()
         if writer is not None and getattr(writer, "failed", False):
@@ -444,7 +462,7 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
         elif writer is not None:
             try:
                 writer.close(wall_time=time.perf_counter() - t0, reallocations=reallocs,
-                             complete=complete)
+                             complete=complete, **timings)
             except (OSError, RuntimeError):
                 if finished:   # the file failed only now: report it (else the first error stands)
                     raise OutputError(f"cannot finish writing {out}; its frames and checkpoint "
@@ -457,7 +475,8 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
     return Result(model=model, frames=frames, reactions=reactions, state=state,
                   path=out, n_steps=plan["n_steps"],
                   wall_time=time.perf_counter() - t0, first_chunk_time=first_chunk,
-                  reallocations=reallocs, complete=complete, resumed_from=resumed_from)
+                  reallocations=reallocs, complete=complete, resumed_from=resumed_from,
+                  timings=timings)
 
 
 def _open_writer(out: Path, make):
@@ -530,6 +549,6 @@ def _attrs(model: Model) -> dict:
 
 def _particles(model: Model, params) -> dict:
     d = model.derived(params)
-    return {"radius": model.a["radius"], "mass": np.asarray(d["mass"]),
+    return {"radius": model.a["radius"], "mass": np.asarray(d.mass),
             "material": model.a["material"], "body": model.a["body"],
             "initial_position": model.a["position"], "source_index": model.a["source_index"]}

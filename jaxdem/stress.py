@@ -24,11 +24,11 @@ def particle_stress(model, params, state, d=None):
     d = model.derived(params, state) if d is None else d
     nbrs = model.contact_list.update(state.x, state.nbrs) if model.features.contacts else None
     _, aux = model.forces(params, d, state.x0, state.v, state.t, state.intact, nbrs, stress=True, u=state.u)
-    return aux["virial"] / d["volume"][:, None, None]
+    return aux.virial / d.volume[:, None, None]
 
 
 def mean_stress(model, params, state, d=None):
     """Volume-weighted mean of sigma_i over all particles: sum_i W_i / sum_i V_i [Pa]."""
     d = model.derived(params, state) if d is None else d
     sig = particle_stress(model, params, state, d)
-    return jnp.einsum("nij,n->ij", sig, d["volume"]) / jnp.sum(d["volume"])
+    return jnp.einsum("nij,n->ij", sig, d.volume) / jnp.sum(d.volume)

@@ -62,10 +62,13 @@ import jax.numpy as jnp
 from jax import lax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from .cache import use_compilation_cache
 from .config import apply_override, scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
 from .io import ENERGY_KEYS, FORMAT_VERSION, FRAME_KEYS
-from .model import Features, Model, build
+from .build import Features, build, model_of
+from .coefficients import MATERIAL_PARAMS
+from .model import Model
 from .neighbors import ContactList
 from .runner import RunRecord, SimulationError, _check_out, _plan, frame_count
 from .runner import _attrs as _run_attrs
@@ -73,10 +76,7 @@ from .scene import Scene
 
 #: fields that may vary within a sweep, by group of the scene
 SWEEPABLE = {
-    "materials": ("density", "young", "bar_modulus", "area_factor", "area_exponent",
-                  "multibody_shear", "damage_band", "contact_area_factor", "tensile_strength", "damping_ratio", "friction",
-                  "friction_viscosity_ratio", "penetration_fraction", "tangential_stiffness",
-                  "rolling_friction", "rolling_stiffness"),
+    "materials": tuple(p.key for p in MATERIAL_PARAMS),
     "bodies": ("velocity",),
     "boundaries": ("young", "friction", "damping_ratio", "friction_viscosity_ratio", "velocity",
                    "motion_start", "motion_end"),
@@ -252,7 +252,7 @@ def batch_model(models: list[Model], keys, combos) -> Model:
     m0 = models[0]
     cl = BatchContactList(m0.contact_list) if f0.contacts else None
     info = min((m.dt_info for m in models), key=lambda i: i["limit"])
-    return Model(m0.scene, m0.a, feats, cl, info, dt)
+    return model_of(m0.scene, m0.a, feats, cl, info, dt, m0.native)
 
 
 # ------------------------------------------------------------------ host <-> device
@@ -422,6 +422,7 @@ def sweep(scene: Scene, grid, out: str | Path | None = None, *, precision: str |
     HDF5 file (process 0). ``neighbor_capacity`` sets the initial room of the
     contact lists (as in :func:`jaxdem.simulate`); ``overwrite=False`` refuses an
     existing ``out``."""
+    use_compilation_cache()   # JAX's persistent cache, once per process (jaxdem.cache)
     if precision is not None:
         scene = dataclasses.replace(scene, run=dataclasses.replace(scene.run, precision=precision))
     scene.validate()
@@ -492,7 +493,7 @@ def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_real
     state = start(nbrs_h)
     writer = None
     lead = jax.process_index() == 0
-    masses = np.stack([np.asarray(m.derived(p)["mass"]) for m, p in zip(models, params)])
+    masses = np.stack([np.asarray(m.derived(p).mass) for m, p in zip(models, params)])
     if out is not None and lead:
         writer = SweepWriter(out, attrs=_attrs(model, models), names=keys, values=combos,
                              scenes=[scene_to_toml(s) for s in scenes],
@@ -529,7 +530,7 @@ def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_real
                     print(f"jaxdem: contact list overflow in the chunk from step {done * plan['spf']}: "
                           f"room {saved.idx.shape[-1]} -> {grown.idx.shape[-1]} pairs; redoing the chunk",
                           file=sys.stderr)
-                if model._slot_arrays(state):   # the springs follow their particle pairs
+                if model.features.slots:   # the springs follow their particle pairs
                     state = _to_device(jax.vmap(model.with_neighbors)(_to_host(state), grown), sharding)
                 else:
                     state = dataclasses.replace(state, nbrs=_to_device(grown, sharding))

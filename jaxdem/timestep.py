@@ -24,9 +24,36 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import coefficients as K
 
-def series(e1, e2):
-    return 2.0 * e1 * e2 / (e1 + e2)
+
+def bond_stiffness(radius, material, pairs, r_e, mat_table):
+    """k = A E' / r_e of every bond, the stiffness of the bond term
+    (:func:`jaxdem.coefficients.bond_ae`)."""
+    R, mat = radius, material
+    i, j = pairs[:, 0], pairs[:, 1]
+    mix = lambda name: K.mixed(name, mat_table[name][mat[i]], mat_table[name][mat[j]])
+    ae = K.bond_ae(mix("area_factor"), mix("area_exponent"), r_e, R[i], R[j], mix("e_prime"))
+    return K.stiffness(ae, r_e)
+
+
+def contact_stiffness(radius, material, mat_table):
+    """[N, M]: k = a_c A0 E' / 2R of a contact of each particle with a partner of its own
+    radius and of material b, with the pair's mixed a_c and E' (the contact term's
+    :func:`jaxdem.coefficients.contact_ae`); the estimate takes the stiffest."""
+    R, mat = radius, material
+    tab = lambda name: K.pair_table(name, mat_table[name])[mat]    # [N, M]
+    ae = K.contact_ae(tab("contact_area_factor"), tab("e_prime"), R[:, None], R[:, None])
+    return K.stiffness(ae, 2 * R[:, None])
+
+
+def wall_stiffness(radius, material, mat_table, young):
+    """k = a_c A0 E' / R of every particle at a boundary of modulus ``young`` (the mirror
+    pair of :func:`jaxdem.coefficients.wall_coefficients`)."""
+    mat = material
+    ae = K.contact_ae(mat_table["contact_area_factor"][mat], K.series_modulus(mat_table["e_prime"][mat], young),
+                      radius, radius)
+    return K.stiffness(ae, radius)
 
 
 def multibody_lambda(mass, pairs, dX, vg):
@@ -69,27 +96,22 @@ def stable_dt(mass, radius, material, pairs, r_e, mat_table, walls, *,
     """Critical time step [s] of a scene and what limits it.
 
     ``mat_table`` holds per-material arrays (e_prime, area_factor,
-    contact_area_factor, damping_ratio, friction, viscosity_ratio); ``walls`` is a
+    contact_area_factor, damping_ratio, friction, friction_viscosity_ratio); ``walls`` is a
     list of dicts with young, damping_ratio, viscosity_ratio, friction (None: the
     material's value); ``extra_lambda`` adds rows of further terms
     (:func:`multibody_lambda`); ``contact_factor`` (elastic, viscous) scales the
-    contact and wall rows for the granular terms (jaxdem.model._contact_factor).
+    contact and wall rows for the granular terms (jaxdem.build.contact_factor).
     """
     m = np.asarray(mass, np.float64)
     R = np.asarray(radius, np.float64)
     mat = np.asarray(material)
-    ep = np.asarray(mat_table["e_prime"], np.float64)
     n = len(m)
     lam = np.zeros(n) if extra_lambda is None else np.asarray(extra_lambda, np.float64).copy()
     zeta = float(np.max(mat_table["damping_ratio"]))
     visc = np.zeros(n)
     if len(pairs):
         i, j = pairs[:, 0], pairs[:, 1]
-        a = np.minimum(mat_table["area_factor"][mat[i]], mat_table["area_factor"][mat[j]])
-        if "area_exponent" in mat_table:   # the bond-area shape of model.derived
-            p = 0.5 * (mat_table["area_exponent"][mat[i]] + mat_table["area_exponent"][mat[j]])
-            a = a * (r_e / (R[i] + R[j])) ** p
-        k = a * np.pi * (2 * R[i] + 2 * R[j]) ** 2 / 8 * series(ep[mat[i]], ep[mat[j]]) / r_e
+        k = bond_stiffness(R, mat, pairs, r_e, mat_table)
         g = 1.0 / np.sqrt(m[i] * m[j])
         np.add.at(lam, i, k * (1 / m[i] + g))
         np.add.at(lam, j, k * (1 / m[j] + g))
@@ -97,24 +119,22 @@ def stable_dt(mass, radius, material, pairs, r_e, mat_table, walls, *,
         nb = np.bincount(np.concatenate([i[touching], j[touching]]), minlength=n)
     else:
         nb = np.zeros(n, int)
-    ac = np.asarray(mat_table["contact_area_factor"], np.float64)
-    area = np.pi * (4 * R) ** 2 / 8  # A0 of a pair of equal spheres
+    zt_m = mat_table["friction_viscosity_ratio"][mat]
     if contacts and n > 1:
-        emax = np.max(series(ep[mat][:, None], ep[None, :]), axis=1)
-        kc = np.max(ac) * area * emax / (2 * R)
+        kc = np.max(contact_stiffness(R, mat, mat_table), axis=1)
         z = np.maximum(contact_coordination - nb, 0)
         lam += z * kc * 2 / m * contact_factor[0]
         fric = mat_table["friction"][mat] > 0
-        eta = 2 * mat_table["viscosity_ratio"][mat] * np.sqrt(0.5 * m * kc)
+        eta = K.dashpot(zt_m, 0.5 * m, kc)
         visc += np.where(fric, z * eta * 2 / m * contact_factor[1], 0.0)
     wall_lam, wall_visc = [], []
     for w in walls:
-        kw = ac[mat] * area * series(ep[mat], w["young"]) / R
+        kw = wall_stiffness(R, mat, mat_table, w["young"])
         wall_lam.append(kw / m * contact_factor[0])
         if w["damping_ratio"] is not None:
             zeta = max(zeta, w["damping_ratio"])
-        zt = mat_table["viscosity_ratio"][mat] if w["viscosity_ratio"] is None else w["viscosity_ratio"]
-        wall_visc.append(2 * zt * np.sqrt(m * kw) / m * contact_factor[1] if w["friction"] > 0 else np.zeros(n))
+        zt = zt_m if w["viscosity_ratio"] is None else w["viscosity_ratio"]
+        wall_visc.append(K.dashpot(zt, m, kw) / m * contact_factor[1] if w["friction"] > 0 else np.zeros(n))
     if walls:  # a sphere touches at most three mutually orthogonal walls at once
         lam += np.sort(np.stack(wall_lam), axis=0)[-3:].sum(axis=0)
         visc += np.sort(np.stack(wall_visc), axis=0)[-3:].sum(axis=0)

@@ -10,6 +10,7 @@ import pytest
 from scipy.optimize import brentq
 
 import jaxdem as jd
+from jaxdem import coefficients as K
 from jaxdem import potential as P
 from conftest import run_frames
 
@@ -18,7 +19,7 @@ R, RHO, E, EW, G = 0.01, 2500.0, 1.0e7, 1.0e8, 9.81
 
 def resting_scene(mu=0.0, zeta=0.3, vx=0.0, zt=0.1):
     m = RHO * np.pi * (2 * R) ** 3 / 6
-    ae = np.pi * (4 * R) ** 2 / 8 * P.series_modulus(E, EW)
+    ae = np.pi * (4 * R) ** 2 / 8 * K.series_modulus(E, EW)
     # equilibrium height: wall force of the contact law = m g (solved with brentq)
     h = brentq(lambda h: -float(P.contact_force(2 * h, R, 0.25, ae)) - m * G, 0.9 * R, R)
     mat = jd.Material("grain", density=RHO, young=E, damping_ratio=zeta, friction=mu,

@@ -140,8 +140,8 @@ def test_model_bond_stiffness_uses_area_exponent(x64):
         body = jd.Body("b", "m", lattice="cubic", lo=(0, 0, 0), hi=(0.06, 0.06, 0.06), radius=0.01)
         return jd.Scene([mat], [body], run=jd.Run(precision="float64"))
     m0, m1 = jd.build(scene(0.0)), jd.build(scene(-2.0))
-    ae0 = np.asarray(m0.derived(m0.params())["bond"]["ae"])
-    ae1 = np.asarray(m1.derived(m1.params())["bond"]["ae"])
+    ae0 = np.asarray(m0.derived(m0.params()).bond.ae)
+    ae1 = np.asarray(m1.derived(m1.params()).bond.ae)
     A0 = np.pi * 0.04 ** 2 / 8
     assert np.array_equal(ae0, np.full_like(ae0, 0.4 * A0 * 1e9))  # p = 0: the paper's A = a A0
     np.testing.assert_allclose(ae1, 0.4 * A0 * 1e9 * (m1.a["r_e"] / 0.02) ** -2.0, rtol=1e-14)

@@ -9,6 +9,7 @@ import pytest
 import jax.numpy as jnp
 
 import jaxdem as jd
+from jaxdem import coefficients as K
 from jaxdem import potential as P
 from conftest import run_frames
 
@@ -61,7 +62,7 @@ def test_broken_pair_resists_compression_as_a_contact(x64):
     p = model.params()
     d = model.derived(p)
     st = model.init_state(p)
-    ae_c = P.reference_area(D, D) * 1e8         # contact_area_factor 1, E' = E
+    ae_c = K.reference_area(D, D) * 1e8         # contact_area_factor 1, E' = E
     for gap, sign in ((0.95, 1), (1.05, 0)):
         x = np.array(model.a["position"])
         x[1:, 0] += (gap - 1) * D                # move particles 1.. to distance gap*d from 0

@@ -6,6 +6,7 @@ Born tensor of a Bravais lattice, leapfrog energy conservation (also through bon
 fracture), the autodiff Hessian (stability limit), and the finite-specimen virtual
 test against the periodic tensor. All float64 (x64 fixture)."""
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -39,7 +40,7 @@ def test_forces_are_minus_gradient_and_objective(x64):
 
     def energy(u):
         return model.forces(p, d, jnp.asarray(x0), jnp.zeros_like(st.x), 0.0, st.intact, st.nbrs,
-                            u=u)[1]["elastic"]
+                            u=u)[1].elastic
 
     u = jnp.asarray(rng.normal(size=x0.shape) * 2e-4)
     F = model.forces(p, d, jnp.asarray(x0), jnp.zeros_like(st.x), 0.0, st.intact, st.nbrs, u=u)[0]
@@ -56,7 +57,7 @@ def test_forces_are_minus_gradient_and_objective(x64):
     c = x0.mean(0)
     ur = jnp.asarray((x0 - c) @ Rm.T + c - x0)
     Fr, aux = model.forces(p, d, jnp.asarray(x0), jnp.zeros_like(st.x), 0.0, st.intact, st.nbrs, u=ur)
-    assert abs(float(aux["multibody_energy"])) < 1e-18 * float(energy(u)) + 1e-20
+    assert abs(float(aux.multibody_energy)) < 1e-18 * float(energy(u)) + 1e-20
     assert float(jnp.max(jnp.abs(Fr))) < 1e-8 * scale
 
 
@@ -92,7 +93,7 @@ def test_energy_conserved_with_multibody(x64):
 
 def test_fracture_booking_balances_the_multibody_energy(x64):
     # a block torn apart by an initial stretching velocity: bonds break and the multibody
-    # energy of their particles jumps; the booking of Model._released_multibody keeps
+    # energy of their particles jumps; the booking of jaxdem.fracture.released_multibody keeps
     # total_energy (io.total_energy) constant. Without it the error is the jump itself.
     sc = block(g=0.5, ft=3e6)
     model = jd.build(sc)
@@ -120,10 +121,10 @@ def test_stable_dt_bound_holds_with_multibody(x64, g=0.5):
 
     def energy(xf):
         return model.forces(p, d, xf.reshape(-1, 3), jnp.zeros_like(st.x), 0.0, st.intact,
-                            st.nbrs)[1]["elastic"]
+                            st.nbrs)[1].elastic
 
     K = np.asarray(jax.hessian(energy)(st.x.reshape(-1)))
-    mi = np.repeat(1 / np.sqrt(np.asarray(d["mass"])), 3)
+    mi = np.repeat(1 / np.sqrt(np.asarray(d.mass)), 3)
     exact = 2 / np.sqrt(np.linalg.eigvalsh(mi[:, None] * K * mi[None, :]).max())
     est = model.dt_info["limit"]
     assert 0.3 * exact <= est <= exact
@@ -136,7 +137,8 @@ def test_multibody_compiled_only_when_on(x64):
         p = model.params()
         st = model.init_state(p)
         low = jax.jit(lambda p, s: model.run(p, s, 2)).lower(p, st).as_text(debug_info=True)
-        assert ("/multibody/" in low) is present
+        # the scope opens a location name ("multibody/...") or nests in one (".../multibody/...")
+        assert bool(re.search(r'[/"]multibody/', low)) is present
         assert model.features.multibody is present
 
 

@@ -1,15 +1,19 @@
-"""The fused CPU pair kernels (jaxdem.native) against their pure-JAX reference.
+"""The fused CPU kernels' terms (jaxdem.terms.*_kernel) against the pure-JAX terms.
 
-Reference: the same pair laws in pure JAX (jaxdem.contacts, jaxdem.potential,
-jaxdem.boundaries), the path autodiff and accelerators use. The two differ only by
+Reference: the pure-JAX terms the step sums without the kernels (jaxdem.terms.bonds,
+contacts, walls: the laws of jaxdem.contacts, jaxdem.potential, jaxdem.boundaries),
+the path autodiff and accelerators use; the kernel terms take their derivatives from
+them. The two differ only by
 rounding: the kernel multiplies by 1/r_e where the reference divides, and sums the
 forces in the same pair order (its energies and reactions in double). In float64 1e-12
 of the largest force leaves room for that (the observed differences are ~1e-15); the
 float32 tolerances, CONTACT_TOL32 and WALL_TOL32, say why below. Whole runs are compared over a few hundred steps, where
 rounding differences grow but stay far below 1e-9 m.
 """
+import collections
 import dataclasses
 import functools
+import types
 import itertools
 import operator
 
@@ -22,6 +26,8 @@ import jax.numpy as jnp
 
 import jaxdem as jd
 from jaxdem import native as NV
+from jaxdem import terms as T
+from jaxdem.derive import BondData, Derived, PairCoefficients
 
 pytestmark = pytest.mark.skipif(not NV.available(), reason="no C++ compiler: pure-JAX path only")
 
@@ -34,6 +40,118 @@ CONTACT_TOL32 = 1e-5
 # boundary's point, ~1e-4 of its force where the two round differently (observed 5e-5
 # against the reference run op by op, 2e-7 against the jitted one).
 WALL_TOL32 = 3e-4
+
+
+# ------------------------------------------------------------------------------
+# The terms called on raw arrays: the kernel term and the pure-JAX term of the same
+# law, each given the same Inputs (the model a stand-in with the flags' features).
+def _model(n, **features):
+    ft = dict(pair_damping=False, pair_friction=False, exclusive=False, granular_terms=False,
+              damage_band=False, rotations=False)
+    ft.update(features)
+    return types.SimpleNamespace(n=n, uniform=None, features=types.SimpleNamespace(**ft), native=True)
+
+
+def _derived(radius, mass, material, **kw):
+    return Derived(mass=mass, inv_mass=None, radius=radius, material=material, volume=None,
+                   pair=kw.pop("pair", None), f_load=None, f_ext=None, **kw)
+
+
+_Nbrs = collections.namedtuple("_Nbrs", "idx")   # the contact list's pairs (2, capacity)
+
+
+def _contacts_inputs(flags, x0, u, v, idx, radius, mass, material, tables, slot, intact):
+    nm = int(round(tables.shape[1] ** 0.5))
+    pair = PairCoefficients(*(tables[k].reshape(nm, nm) for k in range(6)))
+    model = _model(radius.shape[0], pair_damping=bool(flags & NV.DAMPING),
+                   pair_friction=bool(flags & NV.FRICTION), exclusive=bool(flags & NV.EXCLUSIVE))
+    nbrs = _Nbrs(idx)
+    inp = T.Inputs(params=None, d=_derived(radius, mass, material, pair=pair), x0=x0, u=u, v=v, t=0.0,
+                   intact=intact.astype(bool), nbrs=nbrs, slot_bond=slot)
+    return model, inp
+
+
+def _triple(c, x0):
+    return c.force, jnp.zeros_like(x0) if c.dissipative is None else c.dissipative, c.elastic
+
+
+def kernel_contacts(flags, *args):
+    """(force, dissipative part, energy) of terms.contacts_kernel."""
+    return _triple(T.contacts_kernel(*_contacts_inputs(flags, *args)), args[0])
+
+
+def jax_contacts(flags, *args):
+    """(force, dissipative part, energy) of terms.contacts."""
+    return _triple(T.contacts(*_contacts_inputs(flags, *args)), args[0])
+
+
+def _bonds_inputs(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, eps_c, kd, d0):
+    model = _model(x0.shape[0], pair_damping=bool(flags & NV.DAMPING))
+    bond = BondData(pairs=None, i=i, j=j, r_e=r_e, rbar=rbar, ae=ae, alpha=alpha, c=c, eps_c=eps_c,
+                    band=None, kd=kd, d0=d0 if d0.shape[-1] else None)
+    inp = T.Inputs(params=None, d=_derived(None, None, None, bond=bond), x0=x0, u=u, v=v, t=0.0, intact=w,
+                   nbrs=None, fracture_test=bool(flags & NV.FRACTURE))
+    return model, inp
+
+
+def kernel_bonds(flags, *args):
+    """(force, dissipative part, energy, status after the fracture test, bonds it
+    broke) of terms.bonds_kernel."""
+    c = T.bonds_kernel(*_bonds_inputs(flags, *args))
+    w = args[10]
+    broken = jnp.sum(w & ~c.intact, dtype=jnp.int32) if c.n_broken is None else c.n_broken
+    return (*_triple(c, args[0]), c.intact, broken)
+
+
+def jax_bonds(flags, *args):
+    """The same by the pure-JAX path, terms.bonds_tested (the step's fracture test, then
+    terms.bonds)."""
+    c = T.bonds_tested(*_bonds_inputs(flags, *args))
+    broken = jnp.sum(args[10] & ~c.intact, dtype=jnp.int32) if c.n_broken is None else c.n_broken
+    return (*_triple(c, args[0]), c.intact, broken)
+
+
+#: the walls' inputs are taken at this time, with every boundary moving from t = 0 on:
+#: its shift is its velocity times WALL_T
+WALL_T = 0.01
+
+
+_WallParams = collections.namedtuple("_WallParams", (
+    "e_prime contact_area_factor penetration_fraction damping_ratio friction_viscosity_ratio wall_origin "
+    "wall_shape wall_velocity wall_young wall_damping wall_viscosity wall_friction wall_motion"))
+
+
+def _walls_inputs(cfg, x0, u, v, radius, mass, material, mp, wp):
+    B = len(cfg)
+    params = _WallParams(
+        e_prime=mp[0], contact_area_factor=mp[1], penetration_fraction=mp[2], damping_ratio=mp[3],
+        friction_viscosity_ratio=mp[4], wall_origin=wp[:, 0:3], wall_shape=wp[:, 6:9],
+        wall_velocity=wp[:, 9:12], wall_young=wp[:, 12], wall_damping=wp[:, 13],
+        wall_viscosity=wp[:, 14], wall_friction=wp[:, 15],
+        wall_motion=jnp.stack([jnp.zeros(B, wp.dtype), jnp.full(B, jnp.inf, wp.dtype)], 1))
+    model = _model(x0.shape[0], wall_damping=tuple(d for _, d, _ in cfg),
+                   wall_friction=tuple(f for _, _, f in cfg))
+    model.boundary_kinds = tuple(k for k, _, _ in cfg)
+    model.boundary_names = tuple(f"b{k}" for k in range(B))
+    inp = T.Inputs(params=params, d=_derived(radius, mass, material), x0=x0, u=u, v=v,
+                   t=jnp.asarray(WALL_T, x0.dtype), intact=None, nbrs=None)
+    return model, inp
+
+
+def _walls_out(c):
+    return c.force, c.dissipative, c.reactions, jnp.stack([c.elastic, c.boundary_power,
+                                                           c.boundary_dissipation])
+
+
+def kernel_walls(cfg, *args):
+    """(force, dissipative part, reactions (B, 3), (energy, sum f . V_b, sum f_d . V_b))
+    of terms.walls_kernel."""
+    return _walls_out(T.walls_kernel(*_walls_inputs(cfg, *args)))
+
+
+def jax_walls(cfg, *args):
+    """The same by terms.walls."""
+    return _walls_out(T.walls(*_walls_inputs(cfg, *args)))
 
 
 @pytest.fixture(params=["float32", "float64"])
@@ -98,14 +216,14 @@ CONTACT_FLAG_SETS = [functools.reduce(operator.or_, c, NV.ContactFlag(0))
 @pytest.mark.parametrize("flags", CONTACT_FLAG_SETS, ids=lambda f: "+".join(m.name for m in f) or "none")
 def test_contact_kernel_equals_reference(dtype, flags):
     """Contacts of Eqs. 3-5 and 10 (compression, barrier, dashpot, Eq. 5 friction,
-    bond-masked slots, padding) by the kernel against NV.contacts_reference, for every
+    bond-masked slots, padding) by the kernel against jax_contacts, for every
     subset of ContactFlag and both precisions: force, dissipative part and energy, to
     1e-12 (float64) or CONTACT_TOL32 (float32) of the largest force. Each flag of the
     set changes the reference's force by more than 1e-3 of the largest here (observed
     8e-3 at least), so a kernel that ignored it would fail."""
     args = _contact_inputs(*_cloud(), dtype=dtype)
-    ref_of = jax.jit(NV.contacts_reference, static_argnums=0)
-    got = jax.jit(NV.contacts, static_argnums=0)(flags, *args)
+    ref_of = jax.jit(jax_contacts, static_argnums=0)
+    got = jax.jit(kernel_contacts, static_argnums=0)(flags, *args)
     ref = ref_of(flags, *args)
     assert got[0].dtype == dtype and ref[0].dtype == dtype
     tol = _tol(dtype, CONTACT_TOL32)
@@ -141,12 +259,12 @@ def test_bond_kernel_equals_reference(x64):
     v = jnp.asarray(rng.normal(0, 0.1, (n, 3)))
     x0 = jnp.asarray(x)
     d0 = jnp.transpose(x0[i] - x0[j])
-    kd = NV.bond_constants(r_e, ae, c)
+    kd = c * jnp.sqrt(ae / r_e)   # the kernel's dashpot coefficient (Derived's kd)
     for flags in (0, NV.DAMPING, NV.DAMPING | NV.FRACTURE):
         for dd in (d0, jnp.zeros((3, 0))):
             args = (x0, u, v, i, j, r_e, 0.01 * one, ae, 0.25 * one, c, w, 0.05 * one, kd, dd)
-            got = jax.jit(NV.bonds, static_argnums=0)(flags, *args)
-            ref = jax.jit(NV.bonds_reference, static_argnums=0)(flags, *args)
+            got = jax.jit(kernel_bonds, static_argnums=0)(flags, *args)
+            ref = jax.jit(jax_bonds, static_argnums=0)(flags, *args)
             for a, b in zip(got[:3], ref[:3]):
                 _close(a, b)
             np.testing.assert_array_equal(got[3], ref[3])   # status after the test
@@ -184,7 +302,8 @@ def _wall_inputs(dtype, seed=3):
         mat = rng.integers(0, 3, k)
         return mat, np.array([0.008, 0.01, 0.012])[mat] * rng.uniform(0.97, 1.03, k)
 
-    shift = rng.normal(0, 3e-3, (8, 3))
+    wall_v = rng.normal(0, 0.3, (8, 3))   # the boundaries' velocities
+    shift = wall_v * WALL_T               # and their displacement at t = WALL_T
     for b, (point, normal) in enumerate(WALL_PLANES):
         nrm = np.asarray(normal) / np.linalg.norm(normal)
         t1 = np.cross(nrm, [0.3, 0.5, 0.7])
@@ -235,8 +354,8 @@ def _wall_inputs(dtype, seed=3):
     for b, (point, shape) in enumerate(WALL_PLANES + WALL_BOXES):
         shape = np.asarray(shape, float)
         wp[b, 0:3], wp[b, 3:6] = point, shift[b]
-        wp[b, 6:9] = shape / np.linalg.norm(shape) if b < 4 else shape   # as Model._native_walls
-        wp[b, 9:12] = rng.normal(0, 0.3, 3)                              # the boundary's velocity
+        wp[b, 6:9] = shape / np.linalg.norm(shape) if b < 4 else shape   # as terms.walls_kernel
+        wp[b, 9:12] = wall_v[b]                                          # the boundary's velocity
         # young, damping and viscosity ratios (< 0: the material's), friction
         wp[b, 12:16] = [(1e8, 2e8, 5e7, 1e9)[b % 4], (-1.0, 0.35)[b % 2], (0.2, -1.0)[b % 2],
                         (0.3, 0.5, 0.2, 0.4)[b % 4]]
@@ -285,16 +404,16 @@ def _check_walls(got, ref, dtype, cfg, wp):
 @pytest.mark.parametrize("kind,damping,friction", WALL_CONFIGS)
 def test_walls_kernel_equals_reference(dtype, kind, damping, friction):
     """One rigid boundary of each per-boundary config (plane or box, dashpot on or off,
-    Eq. 5 friction on or off), moving and shifted, by the kernel (NV.walls) against
-    NV.walls_reference in both precisions: force, dissipative part, reaction and
+    Eq. 5 friction on or off), moving and shifted, by the kernel term against
+    jax_walls in both precisions: force, dissipative part, reaction and
     (energy, sum f . V_b, sum f_d . V_b), tolerances of _check_walls. Each of the
     config's terms changes some particle's force in the reference by more than 10
     WALL_TOL32 of it here (observed 1e-2 at least), so a kernel that ignored its flag
     would fail."""
     cfg = ((kind, damping, friction),)
     args = _wall_inputs(dtype)
-    kern = jax.jit(NV.walls, static_argnums=0)
-    ref_of = jax.jit(NV.walls_reference, static_argnums=0)
+    kern = jax.jit(kernel_walls, static_argnums=0)
+    ref_of = jax.jit(jax_walls, static_argnums=0)
     for b in range(4) if kind == "plane" else range(4, 8):   # each plane or box of the scene
         a = (*args[:7], args[7][b:b + 1])
         got, ref = kern(cfg, *a), ref_of(cfg, *a)
@@ -316,20 +435,20 @@ WALL_MIX = ([0, 4, 1, 5], (("plane", False, False), ("box", True, True), ("plane
 
 def test_walls_kernel_several_boundaries_at_once(dtype):
     """Four boundaries in one call (WALL_MIX: planes and boxes, the flags differing from
-    one boundary to the next), kernel against NV.walls_reference: each boundary reads
+    one boundary to the next), kernel against jax_walls: each boundary reads
     its own flags, the boundaries' forces add up and each reaction is its own;
     tolerances of _check_walls."""
     rows, cfg = WALL_MIX
     args = _wall_inputs(dtype)
     args = (*args[:7], args[7][jnp.asarray(rows)])
-    got = jax.jit(NV.walls, static_argnums=0)(cfg, *args)
-    ref = jax.jit(NV.walls_reference, static_argnums=0)(cfg, *args)
+    got = jax.jit(kernel_walls, static_argnums=0)(cfg, *args)
+    ref = jax.jit(jax_walls, static_argnums=0)(cfg, *args)
     _check_walls(got, ref, dtype, cfg, args[7])
 
 
 def test_walls_jvp_equals_finite_difference_of_reference(x64):
-    """The jvp of the walls kernel (its custom_jvp: the jvp of NV.walls_reference)
-    against a central finite difference of NV.walls_reference, float64, a plane and a
+    """The jvp of the walls kernel (its custom_jvp: the jvp of jax_walls)
+    against a central finite difference of jax_walls, float64, a plane and a
     box with dashpot and friction (every term of the law), a random tangent of every float input (positions, displacements,
     velocities, radii, masses, material and boundary parameters). Step 1e-5 of the
     tangent (1e-8 m in position): no particle of _wall_inputs is that close to a kink
@@ -348,8 +467,8 @@ def test_walls_jvp_equals_finite_difference_of_reference(x64):
                  zip(prim[:5], (1e-3, 1e-3, 0.5, 1e-4, 1e-3)))
     tang = tang + (jnp.asarray(rng.normal(0, 0.01, mp.shape)) * mp,
                    jnp.asarray(rng.normal(0, 0.01, wp.shape)) * (jnp.abs(wp) + 1e-3))
-    kern = lambda *p: NV.walls(cfg, *p[:5], mat, *p[5:])
-    refn = jax.jit(lambda *p: NV.walls_reference(cfg, *p[:5], mat, *p[5:]))
+    kern = lambda *p: kernel_walls(cfg, *p[:5], mat, *p[5:])
+    refn = jax.jit(lambda *p: jax_walls(cfg, *p[:5], mat, *p[5:]))
     out, dout = jax.jit(lambda p, t: jax.jvp(kern, p, t))(prim, tang)
     _check_walls(out, refn(*prim), jnp.float64, cfg, wp)   # the primal by the kernel
     eps = 1e-5
@@ -386,9 +505,8 @@ def _scene(precision="float64"):
 
 def _pair(precision="float64"):
     scene = _scene(precision)
-    fast, ref = jd.build(scene), jd.build(scene)
-    ref.native = False
-    assert fast.native
+    fast, ref = jd.build(scene), jd.build(scene, native=False)
+    assert fast.native and not ref.native and not ref.contact_list.native
     return fast, ref
 
 
@@ -448,12 +566,12 @@ def test_gone_lists_the_bonds_that_broke():
 
 
 def test_released_energy_from_the_broken_list(x64):
-    """The fracture energy of a step (Model._released) booked from the list of bonds
+    """The fracture energy of a step (jaxdem.fracture.released) booked from the list of bonds
     that broke (the fused path: jaxdem.native.gone) against the pass over every bond
     (the pure-JAX path), for 0, 1, a few, exactly the list's room and one more than it
     (the fused path then passes over every bond), at a deformed state: equal to 1e-12
     of the value (only the order of the sum differs)."""
-    from jaxdem.model import released_room
+    from jaxdem.fracture import released, released_room
     fast, ref = _pair()
     p = fast.params()
     s0 = fast.init_state(p)
@@ -463,7 +581,7 @@ def test_released_energy_from_the_broken_list(x64):
     assert room < nb
     rng = np.random.default_rng(5)
     d_fast, d_ref = fast.derived(p, s), ref.derived(p, s)
-    book = lambda m, d, after, k: jax.jit(lambda s, a: m._released(p, d, s, a, None, jnp.int32(k)))(s, after)
+    book = lambda m, d, after, k: jax.jit(lambda s, a: released(m, p, d, s, a, None, jnp.int32(k)))(s, after)
     for k in (0, 1, 7, room, room + 1):
         after = np.ones(nb, bool)
         after[rng.choice(nb, k, replace=False)] = False
@@ -478,9 +596,9 @@ def test_bonded_lattice_at_rest_carries_no_force():
     at rest in its initial place: with the fused kernels every bond force is exactly 0
     and so is the elastic energy, because Model.derived computes r_e with the same
     arithmetic as the step's |x_i - x_j| (x0_i - x0_j, then the dot product written
-    out by component). Reference: the exact value 0. (Before session 6, derived
-    summed over the axis of 3 and r_e differed from the step's r by an ulp on some
-    bonds: residual forces up to 27 N in this scene.)"""
+    out by component). Reference: the exact value 0. (An r_e summed over the axis of
+    3 differs from the step's r by an ulp on some bonds: residual forces up to 27 N in
+    this scene.)"""
     scene = jd.load_scene("beam-impact")
     scene = dataclasses.replace(scene, bodies=[dataclasses.replace(b, velocity=(0.0, 0.0, 0.0))
                                                for b in scene.bodies])
@@ -495,4 +613,4 @@ def test_bonded_lattice_at_rest_carries_no_force():
                             u=jnp.zeros_like(s.u), fracture_test=model.fused_fracture())
     F, aux = jax.jit(rest)(p, st)
     assert float(jnp.max(jnp.abs(F))) == 0.0
-    assert float(aux["elastic"]) == 0.0
+    assert float(aux.elastic) == 0.0

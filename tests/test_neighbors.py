@@ -11,6 +11,7 @@ import pytest
 import jax.numpy as jnp
 
 import jaxdem as jd
+from jaxdem import coefficients as K
 from jaxdem import potential as P
 
 
@@ -41,7 +42,7 @@ def test_contacts_equal_brute_force(x64):
     dx = pos[i] - pos[j]
     r = np.linalg.norm(dx, axis=1)
     rbar = 0.5 * (rad[i] + rad[j])
-    ae = np.asarray(P.reference_area(2 * rad[i], 2 * rad[j])) * 1e7
+    ae = np.asarray(K.reference_area(2 * rad[i], 2 * rad[j])) * 1e7
     f = -np.asarray(P.contact_force(jnp.asarray(r), jnp.asarray(rbar), 0.25, jnp.asarray(ae)))
     fv = np.where(r[:, None] < 2 * rbar[:, None], f[:, None] * dx / r[:, None], 0.0)
     F_ref = np.zeros_like(pos)
@@ -52,7 +53,7 @@ def test_contacts_equal_brute_force(x64):
     scale = np.abs(F_ref).max()
     np.testing.assert_allclose(np.asarray(F), F_ref, rtol=0, atol=1e-12 * scale)
     e_ref = np.sum(np.asarray(P.contact_energy(jnp.asarray(r), jnp.asarray(rbar), 0.25, jnp.asarray(ae))))
-    assert float(aux["elastic"]) == pytest.approx(e_ref, rel=1e-12)
+    assert float(aux.elastic) == pytest.approx(e_ref, rel=1e-12)
     # the list holds exactly the pairs within cutoff + skin
     idx = np.asarray(st.nbrs.idx)
     listed = {tuple(sorted(p)) for p in idx.T if p[0] < len(pos)}

@@ -9,6 +9,7 @@ from hypothesis import given, settings, strategies as st
 import jax
 import jax.numpy as jnp
 
+from jaxdem import coefficients as K
 from jaxdem import potential as P
 
 
@@ -21,8 +22,8 @@ def test_strain_and_force_by_hand(x64):
     # compression by 1 mm: u = -0.05, eps = -0.05 + 0.00125 = -0.04875
     assert float(P.contact_force(0.019, 0.01, 0.25, 100.0)) == pytest.approx(-4.875, rel=1e-12)
     # A0 = pi (d_i + d_j)^2 / 8 and the series modulus 2 E1 E2 / (E1 + E2)
-    assert float(P.reference_area(0.02, 0.02)) == pytest.approx(np.pi * 0.04**2 / 8, rel=1e-12)
-    assert float(P.series_modulus(30e9, 200e9)) == pytest.approx(2 * 30 * 200 / 230 * 1e9, rel=1e-12)
+    assert float(K.reference_area(0.02, 0.02)) == pytest.approx(np.pi * 0.04**2 / 8, rel=1e-12)
+    assert float(K.series_modulus(30e9, 200e9)) == pytest.approx(2 * 30 * 200 / 230 * 1e9, rel=1e-12)
 
 
 def test_zero_force_at_reference(x64):

@@ -71,16 +71,16 @@ def c11_cubic(model, params):
     """Exact small-strain C11 of the periodic cubic lattice (Cauchy-Born sum over the
     bonds of one interior particle, each bond's k r_e^2 n_x^4, halved, per cell volume)."""
     d = model.derived(params)
-    b = d["bond"]
+    b = d.bond
     x0 = model.a["position"]
     body = model.a["body"]
     beam = np.flatnonzero(body == 0)
     centre = beam[np.argmin(np.linalg.norm(x0[beam] - x0[beam].mean(axis=0), axis=1))]
-    i, j = np.asarray(b["i"]), np.asarray(b["j"])
+    i, j = np.asarray(b.i), np.asarray(b.j)
     mine = (i == centre) | (j == centre)
     dx = x0[i[mine]] - x0[j[mine]]
     r = np.linalg.norm(dx, axis=1)
-    k = np.asarray(b["ae"])[mine] / np.asarray(b["r_e"])[mine]
+    k = np.asarray(b.ae)[mine] / np.asarray(b.r_e)[mine]
     return 0.5 * np.sum(k * r**2 * (dx[:, 0] / r) ** 4) / model.a["volume"][centre]
 
 

@@ -11,6 +11,7 @@ import pytest
 import jax.numpy as jnp
 
 import jaxdem as jd
+from jaxdem import coefficients as K
 from jaxdem import potential as P
 from jaxdem.stress import particle_stress
 
@@ -27,7 +28,7 @@ def test_uniaxial_stretch_of_a_cubic_lattice(x64):
     st = model.init_state(p, position=x)
     st = st.__class__(**{**st.__dict__, "v": jnp.zeros_like(st.v)})
     sig = np.asarray(particle_stress(model, p, st))
-    F = float(P.bond_force(D * (1 + u), D, D / 2, 0.25, P.reference_area(D, D) * 1e9))
+    F = float(P.bond_force(D * (1 + u), D, D / 2, 0.25, K.reference_area(D, D) * 1e9))
     centre = np.all(np.abs(np.asarray(model.a["position"]) - 3.5 * D) < 1.1 * D, axis=1)
     np.testing.assert_allclose(sig[centre, 0, 0], F * (1 + u) / D**2, rtol=1e-9)
     np.testing.assert_allclose(sig[centre][:, [1, 2], :][..., [1, 2]], 0.0, atol=1e-6 * F / D**2)

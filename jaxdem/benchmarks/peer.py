@@ -69,7 +69,7 @@ def _model(suite: str, n: int):
     scene, vel = make_scene(suite, n, "float64")
     with jax.enable_x64(True):
         m = jd.build(scene)
-        mass = np.asarray(m.derived(m.params())["mass"])
+        mass = np.asarray(m.derived(m.params()).mass)
     v = np.asarray(m.a["velocity"] if vel is None else vel, np.float64)
     return m, mass, v
 
@@ -140,8 +140,8 @@ def bonded_input(n: int, steps: int, folder: Path) -> Path:
     with jax.enable_x64(True):
         p = m.params()
         d = m.derived(p)
-        b = {k: np.asarray(v) for k, v in d["bond"].items()}
-        mix_e = np.asarray(d["mix"]["e"])
+        b = {k: np.asarray(v) for k, v in vars(d.bond).items() if v is not None}
+        mix_e = np.asarray(d.pair.e_prime)
     pairs = m.a["pairs"]
     btype = mat[pairs[:, 0]]                # 0 concrete, 1 steel (one body, one material)
     mats = m.scene.materials

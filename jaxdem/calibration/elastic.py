@@ -26,7 +26,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-from .. import multibody, potential
+from .. import coefficients, multibody, potential
 from .arrangements import Cell
 
 VOIGT = ((0, 0), (1, 1), (2, 2), (1, 2), (0, 2), (0, 1))
@@ -76,7 +76,7 @@ def voigt_strain(e6):
 
 def bond_ae(r_e, area_factor, area_exponent, e_prime):
     """A_ij E' of bonds between spheres of diameter 1: a r_e^p (pi / 2) E'."""
-    return area_factor * r_e ** area_exponent * potential.reference_area(1.0, 1.0) * e_prime
+    return area_factor * r_e ** area_exponent * coefficients.reference_area(1.0, 1.0) * e_prime
 
 
 def cell_energy(pb: PeriodicBonds, ae, eps, w):
@@ -101,7 +101,7 @@ def multibody_energy(pb: PeriodicBonds, shear):
     def extra(eps, w):
         wall = jnp.concatenate([jnp.zeros((1, 3), eps.dtype), w.reshape(-1, 3)])
         R = R0 @ (jnp.eye(3) + eps).T + wall[j] - wall[i]
-        return jnp.sum(multibody.terms(R, R0, i, j, ones, const, n)[1])
+        return jnp.sum(multibody.terms(R, i, j, ones, const, n)[1])
     return extra
 
 

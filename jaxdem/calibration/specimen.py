@@ -145,7 +145,7 @@ def _setup(model, strain, slab, margin):
 
 def _slot_bonds(model, nbrs):
     """The bond of each contact slot of the fixed specimen list (Model.slot_bonds)."""
-    return {"bond": model.slot_bonds(nbrs.idx)} if model.features.exclusive else None
+    return model.slot_bonds(nbrs.idx) if model.features.exclusive else None
 
 
 def solve(model, params, intact=None, *, strain=STRAIN, slab=0.5, margin=0.0, nbrs=None,
@@ -158,9 +158,9 @@ def solve(model, params, intact=None, *, strain=STRAIN, slab=0.5, margin=0.0, nb
         raise ValueError("solve: pass nbrs=specimen_neighbors(model) (allocated outside jit)")
     zero = jnp.zeros_like(x0)
     gran = _slot_bonds(model, nbrs)    # once, not in every product of the cg solve
-    force = lambda u: model.forces(params, d, x0, zero, 0.0, intact, nbrs, u=u, granular=gran)[0]
+    force = lambda u: model.forces(params, d, x0, zero, 0.0, intact, nbrs, u=u, slot_bond=gran)[0]
     K = lambda u: -jax.jvp(force, (zero,), (u,))[1]
-    k_scale = jnp.max(d["bond"]["ae"] / d["bond"]["r_e"])
+    k_scale = jnp.max(d.bond.ae / d.bond.r_e)
     free = ~fixed
 
     def A(v):
@@ -177,9 +177,9 @@ def measure(model, params, u, setup, v_cell):
     x0, in_slab, d, nbrs, intact = setup
     zero = jnp.zeros_like(x0)
     _, aux = model.forces(params, d, x0, zero, 0.0, intact, nbrs, stress=True, u=u,
-                          granular=_slot_bonds(model, nbrs))
+                          slot_bond=_slot_bonds(model, nbrs))
     idx = np.nonzero(in_slab)[0]
-    sig = jnp.sum(aux["virial"][idx], axis=0) / (len(idx) * v_cell)
+    sig = jnp.sum(aux.virial[idx], axis=0) / (len(idx) * v_cell)
     X = x0[idx] - jnp.mean(x0[idx], axis=0)
     U = u[idx] - jnp.mean(u[idx], axis=0)
     G = jnp.linalg.solve(X.T @ X, X.T @ U).T
@@ -216,11 +216,11 @@ def _event(model, params, v_cell, intact, nbrs, breakable, margin=0.0):
     """Stress at which the next intact bond breaks, and the bonds that break then."""
     u, setup = solve(model, params, intact, nbrs=nbrs, margin=margin)
     sig, _ = measure(model, params, u, setup, v_cell)
-    b = setup[2]["bond"]
+    b = setup[2].bond
     x0 = setup[0]
-    dx = (x0[b["i"]] - x0[b["j"]]) + (u[b["i"]] - u[b["j"]])  # reference + displacement
-    eb = (jnp.sqrt(jnp.sum(dx * dx, -1)) - b["r_e"]) / b["r_e"]
-    ratio = jnp.where(intact & breakable & (eb > 0), b["eps_c"] / jnp.where(eb > 0, eb, 1.0), jnp.inf)
+    dx = (x0[b.i] - x0[b.j]) + (u[b.i] - u[b.j])  # reference + displacement
+    eb = (jnp.sqrt(jnp.sum(dx * dx, -1)) - b.r_e) / b.r_e
+    ratio = jnp.where(intact & breakable & (eb > 0), b.eps_c / jnp.where(eb > 0, eb, 1.0), jnp.inf)
     lam = jnp.min(ratio)  # load factor on STRAIN at which the first bond breaks
     return lam * sig[2, 2], ratio <= (1.0 + 1e-6) * lam, lam
 

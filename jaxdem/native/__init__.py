@@ -1,5 +1,4 @@
-"""Fused CPU pair kernels (XLA FFI custom calls), with the pure-JAX reference for
-autodiff.
+"""Fused CPU pair kernels (XLA FFI custom calls).
 
 XLA on the CPU runs a pair force as three passes over the pair list (gather the two
 particles, evaluate the law, scatter-add to both), each with its (P, 3) temporaries;
@@ -8,12 +7,12 @@ same work in one loop per list. It is compiled with the system C++ compiler on f
 use (a few seconds; cached under ``$JAXDEM_CACHE_DIR`` or ``~/.cache/jaxdem``) and
 called from inside the compiled step through ``jax.ffi.ffi_call``.
 
-Differentiability is kept: every kernel is a ``jax.custom_jvp`` whose tangent rule
-is the jvp of its pure-JAX reference (the formulas of :mod:`jaxdem.contacts` and
-:mod:`jaxdem.potential`), so ``jvp``/``grad`` go through the reference, and
-``vmap`` calls the kernel once per batch member. The kernels are used only on the
-CPU backend and fall back to the reference where no compiler is found or when
-``JAXDEM_NATIVE=0``; tests compare the two.
+Each kernel is the body of a kernel term of :mod:`jaxdem.terms`, whose derivatives
+are those of the pure-JAX term beside it (:func:`jaxdem.terms.with_derivatives_of`):
+``jvp``/``grad`` go through the very function the JAX path runs, and ``vmap`` calls
+the kernel once per batch member. The kernels are used only on the CPU backend
+(:func:`available`; the choice is :func:`jaxdem.build.build`'s), and the pure-JAX
+terms where no compiler is found or ``JAXDEM_NATIVE=0``; tests compare the two.
 """
 from __future__ import annotations
 
@@ -35,9 +34,6 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-from .. import boundaries as B
-from .. import contacts as C
-from .. import potential
 
 SOURCE = Path(__file__).with_name("kernels.cc")
 FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC"]
@@ -154,43 +150,15 @@ def scopes(**terms):
         yield
 
 
-def _scatter(n, i, j, f):
-    z = jnp.zeros((n, 3), f.dtype)
-    return z.at[i].add(f, mode="drop").at[j].add(-f, mode="drop")
-
-
 # ----------------------------------------------------------------- contacts
-def contacts_reference(flags, x0, u, v, idx, radius, mass, material, tables, slot, intact):
-    """Granular contacts over a contact list, in pure JAX (what the kernel computes):
-    (force (N, 3), its dissipative part (N, 3), elastic energy). ``flags`` is a
-    :class:`ContactFlag` set; ``tables`` (6, nm^2) holds the pair-type coefficients e,
-    ac, alpha, lam, zt, mu; with ``EXCLUSIVE`` a slot whose bond (``slot``, -1 none) is
-    intact is skipped."""
-    n = radius.shape[0]
-    i, j = idx[0], idx[1]
-    mask = (i < n) & (j < n)
-    if flags & ContactFlag.EXCLUSIVE:
-        mask = mask & ~((slot >= 0) & intact.astype(bool)[jnp.maximum(slot, 0)])
-    ic, jc = jnp.where(mask, i, 0), jnp.where(mask, j, 0)
-    dx = (x0[ic] - x0[jc]) + (u[ic] - u[jc])
-    dv = v[ic] - v[jc]
-    nm = int(round(tables.shape[1] ** 0.5))
-    t = material[ic] * nm + material[jc]
-    e, ac, alpha, lam, zt, mu = (tables[k][t] for k in range(6))
-    Ri, Rj, mi, mj = radius[ic], radius[jc], mass[ic], mass[jc]
-    rbar = 0.5 * (Ri + Rj)
-    a0 = jnp.pi * (2 * Ri + 2 * Rj) ** 2 / 8.0
-    sm = jnp.sqrt(mi * mj / (mi + mj))
-    f, en, fd = C.contact_pairs(dx, dv, rbar, ac * a0 * e, alpha, 2 * lam * sm, 2 * zt * sm, mu, mask,
-                                damping=bool(flags & ContactFlag.DAMPING),
-                                friction=bool(flags & ContactFlag.FRICTION))
-    iw, jw = jnp.where(mask, i, n), jnp.where(mask, j, n)
-    return _scatter(n, iw, jw, f), _scatter(n, iw, jw, fd), jnp.sum(en)
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
 def contacts(flags, x0, u, v, idx, radius, mass, material, tables, slot, intact):
-    """:func:`contacts_reference` by the fused kernel (same arguments and results)."""
+    """Granular contacts over a contact list (:func:`jaxdem.terms.contacts`, fused):
+    (force (N, 3), its dissipative part (N, 3), elastic energy). ``flags`` is a
+    :class:`ContactFlag` set; ``tables`` (6, nm^2) holds the pair-type coefficients
+    (jaxdem.derive.CONTACT_TABLE: E', contact area factor, alpha, lambda_d, zeta_t,
+    mu_d); with ``EXCLUSIVE`` a slot whose bond (``slot``, -1 none) is intact is
+    skipped. No derivative rule of its own: :func:`jaxdem.terms.contacts_kernel` gives
+    it the JAX term's."""
     n, dt = radius.shape[0], x0.dtype
     outs = (jax.ShapeDtypeStruct((n, 3), dt), jax.ShapeDtypeStruct((n, 3), dt),
             jax.ShapeDtypeStruct((1,), dt))
@@ -200,42 +168,15 @@ def contacts(flags, x0, u, v, idx, radius, mass, material, tables, slot, intact)
     return F, Fd, e[0]
 
 
-@contacts.defjvp
-def _contacts_jvp(flags, primals, tangents):
-    return jax.jvp(functools.partial(contacts_reference, flags), primals, tangents)
-
-
 # -------------------------------------------------------------------- bonds
-def bond_constants(r_e, ae, c):
-    """c sqrt(ae / r_e), the bond dashpot coefficient: what the kernel takes precomputed."""
-    return c * jnp.sqrt(ae / r_e)
-
-
-def bonds_reference(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, eps_c, kd, d0):
-    """Bonds (sharp criterion), in pure JAX (``flags`` a :class:`BondFlag` set; HAS_D0
-    matters to the kernel alone): with ``FRACTURE`` a bond intact before (``w``, bool)
-    stays intact while its strain is below ``eps_c`` (bonds.break_bonds);
-    the intact ones act. Returns (force (N, 3), dissipative part (N, 3), energy of the
-    intact bonds, status after the test (bool), number of bonds the test broke).
-    ``kd`` (:func:`bond_constants`) and ``d0`` (x0_i - x0_j, (3, nb), or (3, 0)) are
-    redundant copies that only the kernel reads: derivatives flow through the rest."""
-    n = x0.shape[0]
-    dx = (x0[i] - x0[j]) + (u[i] - u[j])
-    dv = v[i] - v[j]
-    on = w
-    if flags & BondFlag.FRACTURE:
-        r = jnp.sqrt(C.dot3(dx, dx))
-        on = w & (potential.bar_strain(r, r_e) < eps_c)
-    wf = on.astype(x0.dtype)[:, None]
-    f, e, fd = C.bond_pairs(dx, dv, r_e, rbar, ae, alpha, c, jnp.ones(i.shape, bool),
-                            damping=bool(flags & BondFlag.DAMPING))
-    return (_scatter(n, i, j, f * wf), _scatter(n, i, j, fd * wf), jnp.sum(e * wf[:, 0]), on,
-            jnp.sum(w & ~on, dtype=jnp.int32))
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
 def bonds(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, eps_c, kd, d0):
-    """:func:`bonds_reference` by the fused kernel."""
+    """Bonds with the sharp criterion (:func:`jaxdem.terms.bonds`, fused; ``flags`` a
+    :class:`BondFlag` set): with ``FRACTURE`` a bond intact before (``w``, bool) stays
+    intact while its strain is below ``eps_c`` (:func:`jaxdem.bonds.break_bonds`); the
+    intact ones act. Returns (force (N, 3), dissipative part (N, 3), energy of the
+    intact bonds, status after the test (bool), number of bonds the test broke).
+    ``kd`` (c sqrt(ae / r_e), the dashpot coefficient) and ``d0`` (x0_i - x0_j,
+    (3, nb), or (3, 0): gathered) are what the kernel takes precomputed."""
     n, dt = x0.shape[0], x0.dtype
     if 3 * n >= 2**31:
         raise ValueError(f"bonds: {n} particles; the kernel's 32-bit offsets need 3 N < 2^31")
@@ -248,11 +189,6 @@ def bonds(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, eps_c, kd, d0):
     return G[:, 0:3], G[:, 4:7], e[0], on, broken[0]   # rows (F, 0, F_d, 0)
 
 
-@bonds.defjvp
-def _bonds_jvp(flags, primals, tangents):
-    return jax.jvp(functools.partial(bonds_reference, flags), primals, tangents)
-
-
 # -------------------------------------------------------------- boundaries
 def wall_flags(cfg) -> np.ndarray:
     """The walls kernel's per-boundary :class:`WallFlag` ints ((B,) int32) of ``cfg``
@@ -261,33 +197,13 @@ def wall_flags(cfg) -> np.ndarray:
                      | (WallFlag.BOX if kind == "box" else 0) for kind, damp, fric in cfg], np.int32)
 
 
-def walls_reference(cfg, x0, u, v, radius, mass, material, mp, wp):
-    """Every rigid boundary of ``cfg`` ((kind, dashpot, friction) per boundary) in pure
-    JAX, as :meth:`jaxdem.model.Model._wall`: (force (N, 3), dissipative part (N, 3),
+def walls(cfg, x0, u, v, radius, mass, material, mp, wp):
+    """Every rigid boundary of ``cfg`` ((kind, dashpot, friction) per boundary;
+    :func:`jaxdem.terms.walls`, fused): (force (N, 3), dissipative part (N, 3),
     reactions (B, 3), (elastic energy, sum f . V_b, sum f_d . V_b)). ``mp`` (5, nm)
     holds E', contact area factor, alpha, damping and viscosity ratios per material;
     ``wp`` (B, 16) origin, shift, shape (unit normal or half size), velocity, E,
     damping, viscosity, friction per boundary."""
-    F = jnp.zeros_like(x0)
-    Fd = jnp.zeros_like(x0)
-    react, sc = [], jnp.zeros(3, x0.dtype)
-    sm = jnp.sqrt(mass)
-    for b, (kind, damping, friction) in enumerate(cfg):
-        w = wp[b]
-        h, nrm = B.wall_geometry(kind, (x0 - w[0:3]) + (u - w[3:6]), w[6:9])
-        ae, lam, zt = B.wall_coefficients(mp[0][material], mp[1][material], mp[3][material],
-                                          mp[4][material], radius, w[12], w[13], w[14])
-        f, e, fd = B.wall_forces(h, nrm, v - w[9:12], radius, ae, mp[2][material], 2 * lam * sm,
-                                 2 * zt * sm, w[15], damping=damping, friction=friction)
-        F, Fd = F + f, Fd + fd
-        react.append(-jnp.sum(f, axis=0))
-        sc = sc + jnp.stack([jnp.sum(e), jnp.sum(f * w[9:12]), jnp.sum(fd * w[9:12])])
-    return F, Fd, jnp.stack(react), sc
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def walls(cfg, x0, u, v, radius, mass, material, mp, wp):
-    """:func:`walls_reference` by the fused kernel."""
     n, dt = x0.shape[0], x0.dtype
     wf = wall_flags(cfg)
     outs = (jax.ShapeDtypeStruct((n, 3), dt), jax.ShapeDtypeStruct((n, 3), dt),
@@ -296,15 +212,10 @@ def walls(cfg, x0, u, v, radius, mass, material, mp, wp):
                        jnp.asarray(wf)))
 
 
-@walls.defjvp
-def _walls_jvp(cfg, primals, tangents):
-    return jax.jvp(functools.partial(walls_reference, cfg), primals, tangents)
-
-
 def gone(before, after, room: int):
     """The bonds that broke in a step (``before & ~after``): the first ``room`` of their
     indices in order, padded with 0 ((room,) int32), and how many broke (more than
-    ``room``: the list holds the first ones). What :meth:`jaxdem.model.Model._released`
+    ``room``: the list holds the first ones). What :func:`jaxdem.fracture.released`
     books in a step where bonds break, instead of a pass over every bond."""
     outs = (jax.ShapeDtypeStruct((int(room),), jnp.int32), jax.ShapeDtypeStruct((1,), jnp.int32))
     idx, count = _call("Gone", outs, jnp.asarray(before, bool), jnp.asarray(after, bool))

@@ -1,0 +1,296 @@
+"""Build a :class:`~jaxdem.model.Model` from a scene (host side, no tracing): the
+particles, the bond list, the parameters, which force terms the step needs
+(:func:`select_terms`), the stable time step and the contact list.
+
+The native/JAX choice is made here, once: :func:`jaxdem.native.available` (the CPU
+backend with the kernels compiled, unless ``JAXDEM_NATIVE=0``) or the ``native``
+argument of :func:`build`; the step's terms and the contact list follow it.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import native as NV
+from . import terms as T
+from .bonds import find_bonds
+from .coefficients import MATERIAL_PARAMS
+from .errors import PerformanceWarning, SceneError
+from .extremes import check_scales, impact_limit
+from .model import Model
+from .neighbors import ContactList
+from .scene import Box, Plane, Scene
+from .timestep import multibody_lambda, stable_dt
+
+
+@dataclass(frozen=True)
+class Features:
+    """Which force terms the compiled step contains."""
+
+    bonds: bool
+    multibody: bool
+    damage_band: bool
+    contacts: bool
+    pair_damping: bool
+    pair_friction: bool
+    wall_damping: tuple
+    wall_friction: tuple
+    gravity: bool
+    loads: bool
+    global_damping: bool
+    history: bool = False
+    rotations: bool = False
+    rolling: bool = False
+
+    @property
+    def granular_terms(self) -> bool:
+        """The step carries the optional granular terms (jaxdem.granular)."""
+        return self.history or self.rotations
+
+    @property
+    def exclusive(self) -> bool:
+        """Intact bonds are taken out of the contact list: each list slot knows its
+        bond (looked up when the list is rebuilt) and is masked while the bond holds
+        (rather than the contact law computed on every bond and subtracted: a second
+        pair pass on each bond). Needed too once contacts carry history or torques."""
+        return self.bonds and self.contacts
+
+    @property
+    def slots(self) -> bool:
+        """The state carries per-slot arrays of the contact list."""
+        return self.contacts and ((self.history and self.pair_friction) or self.rolling
+                                  or self.exclusive)
+
+
+def select_terms(ft: Features, native: bool, n_boundaries: int, extra: tuple = ()) -> tuple[tuple, tuple]:
+    """(the step's terms, the terms of a stress evaluation) for ``ft``, in the order
+    they are summed: loads and gravity, bonds (first: the bond kernel's fracture test
+    sets which contacts the bonds mask), contacts, the multibody term, boundaries,
+    global damping, then the ``extra`` terms. The fused kernels (``native``) serve the
+    step where they cover the terms (not the damage surrogate, the granular terms or
+    the virial)."""
+    def pick(kernels: bool) -> tuple:
+        out = [T.external]
+        if ft.bonds:
+            out.append(T.bonds_kernel if kernels and not ft.damage_band else T.bonds)
+        if ft.contacts:
+            out.append(T.contacts_granular if ft.granular_terms else
+                       T.contacts_kernel if kernels else T.contacts)
+        if ft.multibody:
+            out.append(T.multibody)
+        if n_boundaries:
+            out.append(T.walls_kernel if kernels and not ft.granular_terms else T.walls)
+        if ft.global_damping:
+            out.append(T.global_damping)
+        return tuple(out) + tuple(extra)
+    return pick(native), pick(False)
+
+
+def model_of(scene, arrays, features, contact_list, dt_info, dt, native: bool, extra_terms=()) -> Model:
+    """The :class:`Model` of built arrays and features, its terms selected."""
+    terms, stress_terms = select_terms(features, native, len(scene.boundaries), tuple(extra_terms))
+    return Model(scene, arrays, features, contact_list, dt_info, dt, terms, stress_terms, native)
+
+
+def _stack(items, fill):
+    return np.array(items, np.float64) if items else np.zeros(fill)
+
+
+def contact_factor(feats: Features, mt: dict) -> tuple[float, float]:
+    """(elastic, viscous) factors on the contact rows of the time-step estimate for
+    the granular terms. A tangential spring k_t = kappa k_n on a pair of spheres with
+    rotations has the rate k_t (1/m + R^2/I) = 3.5 k_t / m per grain (1 k_t / m
+    without rotations); a rolling spring at a wall 2.5 k_r / m (1.25 k_r / m on a
+    pair); the rows already hold k_n / m, so the elastic factor is the largest of 1 and
+    these ratios. Rotations raise the rate of Eq. 5's viscous branch by 3.5 likewise;
+    with the history model that branch is not used (its dashpot is lambda_d's, in the
+    damping ratio of the estimate)."""
+    rot = 3.5 if feats.rotations else 1.0
+    el = 1.0
+    if feats.history:
+        el = max(el, rot * float(np.max(mt["tangential_stiffness"])))
+    if feats.rolling:
+        el = max(el, 2.5 * float(np.max(mt["rolling_stiffness"])))
+    return el, 0.0 if feats.history else rot
+
+
+# bodies at least this large are checked for a particle order that scatters the gathers
+ORDER_CHECK_N = 20000
+
+
+def _warn_order(b_id: int, body, p: dict) -> None:
+    """A :class:`PerformanceWarning` for a large body given in an order that is not
+    spatial: the median distance between consecutive particles is over 10 diameters
+    (a lattice row or the "spatial" order: about 1). Such an order costs up to 2x a step
+    (docs/performance.md); ``order = "spatial"`` mends it."""
+    x, R = p["position"], p["radius"]
+    if body.order != "given" or len(x) < ORDER_CHECK_N:
+        return
+    gap = float(np.median(np.linalg.norm(np.diff(x, axis=0), axis=1))) / (2.0 * float(np.mean(R)))
+    if gap > 10.0:
+        warnings.warn(f"bodies[{b_id}] ({body.name}): its {len(x)} particles are not in spatial order "
+                      f"(consecutive particles lie a median {gap:.0f} diameters apart); a step may cost "
+                      f"up to 2x what it costs with bodies[{b_id}].order = \"spatial\"",
+                      PerformanceWarning, stacklevel=3)
+
+
+def build(scene: Scene, native: bool | None = None, extra_terms=()) -> Model:
+    """Validate ``scene`` and compile it to a :class:`Model` (host side, no tracing).
+    ``native``: use the fused CPU kernels (default: where :func:`jaxdem.native.available`).
+    ``extra_terms``: force terms of the user's own, ``term(model, inputs) ->
+    jaxdem.terms.Contribution`` (docs/architecture.md), summed after the scene's; the
+    stable-step estimate does not know them."""
+    scene.validate()
+    native = NV.available() if native is None else bool(native) and NV.available()
+    a = particles(scene)
+    mt = {p.name: np.asarray([getattr(m, p.name) for m in scene.materials], np.float64)
+          for p in MATERIAL_PARAMS}
+    a.update(bonds(scene, a))
+    a["params"] = parameters(scene, mt)
+    a["load_body"] = np.array([[b.name for b in scene.bodies].index(ld.body) for ld in scene.loads], int)
+    feats = features(scene, a, mt)
+    info, dt = time_step(scene, a, mt, feats)
+    a["params"]["dt"] = np.float64(dt)
+    return model_of(scene, a, feats, contact_list(scene, a, native) if feats.contacts else None,
+                    info, dt, native, extra_terms)
+
+
+def particles(scene: Scene) -> dict:
+    """Every body's particles, concatenated: position, radius, volume, material index,
+    body index, velocity, angular velocity and the row in the body's input."""
+    mats = scene.material_map()
+    mat_names = [m.name for m in scene.materials]
+    parts = {"position": [], "radius": [], "volume": [], "material": [], "body": [], "velocity": [],
+             "angular_velocity": [], "source_index": []}
+    for b_id, body in enumerate(scene.bodies):
+        p = body.particles(mats[body.material])
+        k = len(p["radius"])
+        for key in ("position", "radius", "volume", "source_index"):
+            parts[key].append(p[key])
+        _warn_order(b_id, body, p)
+        parts["material"].append(np.full(k, mat_names.index(body.material)))
+        parts["body"].append(np.full(k, b_id))
+        parts["velocity"].append(np.tile(np.asarray(body.velocity, np.float64), (k, 1)))
+        parts["angular_velocity"].append(np.tile(np.asarray(body.angular_velocity, np.float64), (k, 1)))
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def bonds(scene: Scene, a: dict) -> dict:
+    """The bond pairs (n_b, 2), their rest lengths and their material pair m_i M + m_j
+    (the row of :func:`jaxdem.derive.bond_data`'s table)."""
+    r_infl = np.array([m.r_infl for m in scene.materials])
+    bondable = np.array([0 < m.tensile_strength for m in scene.materials])
+    pairs, r_e = find_bonds(a["position"], a["radius"], a["body"], a["material"], r_infl,
+                            bondable, tol=scene.run.bond_tolerance)
+    bond_type = (a["material"][pairs[:, 0]] * len(scene.materials) + a["material"][pairs[:, 1]]).astype(np.int32)
+    return {"pairs": pairs, "r_e": r_e, "bond_type": bond_type}
+
+
+def parameters(scene: Scene, mt: dict) -> dict:
+    """The host values of every :class:`~jaxdem.model.Params` field but dt."""
+    B, run = scene.boundaries, scene.run
+    neg = lambda v: -1.0 if v is None else float(v)
+    return dict(
+        mt,
+        wall_young=_stack([b.young for b in B], (0,)),
+        wall_friction=_stack([b.friction for b in B], (0,)),
+        wall_damping=_stack([neg(b.damping_ratio) for b in B], (0,)),
+        wall_viscosity=_stack([neg(b.friction_viscosity_ratio) for b in B], (0,)),
+        wall_velocity=_stack([np.asarray(b.velocity, float) for b in B], (0, 3)),
+        wall_motion=_stack([[b.motion_start, np.inf if b.motion_end is None else b.motion_end]
+                            for b in B], (0, 2)),
+        wall_origin=_stack([np.asarray(b.point if isinstance(b, Plane) else b.center, float) for b in B], (0, 3)),
+        wall_shape=_stack([np.asarray(b.normal if isinstance(b, Plane) else b.half_size, float) for b in B], (0, 3)),
+        gravity=np.asarray(run.gravity, np.float64),
+        global_damping=np.float64(run.global_damping),
+        load_force=_stack([np.asarray(ld.force, float) for ld in scene.loads], (0, 3)),
+        dt=np.float64(0.0),
+    )
+
+
+def features(scene: Scene, a: dict, mt: dict) -> Features:
+    """Which terms the scene needs (a term whose coefficients are all zero is left out)."""
+    B, run, pairs, mat = scene.boundaries, scene.run, a["pairs"], a["material"]
+    any_damp = bool(np.any(mt["damping_ratio"] > 0))
+    bonded = lambda name: len(pairs) > 0 and bool(np.any(mt[name][mat[pairs[:, 0]]] > 0))
+    return Features(
+        bonds=len(pairs) > 0,
+        multibody=bonded("multibody_shear"),
+        damage_band=bonded("damage_band"),
+        contacts=len(a["radius"]) > 1,
+        pair_damping=any_damp,
+        pair_friction=bool(np.any(mt["friction"] > 0)),
+        wall_damping=tuple(any_damp if b.damping_ratio is None else b.damping_ratio > 0 for b in B),
+        wall_friction=tuple(b.friction > 0 for b in B),
+        gravity=bool(np.any(np.asarray(run.gravity) != 0)),
+        loads=len(scene.loads) > 0,
+        global_damping=run.global_damping > 0,
+        history=run.tangential == "history" and bool(np.any(mt["friction"] > 0)
+                                                      or any(b.friction > 0 for b in B)),
+        rotations=bool(run.rotations),
+        rolling=bool(run.rotations) and bool(np.any(mt["rolling_friction"] > 0)),
+    )
+
+
+def time_step(scene: Scene, a: dict, mt: dict, feats: Features) -> tuple[dict, float]:
+    """(the stability estimate of :func:`jaxdem.timestep.stable_dt` with the impact
+    limit of :mod:`jaxdem.extremes`, the time step): run.dt_safety x the limit, or
+    run.dt checked against it. Refuses an impact the barrier cannot hold."""
+    B, run, pairs = scene.boundaries, scene.run, a["pairs"]
+    mass = mt["density"][a["material"]] * a["volume"]
+    walls = [{"young": b.young, "damping_ratio": b.damping_ratio, "friction": b.friction,
+              "viscosity_ratio": b.friction_viscosity_ratio} for b in B]
+    extra = None
+    if feats.multibody:
+        dX = a["position"][pairs[:, 0]] - a["position"][pairs[:, 1]]
+        vg = 4.0 / 3.0 * np.pi * a["radius"] ** 3 * mt["multibody_shear"][a["material"]] \
+            * mt["e_prime"][a["material"]]
+        extra = multibody_lambda(mass, pairs, dX, vg)
+    info = stable_dt(mass, a["radius"], a["material"], pairs, a["r_e"], mt, walls,
+                     contact_coordination=run.contact_coordination,
+                     global_damping=run.global_damping, contacts=feats.contacts,
+                     extra_lambda=extra, contact_factor=contact_factor(feats, mt))
+    # the fastest impact of the initial state, and particles too small for the
+    # working precision (jaxdem/extremes.py)
+    check_scales(scene, a["radius"], mass, a["body"], mt, run.precision)
+    imp = impact_limit(mass, a["radius"], a["material"], a["velocity"], mt,
+                       [{"young": b.young, "velocity": np.asarray(b.velocity, float)} for b in B],
+                       mt["penetration_fraction"])
+    info["impact"], info["impact_energy_ratio"] = imp["dt"], imp["energy_ratio"]
+    if imp["energy_ratio"] >= 1.0 and not run.force_dt:
+        k = int(a["body"][int(np.argmax(np.linalg.norm(a["velocity"], axis=1)))])
+        raise SceneError(f"bodies[{k}].velocity", list(scene.bodies[k].velocity),
+                         f"a speed whose head-on impact the no-penetration barrier can hold: at "
+                         f"{imp['speed']:.4g} m/s closing speed a pair carries "
+                         f"{imp['energy_ratio']:.3g} x the energy the barrier absorbs before the "
+                         "centres meet (set run.force_dt = true to run anyway)")
+    if imp["dt"] < info["limit"]:
+        info["limit"], info["limited_by"] = imp["dt"], "impact"
+    limit = info["limit"]
+    if run.dt is None:
+        if not math.isfinite(limit):
+            raise SceneError("run.dt", None, "a time step: this scene has no stiffness to estimate one from")
+        return info, run.dt_safety * limit
+    dt = float(run.dt)
+    if dt > limit and not run.force_dt:
+        raise SceneError("run.dt", dt, f"at most the estimated stability limit {limit:.4g} s "
+                         f"(limited by {info['limited_by']}); set run.force_dt = true to run anyway")
+    return info, dt
+
+
+def contact_list(scene: Scene, a: dict, native: bool) -> ContactList:
+    """The contact list: cut-off 2 max R, skin run.neighbor_skin (default min R), over
+    the particles' and the finite boundaries' extent (a blade's path, supports)."""
+    run = scene.run
+    lo = np.min(a["position"], axis=0)
+    hi = np.max(a["position"], axis=0)
+    for b in scene.boundaries:
+        if isinstance(b, Box):
+            c, h = np.asarray(b.center, float), np.asarray(b.half_size, float)
+            lo, hi = np.minimum(lo, c - h), np.maximum(hi, c + h)
+    rmax, rmin = float(np.max(a["radius"])), float(np.min(a["radius"]))
+    skin = run.neighbor_skin if run.neighbor_skin is not None else rmin
+    return ContactList(2 * rmax, skin, lo, hi, run.neighbor_capacity_multiplier, native=native)

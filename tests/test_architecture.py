@@ -1,0 +1,72 @@
+"""The extension points of docs/architecture.md, exercised as a user would use them:
+a force term of one's own added to a scene, and the one declaration of the material
+parameters that Params, the build and the sweep derive from."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+import jaxdem as jd
+from jaxdem import coefficients as K
+from jaxdem.model import Params
+from jaxdem.sweep import SWEEPABLE
+from jaxdem.terms import Contribution
+
+G = np.array([0.0, 0.0, -9.81])
+
+
+def pull(model, inp):
+    """A toy term: the weight m g of every particle, as a force of its own."""
+    return Contribution(force=inp.d.mass[:, None] * jnp.asarray(G, inp.x0.dtype))
+
+
+def _scene(**run):
+    grain = jd.Material("grain", density=2500.0, young=1e7, friction=0.3, damping_ratio=0.1)
+    bed = jd.Body("bed", "grain", lattice="cubic", lo=(0, 0, 0), hi=(0.04, 0.04, 0.02), radius=0.005)
+    floor = jd.Plane("floor", point=(0, 0, -0.0051), normal=(0, 0, 1), young=1e7)
+    return jd.Scene([grain], [bed], [floor], run=jd.Run(precision="float64", dt=1e-5, **run))
+
+
+def test_a_term_of_ones_own_is_summed_like_gravity(x64):
+    """A user's term (``build(scene, extra_terms=(pull,))``) enters the step's sum of
+    forces: the grains under ``pull`` and no gravity move as the grains of the same
+    scene under run.gravity. Reference: the gravity run; equal to 1e-12 of the travel
+    (the two sum the same forces in another order)."""
+    own = jd.build(_scene(), extra_terms=(pull,))
+    ref = jd.build(_scene(gravity=tuple(G)))
+    assert own.terms[-1] is pull and pull in own.stress_terms
+    p, q = own.params(), ref.params()
+    a = jax.jit(own.run, static_argnums=2)(p, own.init_state(p), 200)
+    b = jax.jit(ref.run, static_argnums=2)(q, ref.init_state(q), 200)
+    travel = float(jnp.max(jnp.abs(b.u)))
+    assert travel > 1e-6
+    assert float(jnp.max(jnp.abs(a.u - b.u))) <= 1e-12 * travel
+
+
+def test_material_parameters_are_declared_once():
+    """Every entry of coefficients.MATERIAL_PARAMS is a Material attribute, a Params
+    field of the same name and a sweepable key, with a known mixing rule; and the
+    build copies each of them from the scene unchanged."""
+    mat = jd.Material("m", density=1000.0, young=2e7, friction=0.4)
+    params = {f.name for f in dataclasses.fields(Params)}
+    for p in K.MATERIAL_PARAMS:
+        assert hasattr(mat, p.name) and p.name in params
+        assert p.key in SWEEPABLE["materials"]
+        assert p.mix is None or p.mix in K.MIXING_RULES
+    assert len(SWEEPABLE["materials"]) == len(K.MATERIAL_PARAMS)
+    body = jd.Body("b", "m", lattice="cubic", lo=(0, 0, 0), hi=(0.02, 0.02, 0.02), radius=0.005)
+    model = jd.build(jd.Scene([mat], [body], run=jd.Run(dt=1e-6)))
+    for p in K.MATERIAL_PARAMS:
+        assert float(model.a["params"][p.name][0]) == float(getattr(mat, p.name)), p.name
+
+
+@pytest.mark.parametrize("name,a,b,want", [("e_prime", 3.0, 6.0, 4.0), ("friction", 0.2, 0.5, 0.2),
+                                           ("damage_band", 0.1, 0.3, 0.3), ("damping_ratio", 0.1, 0.3, 0.2)])
+def test_mixing_rules(name, a, b, want):
+    """The pair value of each rule, by hand: series 2 E1 E2 / (E1 + E2), min, max, mean."""
+    assert K.mixed(name, a, b) == pytest.approx(want, rel=1e-15)
+    tab = K.pair_table(name, np.array([a, b]))
+    assert tab[0, 1] == tab[1, 0] == pytest.approx(want, rel=1e-15)

@@ -1,0 +1,122 @@
+"""JAX's persistent compilation cache (jaxdem.cache), on by default for runs: a second
+process running the same scene compiles nothing (every program, the fused kernels'
+custom calls included, is loaded from $JAXDEM_CACHE_DIR/xla) and gives the same
+result, while with the cache switched off it compiles them all again. Compilations
+are counted in each process with jax.monitoring: a backend compile event that is not
+a persistent-cache hit is a compilation. Also the run's timing line and attributes."""
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+
+SCENE = """
+name = "tiny"
+[run]
+t_end = 0.0002
+frame_interval = 0.0001
+[materials.m]
+density = 2500.0
+young = 1.0e7
+[[bodies]]
+name = "grains"
+material = "m"
+lattice = "cubic"
+lo = [0.0, 0.0, 0.01]
+hi = [0.02, 0.02, 0.03]
+radius = 0.005
+[[boundaries]]
+type = "plane"
+name = "floor"
+point = [0.0, 0.0, 0.0]
+normal = [0.0, 0.0, 1.0]
+young = 1.0e8
+"""   # on the CPU its chunk calls three fused kernels (contacts, pairs, walls)
+
+# the CLI in a fresh process, counting compilations and persistent-cache hits
+COUNT = """
+import json, sys
+from jax import monitoring
+n = {"compiles": 0, "hits": 0}
+def on_duration(name, secs, **kw):
+    n["compiles"] += name == "/jax/core/compile/backend_compile_duration"
+def on_event(name, **kw):
+    n["hits"] += name == "/jax/compilation_cache/cache_hits"
+monitoring.register_event_duration_secs_listener(on_duration)
+monitoring.register_event_listener(on_event)
+from jaxdem.cli import main
+rc = main(sys.argv[1:])
+print("COUNTS " + json.dumps({**n, "rc": rc}))
+"""
+
+
+def _env(cache):
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("JAXDEM_COMPILATION_CACHE", "JAX_COMPILATION_CACHE_DIR",
+                        "JAX_ENABLE_COMPILATION_CACHE", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")}
+    env["JAXDEM_CACHE_DIR"] = str(cache)
+    return env
+
+
+def _run(tmp_path, cache, out, *extra):
+    r = subprocess.run([sys.executable, "-c", COUNT, "run", str(tmp_path / "tiny.toml"), "--out",
+                        str(tmp_path / out), "--quiet", *extra],
+                       capture_output=True, text=True, env=_env(cache), timeout=600)
+    lines = r.stdout.splitlines()
+    assert r.returncode == 0 and lines[-1].startswith("COUNTS "), r.stdout + r.stderr
+    n = json.loads(lines[-1][7:])
+    assert n["rc"] == 0 and n["compiles"] > 0, n
+    return n, lines[-2]
+
+
+def _frames(path):
+    with h5py.File(path) as f:
+        return {k: f["frames"][k][()] for k in f["frames"]}, dict(f.attrs)
+
+
+def test_a_second_process_compiles_nothing_and_none_without_the_cache(tmp_path):
+    from jaxdem import native
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    for so in native._cache_dir().glob("jaxdem_kernels_*.so"):   # no C++ build in the test
+        shutil.copy(so, cache)
+    (tmp_path / "tiny.toml").write_text(SCENE)
+
+    first, timing = _run(tmp_path, cache, "1.h5")
+    listing = lambda: sorted(p.name for p in (cache / "xla").glob("*"))
+    entries = listing()
+    assert first["compiles"] > first["hits"] and entries, first   # compiled, and written
+
+    second, _ = _run(tmp_path, cache, "2.h5")
+    assert second["hits"] == second["compiles"], second       # every program from the cache
+    assert listing() == entries
+
+    off, _ = _run(tmp_path, cache, "3.h5", "--no-compilation-cache")
+    assert off["hits"] == 0 and off["compiles"] == first["compiles"], (off, first)
+
+    (f1, a1), (f2, _), (f3, _) = (_frames(tmp_path / p) for p in ("1.h5", "2.h5", "3.h5"))
+    for k in f1:   # a program loaded from the cache runs as the one compiled
+        assert np.array_equal(f1[k], f2[k]) and np.array_equal(f1[k], f3[k]), k
+
+    # jaxdem run ends with its phases and step rate, which the file records too
+    assert timing.startswith("time: build ") and "particle-steps/s" in timing, timing
+    phases = [a1[f"time_{k}"] for k in ("build", "compile", "stepping", "output", "other")]
+    assert all(t >= 0 for t in phases) and a1["time_compile"] > 0 and a1["step_rate"] > 0
+    assert abs(sum(phases) - a1["time_total"]) < 1e-6 * a1["time_total"] + 1e-9
+
+
+def test_the_switch_and_a_folder_configured_in_jax(tmp_path):
+    code = ("import jaxdem, jax\nbefore = jax.config.jax_compilation_cache_dir\n"
+            "from jaxdem.cache import use_compilation_cache as u\n"
+            "print(before, u(), u(True), jax.config.jax_persistent_cache_min_compile_time_secs)")
+    run = lambda **env: subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                       check=True, env={**_env(tmp_path), **env}).stdout.split()
+    # import jaxdem does not switch it on; the first call decides for the process
+    assert run() == ["None", str(tmp_path / "xla"), str(tmp_path / "xla"), "0.0"]
+    assert run(JAXDEM_COMPILATION_CACHE="0") == ["None", "None", "None", "1.0"]
+    mine = str(tmp_path / "mine")   # the user's own folder and threshold are kept
+    assert run(JAX_COMPILATION_CACHE_DIR=mine, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="2") == \
+        [mine, mine, mine, "2.0"]
