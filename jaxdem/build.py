@@ -70,12 +70,13 @@ def select_terms(ft: Features, native: bool, n_boundaries: int, extra: tuple = (
     they are summed: loads and gravity, bonds (first: the bond kernel's fracture test
     sets which contacts the bonds mask), contacts, the multibody term, boundaries,
     global damping, then the ``extra`` terms. The fused kernels (``native``) serve the
-    step where they cover the terms (not the damage surrogate, the granular terms or
-    the virial)."""
-    def pick(kernels: bool) -> tuple:
+    step where they cover the terms (not the damage surrogate or the granular terms),
+    and the stress evaluation's contacts and boundaries (their kernels sum the virial;
+    its bonds are the JAX term's)."""
+    def pick(kernels: bool, stress: bool) -> tuple:
         out = [T.external]
-        if ft.bonds:
-            out.append(T.bonds_kernel if kernels and not ft.damage_band else T.bonds)
+        if ft.bonds:   # the bond kernel sums no virial
+            out.append(T.bonds_kernel if kernels and not (ft.damage_band or stress) else T.bonds)
         if ft.contacts:
             out.append(T.contacts_granular if ft.granular_terms else
                        T.contacts_kernel if kernels else T.contacts)
@@ -86,7 +87,7 @@ def select_terms(ft: Features, native: bool, n_boundaries: int, extra: tuple = (
         if ft.global_damping:
             out.append(T.global_damping)
         return tuple(out) + tuple(extra)
-    return pick(native), pick(False)
+    return pick(native, False), pick(native, True)
 
 
 def model_of(scene, arrays, features, contact_list, dt_info, dt, native: bool, extra_terms=()) -> Model:

@@ -33,6 +33,7 @@ rest of their work as dissipation (:meth:`jaxdem.model.Model.step`).
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jax import lax
 
 from .contacts import dot3, safe_norm
 
@@ -97,17 +98,21 @@ def contact_torques(f, n, Ri, Rj):
 def lookup_pairs(a, b, qa, qb):
     """Slot of each query pair (qa, qb) in the list (a, b) sorted by (a, b) (the
     canonical contact list, :func:`jaxdem.neighbors.canonical`), or -1 where it is
-    absent. A lower-bound binary search with a fixed number of halvings: no
-    while_loop, so it can sit in a reverse-differentiated scan (it moves no floats)."""
+    absent. A lower-bound binary search with a fixed number of halvings, as a
+    ``fori_loop`` of static length (a ``scan``: no while_loop, so it can sit in a
+    reverse-differentiated scan; it moves no floats). Unrolled, its gathers made a
+    large part of the step's compile time."""
     m = a.shape[0]
-    lo = jnp.zeros(qa.shape, jnp.int32)
-    hi = jnp.full(qa.shape, m, jnp.int32)
-    for _ in range(max(1, int(m).bit_length())):
+
+    def halve(_, bounds):
+        lo, hi = bounds
         mid = (lo + hi) // 2
         am, bm = a[jnp.minimum(mid, m - 1)], b[jnp.minimum(mid, m - 1)]
         less = (mid < m) & ((am < qa) | ((am == qa) & (bm < qb)))
-        lo = jnp.where(less, mid + 1, lo)
-        hi = jnp.where(less, hi, mid)
+        return jnp.where(less, mid + 1, lo), jnp.where(less, hi, mid)
+
+    lo, _ = lax.fori_loop(0, max(1, int(m).bit_length()), halve,
+                          (jnp.zeros(qa.shape, jnp.int32), jnp.full(qa.shape, m, jnp.int32)))
     at = jnp.minimum(lo, m - 1)
     found = (lo < m) & (a[at] == qa) & (b[at] == qb)
     return jnp.where(found, at, -1)

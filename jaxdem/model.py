@@ -207,7 +207,7 @@ class Model:
             if ft.rolling:
                 gran["contact_rolling"] = z3(cap)
             if ft.exclusive:
-                gran["contact_bond"] = self.slot_bonds(nbrs.idx)
+                gran["contact_bond"] = _slot_bonds_jit(self, nbrs.idx)
         st = State(x0=x, u=jnp.zeros_like(x), v=v0, t=zero, step=jnp.zeros((), jnp.int32),
                    intact=jnp.ones(self.n_bonds, bool), dissipated=zero, boundary_work=zero,
                    external_work=zero, fracture=zero, nbrs=nbrs, topology=self.topology(), **gran)
@@ -231,6 +231,11 @@ class Model:
         """The topology ``state`` carries where it does, else the model's (as constants)."""
         t = getattr(state, "topology", None)
         return self.topology() if t is None else t
+
+    def mass(self, params: Params) -> np.ndarray:
+        """The particles' masses [kg] (NumPy) under ``params``, by one compiled program
+        (op by op, :func:`jaxdem.derive.derive` compiles a program per operation)."""
+        return np.asarray(_mass_jit(self, params))
 
     # ---------------------------------------------------------------- physics
     def derived(self, params: Params, state: State | None = None) -> Derived:
@@ -435,10 +440,16 @@ class Model:
         return lax.scan(body, state, None, length=n_steps)[0]
 
     def chunk(self, params: Params, state: State, n_frames: int, steps_per_frame: int,
-              steps_per_reaction: int):
+              steps_per_reaction: int, active=None):
         """``n_frames`` blocks of ``steps_per_frame`` steps; a frame is observed at the
         start of every block and the boundary reactions are averaged over every
-        ``steps_per_reaction`` steps. Returns (state, frames, reactions [k, B, 3])."""
+        ``steps_per_reaction`` steps. Returns (state, frames, reactions [k, B, 3]).
+
+        ``active`` (an integer, traced): only the first ``active`` blocks step, and the
+        frames of blocks 0 to ``active`` are observed (the last of them is the state
+        after the last step); the rest of the frames and reactions are zeros. So one
+        compiled program serves every chunk of a run: the shorter last one, and the
+        run's last frame (``active`` = 0), as the runner uses it."""
         d = self.run_constants(self.derived(params, state), state)
         n_sub = steps_per_frame // steps_per_reaction
 
@@ -449,12 +460,20 @@ class Model:
             s, r = lax.scan(one, s, None, length=steps_per_reaction)
             return s, jnp.mean(r, axis=0)
 
-        def block(s, _):
-            frame = self.observe(params, d, s)
-            s, r = lax.scan(sample, s, None, length=n_sub)
+        observe = lambda s: self.observe(params, d, s)
+        steps = lambda s: lax.scan(sample, s, None, length=n_sub)
+
+        def block(s, k):
+            if active is None:
+                frame = observe(s)
+                s, r = steps(s)
+                return s, (frame, r)
+            zeros = lambda shapes: jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+            frame = lax.cond(k <= active, observe, lambda s: zeros(jax.eval_shape(observe, s)), s)
+            s, r = lax.cond(k < active, steps, lambda s: (s, zeros(jax.eval_shape(steps, s)[1])), s)
             return s, (frame, r)
 
-        state, (frames, reac) = lax.scan(block, state, None, length=n_frames)
+        state, (frames, reac) = lax.scan(block, state, jnp.arange(n_frames))
         return state, frames, reac.reshape((n_frames * n_sub,) + reac.shape[2:])
 
 
@@ -474,6 +493,8 @@ def _start(model: Model, params: Params, st: State) -> State:
 
 # compiled: op-by-op dispatch of two force evaluations costs seconds in a large scene
 _start_jit = jax.jit(_start, static_argnums=0)
+_slot_bonds_jit = jax.jit(lambda model, idx: model.slot_bonds(idx), static_argnums=0)
+_mass_jit = jax.jit(lambda model, params: model.derived(params).mass, static_argnums=0)
 _carry_jit = jax.jit(lambda model, old, new, slots, pairs: model._carry_slots(old, new, slots, pairs),
                      static_argnums=0)
 

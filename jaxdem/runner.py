@@ -373,8 +373,14 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
             capacity = max(model.n, int(model.contact_list.count_pairs(model.a["position"])
                                         * model.contact_list.capacity_multiplier))
         state = model.init_state(params, neighbor_capacity=capacity)
-    chunk_fn = jax.jit(model.chunk, static_argnums=(2, 3, 4))
-    observe_fn = jax.jit(lambda p, s: model.observe(p, model.derived(p, s), s))
+    # one program for every chunk: `active` of the chunk's k blocks step (the last
+    # chunk's tail and the run's last frame are masked blocks of the same program)
+    k = min(plan["per_chunk"], plan["n_blocks"] + 1)   # a short run: its last frame too
+
+    def run_chunk(p, s, active):
+        return model.chunk(p, s, k, plan["spf"], plan["spr"], active)
+
+    chunk_fn = jax.jit(run_chunk)
     show = progress if progress is not None else (sys.stderr.isatty() and plan["n_steps"] >= 20000)
     bar = None
     if show:
@@ -391,10 +397,10 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
         while done < plan["n_blocks"]:
             if max_chunks is not None and chunks >= max_chunks:
                 break
-            k = min(plan["per_chunk"], plan["n_blocks"] - done)
+            active = min(k, plan["n_blocks"] - done)
             tc = time.perf_counter()
             clock.lap()
-            new_state, frames, reac = chunk_fn(params, state, k, plan["spf"], plan["spr"])
+            new_state, frames, reac = chunk_fn(params, state, active)
             blown = bool(_nonfinite(new_state.x, new_state.v).any())
             clock.lap("stepping")   # the chunk's compilation goes to "compile"
             # a state gone non-finite overflows the list too: redo once with more room,
@@ -414,8 +420,10 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                           "redoing the chunk", file=sys.stderr)
                 state = model.with_neighbors(state, nbrs)   # springs follow their pairs
                 continue
-            frames = jax.tree_util.tree_map(np.asarray, frames)
-            reac = np.asarray(reac)
+            # the frames of blocks 0..active (the last one when this chunk ends the run)
+            n_keep = active + (done + active == plan["n_blocks"] and active < k)
+            frames = jax.tree_util.tree_map(lambda a: np.asarray(a)[:n_keep], frames)
+            reac = np.asarray(reac)[:active * n_sub]
             if first_chunk == 0.0:
                 first_chunk = time.perf_counter() - tc
             s0 = done * plan["spf"]
@@ -428,7 +436,7 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                 fin = np.all(np.isfinite(r), axis=(1, 2))
                 nr = int(np.argmin(fin)) if not fin.all() else len(r)
                 _store(writer, frames_all, reac_all, reac_t_all, good, r[:nr], reac_t[:nr])
-                where = _locate_nonfinite(model, params, state, k * plan["spf"])
+                where = _locate_nonfinite(model, params, state, active * plan["spf"])
                 raise _nonfinite_error(model, where, counts()[0], out, s0,
                                        s0 + keep * plan["spf"] if bad.any() else None)
             if writer is not None:
@@ -436,20 +444,22 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                 _check_space(writer, counts()[0], frames, reac, arrays)
             _store(writer, frames_all, reac_all, reac_t_all, frames, reac, reac_t)
             state = new_state
-            done += k
+            done += active
             chunks += 1
             if writer is not None:
                 n_fr, n_re = counts()
                 meta.update(blocks_done=done, reallocations=reallocs, n_frames=n_fr, n_reactions=n_re,
                             spf=plan["spf"], spr=plan["spr"], n_blocks=plan["n_blocks"])
                 _guard(writer, n_fr, lambda: writer.write_checkpoint(arrays, meta))
-            clock.lap("output", particle_steps=k * plan["spf"] * model.n)
+            clock.lap("output", particle_steps=active * plan["spf"] * model.n)
             if bar is not None:
-                bar.update(k * plan["spf"])
+                bar.update(active * plan["spf"])
         if done >= plan["n_blocks"]:
-            last = jax.tree_util.tree_map(lambda a: np.asarray(a)[None], observe_fn(params, state))
-            nb = len(model.boundary_names)
-            _store(writer, frames_all, reac_all, reac_t_all, last, np.zeros((0, nb, 3)), np.zeros(0))
+            if counts()[0] < plan["n_blocks"] + 1:   # the last frame: a chunk of no steps
+                last = chunk_fn(params, state, 0)[1]
+                last = jax.tree_util.tree_map(lambda a: np.asarray(a)[:1], last)
+                nb = len(model.boundary_names)
+                _store(writer, frames_all, reac_all, reac_t_all, last, np.zeros((0, nb, 3)), np.zeros(0))
             complete = True
             clock.lap("output")
         finished = True
@@ -548,7 +558,6 @@ def _attrs(model: Model) -> dict:
 
 
 def _particles(model: Model, params) -> dict:
-    d = model.derived(params)
-    return {"radius": model.a["radius"], "mass": np.asarray(d.mass),
+    return {"radius": model.a["radius"], "mass": model.mass(params),
             "material": model.a["material"], "body": model.a["body"],
             "initial_position": model.a["position"], "source_index": model.a["source_index"]}

@@ -50,7 +50,6 @@ import itertools
 import sys
 import time
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 
 import h5py
@@ -476,11 +475,13 @@ def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_real
 
     init_fn = jax.jit(smap(init))
 
-    @partial(jax.jit, static_argnums=(2, 3, 4))
-    def chunk_fn(p, s, k, spf, spr):
-        return smap(jax.vmap(lambda p1, s1: model.chunk(p1, s1, k, spf, spr)))(p, s)
-
-    observe_fn = jax.jit(smap(jax.vmap(lambda p1, s1: model.observe(p1, model.derived(p1), s1))))
+    # one program for every chunk, as jaxdem.simulate: `active` of the k blocks step (the
+    # same for every member: a cond, not a select), the last frame is a chunk of none
+    k = min(plan["per_chunk"], plan["n_blocks"] + 1)
+    members = lambda p, s, active: jax.vmap(
+        lambda p1, s1: model.chunk(p1, s1, k, plan["spf"], plan["spr"], active))(p, s)
+    chunk_fn = jax.jit(jax.shard_map(members, mesh=mesh, in_specs=(spec, spec, P()), out_specs=spec,
+                                     check_vma=False))
     replicated = NamedSharding(mesh, P())
     overflow_fn = jax.jit(lambda nb: jnp.any(nb.did_buffer_overflow), out_shardings=replicated)
 
@@ -493,7 +494,7 @@ def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_real
     state = start(nbrs_h)
     writer = None
     lead = jax.process_index() == 0
-    masses = np.stack([np.asarray(m.derived(p).mass) for m, p in zip(models, params)])
+    masses = np.stack([model.mass(p) for p in params])   # the members share the topology
     if out is not None and lead:
         writer = SweepWriter(out, attrs=_attrs(model, models), names=keys, values=combos,
                              scenes=[scene_to_toml(s) for s in scenes],
@@ -514,9 +515,9 @@ def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_real
     dt = model.dt
     try:
         while done < plan["n_blocks"]:
-            k = min(plan["per_chunk"], plan["n_blocks"] - done)
+            active = min(k, plan["n_blocks"] - done)
             tc = time.perf_counter()
-            new_state, frames, reac = chunk_fn(P_d, state, k, plan["spf"], plan["spr"])
+            new_state, frames, reac = chunk_fn(P_d, state, jnp.asarray(active, jnp.int32))
             if contacts and bool(overflow_fn(new_state.nbrs)):
                 reallocs += 1
                 if reallocs > max_reallocations:
@@ -536,9 +537,10 @@ def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_real
                     state = dataclasses.replace(state, nbrs=_to_device(grown, sharding))
                 continue
             frames, reac = _to_host((frames, reac))
-            frames = jax.tree_util.tree_map(lambda a: a[:S], frames)
+            n_keep = active + (done + active == plan["n_blocks"] and active < k)   # blocks 0..active
+            frames = jax.tree_util.tree_map(lambda a: a[:S, :n_keep], frames)
             frames["time"] = frames["time"][0]
-            reac = reac[:S]
+            reac = reac[:S, :active * (plan["spf"] // plan["spr"])]
             if first_chunk == 0.0:
                 first_chunk = time.perf_counter() - tc
             s0 = done * plan["spf"]
@@ -550,14 +552,15 @@ def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_real
                                       f"in the chunk starting at step {s0} (t = {s0 * dt:.6g} s)")
             _store(writer, frames_all, reac_all, reac_t_all, frames, reac, reac_t)
             state = new_state
-            done += k
+            done += active
             if bar is not None:
-                bar.update(k * plan["spf"])
-        last = _to_host(observe_fn(P_d, state))
-        last = jax.tree_util.tree_map(lambda a: a[:S, None], last)
-        last["time"] = last["time"][0]
-        nb = len(model.boundary_names)
-        _store(writer, frames_all, reac_all, reac_t_all, last, np.zeros((S, 0, nb, 3)), np.zeros(0))
+                bar.update(active * plan["spf"])
+        if sum(len(f["time"]) for f in frames_all) < plan["n_blocks"] + 1:   # the last frame
+            last = _to_host(chunk_fn(P_d, state, jnp.asarray(0, jnp.int32))[1])
+            last = jax.tree_util.tree_map(lambda a: a[:S, :1], last)
+            last["time"] = last["time"][0]
+            nb = len(model.boundary_names)
+            _store(writer, frames_all, reac_all, reac_t_all, last, np.zeros((S, 0, nb, 3)), np.zeros(0))
     finally:
         if bar is not None:
             bar.close()

@@ -358,9 +358,9 @@ def contacts_kernel(model, inp: Inputs) -> Contribution:
         else:
             slot, on = jnp.zeros((0,), jnp.int32), jnp.zeros((0,), bool)
         with NV.scopes(pair_damping=ft.pair_damping, friction_eq5=ft.pair_friction):
-            F, Fd, e = NV.contacts(flags, inp.x0, inp.u, inp.v, inp.nbrs.idx, d.radius, d.mass,
-                                   d.material, tables, slot, on)
-        return Contribution(force=F, dissipative=Fd, elastic=e)
+            F, Fd, e, W = NV.contacts(flags, inp.x0, inp.u, inp.v, inp.nbrs.idx, d.radius, d.mass,
+                                      d.material, tables, slot, on, virial=inp.stress)
+        return Contribution(force=F, dissipative=Fd, elastic=e, virial=W)
 
 
 def contacts_granular(model, inp: Inputs) -> Contribution:
@@ -536,6 +536,7 @@ def walls_kernel(model, inp: Inputs) -> Contribution:
     cfg = tuple((kind, bool(ft.wall_damping[b]), bool(ft.wall_friction[b]))
                 for b, kind in enumerate(model.boundary_kinds))
     with NV.scopes(**{f"boundary_{name}": True for name in model.boundary_names}):
-        F, Fd, react, sc = NV.walls(cfg, inp.x0, inp.u, inp.v, d.radius, d.mass, d.material, mp, wp)
+        F, Fd, react, sc, W = NV.walls(cfg, inp.x0, inp.u, inp.v, d.radius, d.mass, d.material, mp, wp,
+                                       virial=inp.stress)
     return Contribution(force=F, dissipative=Fd, elastic=sc[0], reactions=react,
-                        boundary_power=sc[1], boundary_dissipation=sc[2])
+                        boundary_power=sc[1], boundary_dissipation=sc[2], virial=W)

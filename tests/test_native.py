@@ -446,6 +446,30 @@ def test_walls_kernel_several_boundaries_at_once(dtype):
     _check_walls(got, ref, dtype, cfg, args[7])
 
 
+def test_kernels_sum_the_virial_of_the_reference(dtype):
+    """The virial of a stress evaluation (Eq. 9's W_i = -sum_j f_ij (x) r_ij / 2 - sum_walls
+    f_iw (x) r_iw, what the frames' stress is made of) by the contact kernel (every
+    flag) and the walls kernel (WALL_MIX) against the pure-JAX terms' virial, to the
+    force tolerances (CONTACT_TOL32, WALL_TOL32 of the largest entry in float32): the
+    frames are observed with the kernels. A step (stress off) gets no virial."""
+    flags = NV.DAMPING | NV.FRICTION | NV.EXCLUSIVE
+    model, inp = _contacts_inputs(flags, *_contact_inputs(*_cloud(), dtype=dtype))
+    inp = dataclasses.replace(inp, stress=True)
+    got = jax.jit(lambda i: T.contacts_kernel(model, i).virial)(inp)
+    ref = jax.jit(lambda i: T.contacts(model, i).virial)(inp)
+    assert got.shape == ref.shape == (model.n, 3, 3) and float(jnp.max(jnp.abs(ref))) > 0
+    _close(got, ref, _tol(dtype, CONTACT_TOL32))
+    assert T.contacts_kernel(model, dataclasses.replace(inp, stress=False)).virial is None
+    rows, cfg = WALL_MIX
+    args = _wall_inputs(dtype)
+    model, inp = _walls_inputs(cfg, *args[:7], args[7][jnp.asarray(rows)])
+    inp = dataclasses.replace(inp, stress=True)
+    got = jax.jit(lambda i: T.walls_kernel(model, i).virial)(inp)
+    ref = jax.jit(lambda i: T.walls(model, i).virial)(inp)
+    assert got.shape == ref.shape and float(jnp.max(jnp.abs(ref))) > 0
+    _close(got, ref, _tol(dtype, WALL_TOL32))
+
+
 def test_walls_jvp_equals_finite_difference_of_reference(x64):
     """The jvp of the walls kernel (its custom_jvp: the jvp of jax_walls)
     against a central finite difference of jax_walls, float64, a plane and a

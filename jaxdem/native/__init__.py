@@ -151,21 +151,28 @@ def scopes(**terms):
 
 
 # ----------------------------------------------------------------- contacts
-def contacts(flags, x0, u, v, idx, radius, mass, material, tables, slot, intact):
+def contacts(flags, x0, u, v, idx, radius, mass, material, tables, slot, intact, virial=False):
     """Granular contacts over a contact list (:func:`jaxdem.terms.contacts`, fused):
     (force (N, 3), its dissipative part (N, 3), elastic energy). ``flags`` is a
     :class:`ContactFlag` set; ``tables`` (6, nm^2) holds the pair-type coefficients
     (jaxdem.derive.CONTACT_TABLE: E', contact area factor, alpha, lambda_d, zeta_t,
     mu_d); with ``EXCLUSIVE`` a slot whose bond (``slot``, -1 none) is intact is
-    skipped. No derivative rule of its own: :func:`jaxdem.terms.contacts_kernel` gives
-    it the JAX term's."""
+    skipped. With ``virial`` a fourth result, the virial -sum_j f_ij (x) r_ij / 2 of each
+    particle (N, 3, 3) (:func:`jaxdem.terms._virial`), else None. No derivative rule of
+    its own: :func:`jaxdem.terms.contacts_kernel` gives it the JAX term's."""
     n, dt = radius.shape[0], x0.dtype
     outs = (jax.ShapeDtypeStruct((n, 3), dt), jax.ShapeDtypeStruct((n, 3), dt),
-            jax.ShapeDtypeStruct((1,), dt))
-    F, Fd, e = _call("Contacts", outs, x0, u, v, idx.astype(jnp.int32), radius, mass,
-                     material.astype(jnp.int32), tables, slot.astype(jnp.int32),
-                     intact.astype(bool), flags=flags)
-    return F, Fd, e[0]
+            jax.ShapeDtypeStruct((1,), dt), _virial_room(n, virial, dt))
+    F, Fd, e, W = _call("Contacts", outs, x0, u, v, idx.astype(jnp.int32), radius, mass,
+                        material.astype(jnp.int32), tables, slot.astype(jnp.int32),
+                        intact.astype(bool), flags=flags)
+    return F, Fd, e[0], (W.reshape(n, 3, 3) if virial else None)
+
+
+def _virial_room(n: int, virial: bool, dtype):
+    """The virial result of a kernel: (N, 9), or (0,) where none is wanted (the kernel
+    sums it only when it has the room)."""
+    return jax.ShapeDtypeStruct((n, 9) if virial else (0,), dtype)
 
 
 # -------------------------------------------------------------------- bonds
@@ -197,19 +204,22 @@ def wall_flags(cfg) -> np.ndarray:
                      | (WallFlag.BOX if kind == "box" else 0) for kind, damp, fric in cfg], np.int32)
 
 
-def walls(cfg, x0, u, v, radius, mass, material, mp, wp):
+def walls(cfg, x0, u, v, radius, mass, material, mp, wp, virial=False):
     """Every rigid boundary of ``cfg`` ((kind, dashpot, friction) per boundary;
     :func:`jaxdem.terms.walls`, fused): (force (N, 3), dissipative part (N, 3),
     reactions (B, 3), (elastic energy, sum f . V_b, sum f_d . V_b)). ``mp`` (5, nm)
     holds E', contact area factor, alpha, damping and viscosity ratios per material;
     ``wp`` (B, 16) origin, shift, shape (unit normal or half size), velocity, E,
-    damping, viscosity, friction per boundary."""
+    damping, viscosity, friction per boundary. With ``virial`` a fifth result, the
+    virial -sum_walls f_iw (x) r_iw of each particle (N, 3, 3), else None."""
     n, dt = x0.shape[0], x0.dtype
     wf = wall_flags(cfg)
     outs = (jax.ShapeDtypeStruct((n, 3), dt), jax.ShapeDtypeStruct((n, 3), dt),
-            jax.ShapeDtypeStruct((len(cfg), 3), dt), jax.ShapeDtypeStruct((3,), dt))
-    return tuple(_call("Walls", outs, x0, u, v, radius, mass, material.astype(jnp.int32), mp, wp,
-                       jnp.asarray(wf)))
+            jax.ShapeDtypeStruct((len(cfg), 3), dt), jax.ShapeDtypeStruct((3,), dt),
+            _virial_room(n, virial, dt))
+    *out, W = _call("Walls", outs, x0, u, v, radius, mass, material.astype(jnp.int32), mp, wp,
+                    jnp.asarray(wf))
+    return (*out, W.reshape(n, 3, 3) if virial else None)
 
 
 def gone(before, after, room: int):

@@ -129,6 +129,26 @@ struct Accumulator {
   }
 };
 
+// The per-particle virial W_i (N, 9) of a stress evaluation (terms: Contribution.virial,
+// Eq. 9), zeroed; nullptr when the caller gave no room for it (a (0,) buffer: a step).
+template <typename T, ffi::DataType DT>
+inline T* virial_of(ffi::ResultBuffer<DT>& Wb, int64_t n) {
+  if (Wb->element_count() != 9 * n) return nullptr;
+  T* W = Wb->typed_data();
+  std::memset(W, 0, sizeof(T) * 9 * n);
+  return W;
+}
+
+// -f (x) dx / 2 of a pair (force f on i, dx = x_i - x_j) to both particles (terms._virial).
+template <typename T>
+inline void add_virial(T* W, int64_t i, int64_t j, const T* f, const T* dx) {
+  for (int a = 0; a < 3; ++a)
+    for (int c = 0; c < 3; ++c) {
+      const T w = T(-0.5) * f[a] * dx[c];
+      W[9 * i + 3 * a + c] += w, W[9 * j + 3 * a + c] += w;
+    }
+}
+
 // Granular contacts over the slots of a contact list (contacts.contact_pairs).
 // flags: contact_flag (dashpot, Eq. 5 friction, intact bonds mask their slot).
 // tables: (6, nm * nm) pair-type coefficients e, ac, alpha, lam, zt, mu.
@@ -137,7 +157,8 @@ ffi::Error Contacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
                     ffi::Buffer<ffi::S32> idxb, ffi::Buffer<DT> radb, ffi::Buffer<DT> massb,
                     ffi::Buffer<ffi::S32> matb, ffi::Buffer<DT> tabb, ffi::Buffer<ffi::S32> slotb,
                     ffi::Buffer<ffi::PRED> intactb, ffi::ResultBuffer<DT> Fb,
-                    ffi::ResultBuffer<DT> Fdb, ffi::ResultBuffer<DT> eb, int64_t flags) {
+                    ffi::ResultBuffer<DT> Fdb, ffi::ResultBuffer<DT> eb, ffi::ResultBuffer<DT> Wb,
+                    int64_t flags) {
   using T = ffi::NativeType<DT>;
   const int64_t n = radb.element_count();
   const int64_t cap = idxb.element_count() / 2;
@@ -157,6 +178,7 @@ ffi::Error Contacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
   T* Fd = Fdb->typed_data();
   std::memset(F, 0, sizeof(T) * 3 * n);
   std::memset(Fd, 0, sizeof(T) * 3 * n);
+  T* W = virial_of<T>(Wb, n);
   Accumulator<T> acc(F, Fd);
   double energy = 0.0;
   for (int64_t p = 0; p < cap; ++p) {
@@ -185,6 +207,7 @@ ffi::Error Contacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
                                  T(2) * tab[4 * nt + t] * sm, tab[5 * nt + t], nrm, dv, damping,
                                  friction, f, g));
     acc.add(i, j, f, g);
+    if (W) add_virial(W, i, j, f, dx);
   }
   acc.flush();
   eb->typed_data()[0] = T(energy);
@@ -409,7 +432,8 @@ template <ffi::DataType DT>
 ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ffi::Buffer<DT> radb,
                  ffi::Buffer<DT> massb, ffi::Buffer<ffi::S32> matb, ffi::Buffer<DT> mpb,
                  ffi::Buffer<DT> wpb, ffi::Buffer<ffi::S32> wfb, ffi::ResultBuffer<DT> Fb,
-                 ffi::ResultBuffer<DT> Fdb, ffi::ResultBuffer<DT> reb, ffi::ResultBuffer<DT> scb) {
+                 ffi::ResultBuffer<DT> Fdb, ffi::ResultBuffer<DT> reb, ffi::ResultBuffer<DT> scb,
+                 ffi::ResultBuffer<DT> Wb) {
   using T = ffi::NativeType<DT>;
   const int64_t n = radb.element_count();
   const int64_t nm = mpb.element_count() / 5;
@@ -425,6 +449,7 @@ ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ff
   T* react = reb->typed_data();
   std::memset(F, 0, sizeof(T) * 3 * n);
   std::memset(Fd, 0, sizeof(T) * 3 * n);
+  T* W = virial_of<T>(Wb, n);
   double energy = 0.0, p_bound = 0.0, p_diss = 0.0;
   alignas(64) T hb[kBlock];   // a plane: the gaps of a block of particles (pass 1)
   for (int64_t b = 0; b < nw; ++b) {
@@ -498,6 +523,9 @@ ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ff
         p_diss += double(g[k] * w[9 + k]);
       }
       rx -= double(f[0]), ry -= double(f[1]), rz -= double(f[2]);
+      if (W)   // -f (x) r_iw, r_iw = h n from the boundary to the centre
+        for (int a = 0; a < 3; ++a)
+          for (int c = 0; c < 3; ++c) W[9 * i + 3 * a + c] -= f[a] * h * nrm[c];
     }
     react[3 * b] = T(rx), react[3 * b + 1] = T(ry), react[3 * b + 2] = T(rz);
   }
@@ -632,7 +660,8 @@ ffi::Error Gone(ffi::Buffer<ffi::PRED> beforeb, ffi::Buffer<ffi::PRED> afterb,
   XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                              \
       NAME, Contacts<DT>,                                                                     \
       ffi::Ffi::Bind() ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT) \
-          ARG_I.Arg<ffi::Buffer<ffi::PRED>>() RET_T(DT) RET_T(DT) RET_T(DT).Attr<int64_t>("flags"));
+          ARG_I.Arg<ffi::Buffer<ffi::PRED>>() RET_T(DT) RET_T(DT) RET_T(DT) RET_T(DT)          \
+              .Attr<int64_t>("flags"));
 #define JAXDEM_BONDS(NAME, DT)                                                                \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                              \
       NAME, Bonds<DT>,                                                                        \
@@ -644,7 +673,7 @@ ffi::Error Gone(ffi::Buffer<ffi::PRED> beforeb, ffi::Buffer<ffi::PRED> afterb,
   XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                              \
       NAME, Walls<DT>,                                                                        \
       ffi::Ffi::Bind() ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT)       \
-          ARG_T(DT) ARG_I RET_T(DT) RET_T(DT) RET_T(DT) RET_T(DT));
+          ARG_T(DT) ARG_I RET_T(DT) RET_T(DT) RET_T(DT) RET_T(DT) RET_T(DT));
 
 JAXDEM_CONTACTS(JaxdemContactsF32, ffi::F32)
 JAXDEM_CONTACTS(JaxdemContactsF64, ffi::F64)
