@@ -17,7 +17,9 @@ _EXPORTS = {
     **dict.fromkeys(("load_scene", "scene_from_dict", "scene_to_toml"), "config"),
     **dict.fromkeys(("Model", "Params", "State"), "model"),
     "build": "build",
-    **dict.fromkeys(("OutputError", "Result", "SimulationError", "resume", "simulate"), "runner"),
+    **dict.fromkeys(("HealthError", "OutputError", "Result", "SimulationError", "resume", "simulate"),
+                   "runner"),
+    "HealthWarning": "health",
     **dict.fromkeys(("SweepResult", "load_sweep", "sweep"), "sweep"),
 }
 __all__ = list(_EXPORTS)

@@ -19,7 +19,7 @@ from . import terms as T
 from .bonds import find_bonds
 from .coefficients import MATERIAL_PARAMS
 from .errors import PerformanceWarning, SceneError
-from .extremes import check_scales, impact_limit
+from .extremes import check_loads, check_scales, impact_limit
 from .model import Model
 from .neighbors import ContactList
 from .scene import Box, Plane, Scene
@@ -238,7 +238,7 @@ def features(scene: Scene, a: dict, mt: dict) -> Features:
 def time_step(scene: Scene, a: dict, mt: dict, feats: Features) -> tuple[dict, float]:
     """(the stability estimate of :func:`jaxdem.timestep.stable_dt` with the impact
     limit of :mod:`jaxdem.extremes`, the time step): run.dt_safety x the limit, or
-    run.dt checked against it. Refuses an impact the barrier cannot hold."""
+    run.dt checked against it. Refuses an impact or a load the barrier cannot hold."""
     B, run, pairs = scene.boundaries, scene.run, a["pairs"]
     mass = mt["density"][a["material"]] * a["volume"]
     walls = [{"young": b.young, "damping_ratio": b.damping_ratio, "friction": b.friction,
@@ -267,6 +267,11 @@ def time_step(scene: Scene, a: dict, mt: dict, feats: Features) -> tuple[dict, f
                          f"{imp['speed']:.4g} m/s closing speed a pair carries "
                          f"{imp['energy_ratio']:.3g} x the energy the barrier absorbs before the "
                          "centres meet (set run.force_dt = true to run anyway)")
+    # a constant force the barrier cannot hold (loads and gravity), as impacts above
+    walls_e = [{"young": b.young} for b in B]
+    ld = check_loads(scene, mass, a["radius"], a["material"], a["body"], a["load_body"],
+                     a["params"]["load_force"], run.gravity, mt, walls_e, mt["penetration_fraction"])
+    info["load_ratio"] = ld["ratio"]
     if imp["dt"] < info["limit"]:
         info["limit"], info["limited_by"] = imp["dt"], "impact"
     limit = info["limit"]

@@ -75,6 +75,9 @@ def _run(args) -> int:
         if len(r["force"]):
             mag = (r["force"] ** 2).sum(-1) ** 0.5
             print(f"boundary {name}: peak reaction {mag.max():.4g} N")
+    h = res.health or {}
+    print(f"health: {h.get('health', '?')}" + (f"; first violation {h['health_message']}"
+                                                 if "health_message" in h else ""))
     print(f"wrote {out}")
     print(line(res.timings))
     return 0

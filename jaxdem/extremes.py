@@ -12,6 +12,19 @@
   barrier is linear (a constant force F_m), so it absorbs at most
   Phi_b(s_m) + F_m (s_m + r_0) before the centres meet: an impact with more energy
   than that would pass through whatever the step, and is refused.
+* :func:`load_limit` / :func:`check_loads`: the same barrier against a constant
+  force. A particle's share f of the external force (its load share plus m g) pushes
+  it into whatever it leans on; moving from where the barrier starts (s = s_b) to
+  where the centres meet (s = -r_0) the force does the work f (s_b + r_0), which the
+  barrier must absorb before the centres meet: f (s_b + r_0) <= Phi_b(s_m) + F_m (s_m
+  + r_0), the impact capacity above. (Statically the barrier holds at most its
+  linear-tail force F_m; the work condition is the dynamic one, a load applied at
+  once, and lies within 15 % of F_m.) The wall is the mirror pair again, with the
+  same ratio. A share above that limit passes through whatever the step and is
+  refused. It is a necessary condition only: a particle resting on several contacts
+  could hold more, but a loaded body passes its load to its support through chains in
+  which particles carry their neighbours' shares too; the running health checks of
+  :mod:`jaxdem.health` catch what this misses.
 * :func:`check_scales`: particles so small or light that their mass, volume,
   stiffness or k/m is not a normal number of the working precision with room to
   spare (near-zero radii and masses) are refused with a :class:`SceneError`.
@@ -50,6 +63,64 @@ def barrier_absorption(v_rel, m_eff, R, alpha, ae):
         s = s_m
     stiff = 2.0 * k_b * s_b * s_b / s ** 3
     return s, stiff, capacity
+
+
+def load_limit(R, alpha, ae) -> float:
+    """The largest constant force [N] the barrier of a pair of radius R (alpha, A E' =
+    ``ae``) can hold before the centres meet: capacity / (s_b + r_0) (module docstring)."""
+    _, _, capacity = barrier_absorption(0.0, 1.0, R, alpha, ae)
+    s_b = alpha * R
+    r0 = 2.0 * R - 2.0 * s_b
+    return capacity / (s_b + r0)
+
+
+def check_loads(scene, mass, radius, material, body, load_body, load_force, gravity,
+                mat_table, walls, alpha) -> dict:
+    """Refuse (:class:`SceneError` on ``loads[k].force``) a load whose share on a
+    particle, with the particle's weight, exceeds :func:`load_limit` against a particle
+    of its own material and against every boundary. Returns {"ratio": the largest
+    share / limit, "load": its load's index or None}."""
+    m = np.asarray(mass, np.float64)
+    R = np.asarray(radius, np.float64)
+    mat = np.asarray(material)
+    body = np.asarray(body)
+    f = np.zeros((len(m), 3))
+    lf = np.asarray(load_force, np.float64).reshape(-1, 3)
+    for k, b in enumerate(np.asarray(load_body, int)):
+        member = body == b
+        f[member] += lf[k][None, :] * (m[member] / m[member].sum())[:, None]
+    f += m[:, None] * np.asarray(gravity, np.float64)[None, :]
+    share = np.linalg.norm(f, axis=1)
+    out = {"ratio": 0.0, "load": None}
+    if not len(m) or not share.any():
+        return out
+    ep = np.asarray(mat_table["e_prime"], np.float64)
+    ac = np.asarray(mat_table["contact_area_factor"], np.float64)
+    limit = np.full(len(m), math.inf)
+    for a in np.unique(mat):
+        sa = mat == a
+        r = float(R[sa].min())
+        al = float(alpha[a])
+        lims = [load_limit(r, al, K.contact_ae(ac[a], ep[a], r, r))] if len(m) > 1 else []
+        lims += [load_limit(r, al, K.contact_ae(ac[a], K.series_modulus(ep[a], w["young"]), r, r))
+                 for w in walls]
+        if lims:
+            limit[sa] = min(lims)
+    ratio = share / limit
+    i = int(np.argmax(ratio))
+    out["ratio"] = float(ratio[i])
+    loads_on = [k for k, b in enumerate(np.asarray(load_body, int)) if b == body[i]]
+    out["load"] = loads_on[0] if loads_on else None
+    if out["ratio"] > 1.0 and not scene.run.force_dt:
+        b = int(body[i])
+        where = (f"loads[{out['load']}].force", list(scene.loads[out["load"]].force)) \
+            if out["load"] is not None else ("run.gravity", list(scene.run.gravity))
+        raise SceneError(where[0], where[1],
+                         f"a force the no-penetration barrier can hold: particle {i} (of body "
+                         f"{scene.bodies[b].name!r}, radius {R[i]:.4g} m, mass {m[i]:.4g} kg) carries "
+                         f"{share[i]:.4g} N of it, {out['ratio']:.3g} x the {limit[i]:.4g} N its barrier "
+                         "holds before the centres meet (set run.force_dt = true to run anyway)")
+    return out
 
 
 def impact_limit(mass, radius, material, velocity, mat_table, walls, alpha) -> dict:

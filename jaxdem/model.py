@@ -26,6 +26,7 @@ from . import fracture
 from . import granular as G
 from . import terms as T
 from .coefficients import MATERIAL_PARAMS
+from .contacts import relative_position
 from .derive import Derived, Topology, derive, pytree_dataclass
 from .errors import SceneError
 
@@ -417,6 +418,42 @@ class Model:
                 "boundary_work": st.boundary_work + half[1], "external_work": st.external_work + half[2],
                 "fracture": out.fracture, **extra}
 
+    def health_probe(self, params: Params, d: Derived, st: State) -> dict:
+        """The closest pair at x_n relative to the no-penetration barrier (a small
+        reduction for :mod:`jaxdem.health`): ``gap_min`` = min (r - r0) / delta over the
+        contact list's pairs and the intact bonds, with r0 = r_ref - 2 delta the
+        barrier's minimum distance (where it diverges, potential.py) and delta = alpha
+        rbar; 1 where the barrier starts, 0 at r0, negative past it. ``gap_pair``: the
+        two particles of that pair. Empty without contacts and bonds."""
+        ft = self.features
+        cands = []
+        if ft.contacts:
+            i, j = st.nbrs.idx[0], st.nbrs.idx[1]
+            mask = i < self.n
+            if ft.exclusive:   # an intact bond replaces its contact: checked as a bond
+                sb = st.contact_bond
+                mask = mask & ~((sb >= 0) & st.intact[jnp.maximum(sb, 0)])
+            ic, jc = jnp.where(mask, i, 0), jnp.where(mask, j, 0)
+            dx = relative_position(st.x0, st.u, ic, jc)
+            r = jnp.sqrt(jnp.sum(dx * dx, axis=-1))
+            law = T.pair_law(self, d, ic, jc)
+            g = (r - 2.0 * law.rbar) / (law.alpha * law.rbar) + 2.0
+            cands.append((jnp.where(mask, g, jnp.inf), ic, jc))
+        if ft.bonds:
+            b = d.bond
+            dx = relative_position(st.x0, st.u, b.i, b.j)
+            r = jnp.sqrt(jnp.sum(dx * dx, axis=-1))
+            r_ref = jnp.minimum(b.r_e, 2.0 * b.rbar)
+            g = (r - r_ref) / (b.alpha * b.rbar) + 2.0
+            cands.append((jnp.where(st.intact, g, jnp.inf), b.i, b.j))
+        if not cands:
+            return {}
+        g = jnp.concatenate([c[0] for c in cands])
+        i = jnp.concatenate([c[1] for c in cands])
+        j = jnp.concatenate([c[2] for c in cands])
+        k = jnp.argmin(g)
+        return {"gap_min": g[k], "gap_pair": jnp.stack([i[k], j[k]]).astype(jnp.int32)}
+
     def run_constants(self, d: Derived, state: State) -> Derived:
         """``d`` with what stays constant over a run of ``state`` (x0 never changes):
         the fused bond kernel's x0_i - x0_j (3, nb), which saves it gathering x0."""
@@ -438,7 +475,8 @@ class Model:
               steps_per_reaction: int):
         """``n_frames`` blocks of ``steps_per_frame`` steps; a frame is observed at the
         start of every block and the boundary reactions are averaged over every
-        ``steps_per_reaction`` steps. Returns (state, frames, reactions [k, B, 3])."""
+        ``steps_per_reaction`` steps; each frame carries :meth:`health_probe` too.
+        Returns (state, frames, reactions [k, B, 3])."""
         d = self.run_constants(self.derived(params, state), state)
         n_sub = steps_per_frame // steps_per_reaction
 
@@ -451,6 +489,7 @@ class Model:
 
         def block(s, _):
             frame = self.observe(params, d, s)
+            frame.update(self.health_probe(params, d, s))   # jaxdem.health's overlap check
             s, r = lax.scan(sample, s, None, length=n_sub)
             return s, (frame, r)
 

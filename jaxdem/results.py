@@ -109,6 +109,8 @@ def summary(res: dict) -> str:
                      f"boundary work {e['boundary_work'][-1]:.4g}, external work {e['external_work'][-1]:.4g}")
         lines.append(f"energy balance: {tot[0]:.6g} -> {tot[-1]:.6g} J "
                      f"(drift {(tot[-1] - tot[0]) / scale:+.2e} of the largest total)")
+    from .health import report
+    lines += report(res)
     if nb and "bond_intact" in fr and len(fr["bond_intact"]):
         broken = int(nb - fr["bond_intact"][-1].sum())
         lines.append(f"broken bonds: {broken} of {nb} ({100 * broken / nb:.1f} %)")

@@ -27,6 +27,7 @@ from .config import scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
 from .io import ENERGY_KEYS, FRAME_KEYS, ResultWriter, read_checkpoint
 from .build import build
+from .health import HealthMonitor, describe as describe_violation
 from .model import Model, State
 from .scene import Scene
 from .timing import PhaseClock
@@ -40,6 +41,19 @@ class SimulationError(RuntimeError):
     def __init__(self, message, *, step=None, particle=None, body=None, frames_kept=None):
         super().__init__(message)
         self.step, self.particle, self.body, self.frames_kept = step, particle, body, frames_kept
+
+
+class HealthError(SimulationError):
+    """A run stopped by a failed health check (``run.health = "stop"``,
+    :mod:`jaxdem.health`): ``kind`` ("energy", "boundary", "extent", "overlap"),
+    ``boundary``, ``quantity`` and ``value`` say what failed, ``step`` and ``particle``
+    where; the frames before the first bad one are kept."""
+
+    def __init__(self, message, *, violation, frames_kept):
+        v = violation
+        super().__init__(message, step=v.step, particle=v.particle, body=v.body, frames_kept=frames_kept)
+        self.kind, self.boundary, self.quantity, self.value = v.kind, v.boundary, v.quantity, v.value
+        self.violation = v
 
 
 class OutputError(SimulationError):
@@ -76,6 +90,7 @@ class Result(RunRecord):
     complete: bool = True
     resumed_from: int = 0
     timings: dict | None = None   # jaxdem.timing.PhaseClock.summary: time_build, ..., step_rate
+    health: dict | None = None    # jaxdem.health.HealthMonitor.attrs: the verdict, as in the file
 
 
 def frame_count(run) -> tuple[int, float]:
@@ -142,7 +157,9 @@ def simulate(scene: Scene, out: str | Path | None = None, *, precision: str | No
     precision. ``overwrite=False`` refuses an existing ``out`` (the CLI's default).
     ``max_chunks`` stops after that many chunks, leaving a file to resume.
     A non-finite state stops the run with a :class:`SimulationError` naming the step
-    and the first bad particle; a failed write raises :class:`OutputError`. Both keep
+    and the first bad particle; a failed write raises :class:`OutputError`; a failed
+    health check (:mod:`jaxdem.health`: energy balance, containment, overlaps past the
+    barrier) raises :class:`HealthError` or warns, as ``run.health`` says. All keep
     every good frame.
     """
     use_compilation_cache()   # JAX's persistent cache, once per process (jaxdem.cache)
@@ -222,7 +239,8 @@ def _check_out(scene: Scene, out: Path, resume: bool, overwrite: bool) -> None:
                 raise SceneError("--resume", str(out), "a result with a checkpoint (the run "
                                  "stopped before its first chunk was written; start it again)")
             stored = tomllib.loads(f.attrs["scene"])
-        diff = _first_difference(stored, scene_to_dict(scene))
+        # through the reader: a key added since (with its default) is not a difference
+        diff = _first_difference(scene_to_dict(scene_from_dict(stored)), scene_to_dict(scene))
         if diff:
             raise SceneError("--resume", str(out), f"a result of the same scene: {diff[0]} is "
                              f"{diff[1]!r} in the file, {diff[2]!r} here")
@@ -316,6 +334,13 @@ def _locate_nonfinite(model: Model, params, state, n_steps: int):
     return None
 
 
+def _health_error(v, frames_kept, out) -> HealthError:
+    kept = f"{frames_kept} good frames kept" + (f" in {out}" if out is not None else "")
+    return HealthError(f"health check failed {describe_violation(v)}; {kept} (run.health = "
+                       "\"warn\" to go on; check run.dt, the materials and the loads)",
+                       violation=v, frames_kept=frames_kept)
+
+
 def _nonfinite_error(model, where, frames_kept, out, fallback_step, frame_step=None) -> SimulationError:
     dt = model.dt
     kept = f"{frames_kept} good frames kept" + (f" in {out}" if out is not None else "")
@@ -373,6 +398,21 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
             capacity = max(model.n, int(model.contact_list.count_pairs(model.a["position"])
                                         * model.contact_list.capacity_multiplier))
         state = model.init_state(params, neighbor_capacity=capacity)
+    health = HealthMonitor.of_model(model, params)
+    if resume:   # the balance's reference and the verdict so far, from the frames kept
+        health.check(frames_all[0], record_only=True)
+    health_stop = False
+
+    def stop_health(v, frames, reac, reac_t):
+        """Keep the frames before the failing one (v.frame) and raise the HealthError."""
+        nonlocal health_stop
+        if frames is not None:
+            n_r = v.frame * (plan["spf"] // plan["spr"])
+            _store(writer, frames_all, reac_all, reac_t_all,
+                   jax.tree_util.tree_map(lambda a: a[:v.frame], frames), reac[:n_r], reac_t[:n_r])
+        health_stop = True
+        raise _health_error(v, counts()[0], out)
+
     chunk_fn = jax.jit(model.chunk, static_argnums=(2, 3, 4))
     observe_fn = jax.jit(lambda p, s: model.observe(p, model.derived(p, s), s))
     show = progress if progress is not None else (sys.stderr.isatty() and plan["n_steps"] >= 20000)
@@ -424,6 +464,9 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
             if bad.any() or blown:
                 keep = int(np.argmax(bad)) if bad.any() else len(bad)
                 good = jax.tree_util.tree_map(lambda a: a[:keep], frames)
+                v = health.check(good) if keep else None   # an earlier sign of the blow-up
+                if v is not None and health.mode == "stop":
+                    stop_health(v, frames, reac, reac_t)
                 r = reac[:keep * n_sub]
                 fin = np.all(np.isfinite(r), axis=(1, 2))
                 nr = int(np.argmin(fin)) if not fin.all() else len(r)
@@ -431,6 +474,9 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                 where = _locate_nonfinite(model, params, state, k * plan["spf"])
                 raise _nonfinite_error(model, where, counts()[0], out, s0,
                                        s0 + keep * plan["spf"] if bad.any() else None)
+            v = health.check(frames)   # jaxdem.health: energy, containment, overlaps
+            if v is not None and health.mode == "stop":
+                stop_health(v, frames, reac, reac_t)
             if writer is not None:
                 arrays, meta = _state_arrays(new_state)
                 _check_space(writer, counts()[0], frames, reac, arrays)
@@ -448,6 +494,9 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                 bar.update(k * plan["spf"])
         if done >= plan["n_blocks"]:
             last = jax.tree_util.tree_map(lambda a: np.asarray(a)[None], observe_fn(params, state))
+            v = health.check(last)
+            if v is not None and health.mode == "stop":
+                stop_health(v, None, None, None)
             nb = len(model.boundary_names)
             _store(writer, frames_all, reac_all, reac_t_all, last, np.zeros((0, nb, 3)), np.zeros(0))
             complete = True
@@ -462,7 +511,7 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
         elif writer is not None:
             try:
                 writer.close(wall_time=time.perf_counter() - t0, reallocations=reallocs,
-                             complete=complete, **timings)
+                             complete=complete, **timings, **health.attrs(stopped=health_stop))
             except (OSError, RuntimeError):
                 if finished:   # the file failed only now: report it (else the first error stands)
                     raise OutputError(f"cannot finish writing {out}; its frames and checkpoint "
@@ -476,7 +525,7 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                   path=out, n_steps=plan["n_steps"],
                   wall_time=time.perf_counter() - t0, first_chunk_time=first_chunk,
                   reallocations=reallocs, complete=complete, resumed_from=resumed_from,
-                  timings=timings)
+                  timings=timings, health=health.attrs())
 
 
 def _open_writer(out: Path, make):

@@ -367,6 +367,14 @@ class Run:
     rotations: give grains angular velocities (moment of inertia 2/5 m R^2) driven by
     the torques of the tangential and rolling forces; default false (the paper's
     particles do not rotate).
+    health: what the runner does when a chunk fails a health check (:mod:`jaxdem.health`:
+    the energy balance, particles through a boundary or outside the scene's extent,
+    pairs past the barrier's minimum distance): "stop" (default: a
+    :class:`jaxdem.runner.HealthError` naming the step, the particle or boundary and the
+    quantity, every good frame kept), "warn" (a :class:`jaxdem.health.HealthWarning`,
+    the run goes on) or "off".
+    energy_tolerance: the largest energy-balance error allowed, relative to the run's
+    energy scale (the largest magnitude any term of the balance has reached).
     """
 
     t_end: float = 0.01
@@ -386,6 +394,8 @@ class Run:
     max_memory: float | None = None
     tangential: str = "eq5"
     rotations: bool = False
+    health: str = "stop"
+    energy_tolerance: float = 0.1
 
     def validate(self, path="run"):
         _num(f"{path}.t_end", self.t_end, lo=0, lo_open=True)
@@ -411,6 +421,8 @@ class Run:
         _choice(f"{path}.tangential", self.tangential, ("eq5", "history"))
         if not isinstance(self.rotations, bool):
             raise SceneError(f"{path}.rotations", self.rotations, "true or false")
+        _choice(f"{path}.health", self.health, ("stop", "warn", "off"))
+        _num(f"{path}.energy_tolerance", self.energy_tolerance, lo=0, lo_open=True)
 
 
 @dataclass

@@ -564,7 +564,7 @@ def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_real
         if writer is not None:
             writer.close(wall_time=time.perf_counter() - t0, reallocations=reallocs)
     frames = {k: np.concatenate([f[k] for f in frames_all], axis=0 if k == "time" else 1)
-              for k in frames_all[0]}
+              for k in frames_all[0] if all(k in f for f in frames_all)}   # the last frame: no probe
     reac = np.concatenate(reac_all, axis=1)
     reac_t = np.concatenate(reac_t_all)
     reactions = {name: {"time": reac_t, "force": reac[:, :, b]} for b, name in enumerate(model.boundary_names)}
