@@ -10,17 +10,22 @@ and creates energy; these checks catch it from the frames a chunk already return
   balance has reached so far (gravity: its change), plus the rounding of the terms in
   the working precision. An explosion creates energy that no term books, so its error
   is of the order of the scale itself; the shipped scenes stay below 1e-3.
-* **containment**: a particle's centre closer to a boundary than the barrier's minimum
-  distance R (1 - alpha) (where the wall's barrier diverges, :mod:`jaxdem.boundaries`;
-  the start of a run is refused on the same criterion, :func:`jaxdem.checks.check_geometry`)
-  has gone through it; a centre outside the scene's extent has left the scene. The
-  extent is the bounding box of the initial particles and of the box boundaries
-  along their paths, enlarged on every side by its largest edge plus twice the
-  distance a free particle can travel in t_end under the scene's drives: its initial
-  speed, gravity, the largest load acceleration and the fastest boundary.
-* **overlaps**: a pair closer than the barrier's minimum distance r0 = r_ref - 2 delta
-  (a contact or an intact bond, :meth:`jaxdem.model.Model.health_probe`, a reduction
-  inside the compiled chunk) has passed through the barrier.
+* **containment**: the barrier of a boundary diverges where a centre is R (1 - alpha)
+  from it (:mod:`jaxdem.boundaries`; the start of a run is refused on that
+  criterion, :func:`jaxdem.checks.check_geometry`) and continues as a constant force
+  F_m (its linear tail) from there to the wall itself; the impact and load checks of
+  :mod:`jaxdem.extremes` admit whatever that tail stops before the centre reaches the
+  wall, so a fast impact may pass R (1 - alpha) a little and come back. A centre
+  closer than half of R (1 - alpha) has used more than half of that reach and has
+  gone through the boundary (``PENETRATED``). A centre outside the scene's extent has
+  left the scene: the extent is the bounding box of the initial particles and of the
+  box boundaries along their paths, enlarged on every side by its largest edge plus
+  twice the distance a free particle can travel in t_end under the scene's drives
+  (its initial speed, gravity, the largest load acceleration, the fastest boundary).
+* **overlaps**: the same for pairs: a contact or an intact bond closer than half the
+  barrier's minimum distance r0 = r_ref - 2 alpha rbar (the minimum of r / r0 is
+  reduced inside the compiled chunk at every frame,
+  :meth:`jaxdem.model.Model.health_probe`).
 
 ``run.health`` says what a violation does: "stop" raises
 :class:`jaxdem.runner.HealthError` (a :class:`jaxdem.runner.SimulationError`; the frames before the first bad one are
@@ -42,6 +47,7 @@ from .io import total_energy
 BALANCE_TERMS = ("kinetic_leapfrog", "elastic", "gravity", "dissipated", "fracture",
                  "boundary_work", "external_work")
 ROUNDING_FACTOR = 100.0   # the balance's rounding: this x eps x the sum of |terms|
+PENETRATED = 0.5          # a centre distance below this x the barrier's minimum: through it
 
 
 class HealthWarning(UserWarning):
@@ -100,7 +106,7 @@ class HealthMonitor:
     source_index: np.ndarray | None = None
     e0: dict | None = None
     scale: float = 0.0
-    worst: dict = field(default_factory=dict)     # kind -> the largest ratio value / limit seen
+    worst: dict = field(default_factory=dict)     # kind -> the worst value seen / its limit (> 1 fails)
     first: Violation | None = None               # the first violation of the run
     warned: set = field(default_factory=set)
     checked_frames: int = 0
@@ -234,14 +240,14 @@ class HealthMonitor:
             shift = w["velocity"][None, :] * (np.clip(t, t0, t1) - t0)[:, None]
             rel = x - (w["origin"][None, :] + shift)[:, None, :]
             h = rel @ w["shape"] if w["kind"] == "plane" else _box_distance(rel, 0.0, w["shape"])
-            depth = (h0[None, :] - h) / self.radius[None, :]   # > 0: past the barrier's reach
+            depth = 1.0 - h / h0[None, :]   # 0 at the barrier's minimum distance, 1 at the wall
             worst = max(worst, float(depth.max()))
-            rows = np.flatnonzero((depth > 0).any(axis=1))
+            rows = np.flatnonzero((depth > 1.0 - PENETRATED).any(axis=1))
             if len(rows) and (best is None or rows[0] < best[0]):
                 f = int(rows[0])
                 i = int(np.argmax(depth[f]))   # the deepest particle of the first bad frame
                 best = (f, w, i, float(h[f, i]))
-        self._note("boundary", worst + 1.0)
+        self._note("boundary", worst / (1.0 - PENETRATED))
         if best is None:
             return None
         f, w, i, h = best
@@ -249,10 +255,11 @@ class HealthMonitor:
             "inside" if w["kind"] == "box" and h < 0 else "through the barrier of"
         return Violation(
             "boundary", f, int(round(t[f] / self.dt)), float(t[f]), "distance from the boundary", h,
-            float(h0[i]),
+            float(PENETRATED * h0[i]),
             f"{self._who(i)} is {side} boundary {w['name']!r}: its centre at {_vec(x[f, i])} m is "
-            f"{h:.4g} m from it, less than the barrier's minimum distance R (1 - alpha) = {h0[i]:.4g} m",
-            particle=i, body=self.body_names[int(self.body[i])], boundary=w["name"])
+            f"{h:.4g} m from it, less than {PENETRATED:g} x the barrier's minimum distance "
+            f"R (1 - alpha) = {h0[i]:.4g} m", particle=i, body=self.body_names[int(self.body[i])],
+            boundary=w["name"])
 
     def _extent(self, fr: dict, n: int) -> Violation | None:
         if "position" not in fr:
@@ -273,26 +280,26 @@ class HealthMonitor:
             body=self.body_names[int(self.body[i])])
 
     def _overlap(self, fr: dict, n: int) -> Violation | None:
-        if "gap_min" not in fr:
+        if "closest" not in fr:
             return None
-        g = np.asarray(fr["gap_min"], np.float64).reshape(-1)
-        fin = g[np.isfinite(g)]
+        q = np.asarray(fr["closest"], np.float64).reshape(-1)
+        fin = q[np.isfinite(q)]
         if len(fin):
-            self._note("overlap", 1.0 - float(fin.min()))
-        bad = np.flatnonzero(g < 0)
+            self._note("overlap", (1.0 - float(fin.min())) / (1.0 - PENETRATED))
+        bad = np.flatnonzero(q < PENETRATED)
         if not len(bad):
             return None
         f = int(bad[0])
-        i, j = (int(c) for c in np.asarray(fr["gap_pair"])[f])
+        i, j = (int(c) for c in np.asarray(fr["closest_pair"])[f])
         t = float(np.asarray(fr["time"])[f])
         dist = ""
         if "position" in fr:
             x = np.asarray(fr["position"][f], np.float64)
-            dist = f" are {np.linalg.norm(x[i] - x[j]):.4g} m apart:"
+            dist = f" are {np.linalg.norm(x[i] - x[j]):.4g} m apart,"
         return Violation(
-            "overlap", f, int(round(t / self.dt)), t, "gap (r - r0) / delta", float(g[f]), 0.0,
-            f"{self._who(i)} and {self._who(j)}{dist} closer than the barrier's minimum distance r0 "
-            f"(gap (r - r0) / delta = {g[f]:.3g}, 0 at r0, 1 where the barrier starts)",
+            "overlap", f, int(round(t / self.dt)), t, "r / r0", float(q[f]), PENETRATED,
+            f"{self._who(i)} and {self._who(j)}{dist} closer than {PENETRATED:g} x the barrier's "
+            f"minimum distance r0 (r / r0 = {q[f]:.3g})",
             particle=i, body=self.body_names[int(self.body[i])])
 
     def check(self, frames: dict, *, record_only: bool = False) -> Violation | None:
@@ -331,7 +338,13 @@ class HealthMonitor:
         return "stopped" if stopped else "warned"
 
     def attrs(self, stopped: bool = False) -> dict:
-        """The verdict as result-file attributes (``health``, ``health_message``, ...)."""
+        """The verdict as result-file attributes: ``health`` ("ok", "warned", "stopped",
+        "off"), the first violation (``health_kind``, ``health_step``, ``health_time``,
+        ``health_message``) and ``health_worst_<kind>``, the worst value of each check
+        over the frames checked as a fraction of its limit (> 1 fails): the energy
+        error / tolerance, a centre's approach to a boundary (1 - h / (R (1 - alpha)))
+        / (1 - PENETRATED), the farthest position / extent size + 1, the closest pair
+        (1 - r / r0) / (1 - PENETRATED)."""
         out = {"health": self.verdict(stopped), "health_mode": self.mode,
                "health_energy_tolerance": self.tolerance, "health_frames_checked": self.checked_frames}
         for k, v in self.worst.items():
@@ -346,14 +359,6 @@ class HealthMonitor:
 def describe(v: Violation) -> str:
     """One line: where and what."""
     return f"at step {v.step} (t = {v.time:.6g} s): {v.message}"
-
-
-WORST_MEANING = {
-    "energy": "largest energy-balance error / tolerance",
-    "boundary": "deepest approach to a boundary, (R (1 - alpha) - h) / R + 1 (1: at the barrier's minimum)",
-    "extent": "farthest position / extent size + 1 (1: at its edge)",
-    "overlap": "closest pair, 1 - (r - r0) / delta (1: at the barrier's minimum distance r0)",
-}
 
 
 def report(res: dict) -> list[str]:

@@ -420,11 +420,11 @@ class Model:
 
     def health_probe(self, params: Params, d: Derived, st: State) -> dict:
         """The closest pair at x_n relative to the no-penetration barrier (a small
-        reduction for :mod:`jaxdem.health`): ``gap_min`` = min (r - r0) / delta over the
-        contact list's pairs and the intact bonds, with r0 = r_ref - 2 delta the
-        barrier's minimum distance (where it diverges, potential.py) and delta = alpha
-        rbar; 1 where the barrier starts, 0 at r0, negative past it. ``gap_pair``: the
-        two particles of that pair. Empty without contacts and bonds."""
+        reduction for :mod:`jaxdem.health`): ``closest`` = min r / r0 over the contact
+        list's pairs and the intact bonds, r0 = r_ref - 2 alpha rbar the barrier's
+        minimum distance (where it diverges, :mod:`jaxdem.potential`; its linear tail
+        carries on to r = 0); ``closest_pair``: the two particles of that pair. Empty
+        without contacts and bonds."""
         ft = self.features
         cands = []
         if ft.contacts:
@@ -437,22 +437,21 @@ class Model:
             dx = relative_position(st.x0, st.u, ic, jc)
             r = jnp.sqrt(jnp.sum(dx * dx, axis=-1))
             law = T.pair_law(self, d, ic, jc)
-            g = (r - 2.0 * law.rbar) / (law.alpha * law.rbar) + 2.0
-            cands.append((jnp.where(mask, g, jnp.inf), ic, jc))
+            q = r / (2.0 * law.rbar * (1.0 - law.alpha))
+            cands.append((jnp.where(mask, q, jnp.inf), ic, jc))
         if ft.bonds:
             b = d.bond
             dx = relative_position(st.x0, st.u, b.i, b.j)
             r = jnp.sqrt(jnp.sum(dx * dx, axis=-1))
-            r_ref = jnp.minimum(b.r_e, 2.0 * b.rbar)
-            g = (r - r_ref) / (b.alpha * b.rbar) + 2.0
-            cands.append((jnp.where(st.intact, g, jnp.inf), b.i, b.j))
+            q = r / (jnp.minimum(b.r_e, 2.0 * b.rbar) - 2.0 * b.alpha * b.rbar)
+            cands.append((jnp.where(st.intact, q, jnp.inf), b.i, b.j))
         if not cands:
             return {}
-        g = jnp.concatenate([c[0] for c in cands])
+        q = jnp.concatenate([c[0] for c in cands])
         i = jnp.concatenate([c[1] for c in cands])
         j = jnp.concatenate([c[2] for c in cands])
-        k = jnp.argmin(g)
-        return {"gap_min": g[k], "gap_pair": jnp.stack([i[k], j[k]]).astype(jnp.int32)}
+        k = jnp.argmin(q)
+        return {"closest": q[k], "closest_pair": jnp.stack([i[k], j[k]]).astype(jnp.int32)}
 
     def run_constants(self, d: Derived, state: State) -> Derived:
         """``d`` with what stays constant over a run of ``state`` (x0 never changes):

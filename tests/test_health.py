@@ -63,6 +63,16 @@ def struck_pair(factor=1.1, **run):
     return dataclasses.replace(sc, run=dataclasses.replace(sc.run, **kw))
 
 
+def test_a_fast_impact_past_r0_and_back_is_not_flagged():
+    # at 1000 m/s two grains pass the barrier's minimum distance r0 a little (r = 0.99 r0)
+    # and rebound at the incoming speed (tests/test_extremes.py): healthy, within the
+    # linear tail the impact check admits
+    from test_extremes import head_on
+    res = jd.simulate(head_on(1000.0, t_end=2e-5))
+    assert res.health["health"] == "ok"
+    assert 0.0 < res.health["health_worst_overlap"] < 0.5
+
+
 # ------------------------------------------------------------------ loads, before compiling
 
 def test_a_load_the_barrier_cannot_hold_is_refused_before_compiling(no_compile):
@@ -95,7 +105,8 @@ def test_the_forced_load_stops_at_the_floor_and_info_reports_it(tmp_path, capsys
     assert err.particle in (0, 1) and err.step > 0 and err.frames_kept == 1
     msg = str(err)
     assert f"at step {err.step} (t = " in msg and "boundary 'floor'" in msg
-    assert "the barrier's minimum distance R (1 - alpha) = 0.00375 m" in msg and "1 good frames kept" in msg
+    assert "less than 0.5 x the barrier's minimum distance R (1 - alpha) = 0.00375 m" in msg
+    assert "1 good frames kept" in msg
     assert err.value < 0   # its centre is behind the floor
     res = load(out)
     assert len(res["frames"]["time"]) == 1 and not res["attrs"]["complete"]
@@ -171,9 +182,12 @@ def test_checks_of_given_frames():
     x0 = np.asarray(model.a["position"])
     # a healthy frame pair: nothing
     assert mon.check(frames_of(model, [x0, x0])) is None
-    # grain 1 a little past the floor's barrier (h = 0.9 R (1 - alpha)) in frame 2
+    # grain 1 a little past the floor's barrier minimum (h = 0.9 R (1 - alpha)) in frame 1,
+    # as a fast impact admitted by the impact check may go: no violation; past half of
+    # it (0.4 R (1 - alpha)) in frame 2: through the floor
     x = np.stack([x0, x0, x0])
-    x[2, 1, 2] = 0.9 * 0.75 * R
+    x[1, 1, 2] = 0.9 * 0.75 * R
+    x[2, 1, 2] = 0.4 * 0.75 * R
     v = mon.check(frames_of(model, x))
     assert v.kind == "boundary" and v.frame == 2 and v.particle == 1 and v.boundary == "floor"
     assert "through the barrier of boundary 'floor'" in v.message
@@ -197,12 +211,13 @@ def test_checks_of_given_frames():
     # ... and the same kinetic energy booked as the loads' work: balanced
     e["external_work"] = np.array([0.0, 0.0, 1.0])
     assert monitor(sc)[1].check(frames_of(model, np.stack([x0] * 3), e)) is None
-    # a pair past r0 (the in-chunk probe's gap < 0)
-    fr = frames_of(model, np.stack([x0, x0]))
-    fr.update(gap_min=np.array([1.5, -0.2]), gap_pair=np.array([[0, 1], [0, 1]]))
+    # a pair closer than half the barrier's minimum distance r0 (the in-chunk probe's
+    # min r / r0); 0.9 r0 in frame 1 is not yet through
+    fr = frames_of(model, np.stack([x0, x0, x0]))
+    fr.update(closest=np.array([1.5, 0.9, 0.4]), closest_pair=np.array([[0, 1], [0, 1], [0, 1]]))
     v = mon.check(fr)
-    assert v.kind == "overlap" and v.frame == 1 and v.value == pytest.approx(-0.2)
-    assert "closer than the barrier's minimum distance r0" in v.message
+    assert v.kind == "overlap" and v.frame == 2 and v.value == pytest.approx(0.4)
+    assert "closer than 0.5 x the barrier's minimum distance r0 (r / r0 = 0.4)" in v.message
     # off: nothing is checked
     mon.mode = "off"
     assert mon.check(fr) is None
