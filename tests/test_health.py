@@ -143,10 +143,11 @@ def test_forced_dt_stops_with_a_named_error_through_the_cli(tmp_path, capsys):
     assert "run.energy_tolerance = 0.1)" in res["attrs"]["health_message"]
 
 
-def test_warn_mode_warns_once_per_check_and_completes():
+def test_warn_mode_warns_once_per_check_and_completes(tmp_path, capsys):
+    out = tmp_path / "warned.h5"
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = jd.simulate(struck_pair(health="warn"))
+        res = jd.simulate(struck_pair(health="warn"), out)
     health = [str(w.message) for w in caught if issubclass(w.category, HealthWarning)]
     assert health and health[0].startswith("run health: at step ")
     assert "energy balance error" in health[0]
@@ -154,6 +155,12 @@ def test_warn_mode_warns_once_per_check_and_completes():
     assert len(kinds) == len(set(kinds))              # once per kind of check, not per chunk
     assert res.complete and res.health["health"] == "warned" and res.health["health_kind"] == "energy"
     assert len(res.frames["time"]) == 101             # every frame, the bad ones too
+    # jaxdem info: the stored verdict, and the same failure found again from the frames
+    capsys.readouterr()
+    assert main(["info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "health: warned (run.health = 'warn'); first violation at step 12" in text
+    assert "health from the frames (101 frames): FAILS at step 12 (t = " in text
 
 
 # ------------------------------------------------------------------ the checks on given frames
