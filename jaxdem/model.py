@@ -26,6 +26,7 @@ from . import fracture
 from . import granular as G
 from . import terms as T
 from .coefficients import MATERIAL_PARAMS
+from .contacts import relative_position
 from .derive import Derived, Topology, derive, pytree_dataclass
 from .errors import SceneError
 
@@ -422,6 +423,41 @@ class Model:
                 "boundary_work": st.boundary_work + half[1], "external_work": st.external_work + half[2],
                 "fracture": out.fracture, **extra}
 
+    def health_probe(self, params: Params, d: Derived, st: State) -> dict:
+        """The closest pair at x_n relative to the no-penetration barrier (a small
+        reduction for :mod:`jaxdem.health`): ``closest`` = min r / r0 over the contact
+        list's pairs and the intact bonds, r0 = r_ref - 2 alpha rbar the barrier's
+        minimum distance (where it diverges, :mod:`jaxdem.potential`; its linear tail
+        carries on to r = 0); ``closest_pair``: the two particles of that pair. Empty
+        without contacts and bonds."""
+        ft = self.features
+        cands = []
+        if ft.contacts:
+            i, j = st.nbrs.idx[0], st.nbrs.idx[1]
+            mask = i < self.n
+            if ft.exclusive:   # an intact bond replaces its contact: checked as a bond
+                sb = st.contact_bond
+                mask = mask & ~((sb >= 0) & st.intact[jnp.maximum(sb, 0)])
+            ic, jc = jnp.where(mask, i, 0), jnp.where(mask, j, 0)
+            dx = relative_position(st.x0, st.u, ic, jc)
+            r = jnp.sqrt(jnp.sum(dx * dx, axis=-1))
+            law = T.pair_law(self, d, ic, jc)
+            q = r / (2.0 * law.rbar * (1.0 - law.alpha))
+            cands.append((jnp.where(mask, q, jnp.inf), ic, jc))
+        if ft.bonds:
+            b = d.bond
+            dx = relative_position(st.x0, st.u, b.i, b.j)
+            r = jnp.sqrt(jnp.sum(dx * dx, axis=-1))
+            q = r / (jnp.minimum(b.r_e, 2.0 * b.rbar) - 2.0 * b.alpha * b.rbar)
+            cands.append((jnp.where(st.intact, q, jnp.inf), b.i, b.j))
+        if not cands:
+            return {}
+        q = jnp.concatenate([c[0] for c in cands])
+        i = jnp.concatenate([c[1] for c in cands])
+        j = jnp.concatenate([c[2] for c in cands])
+        k = jnp.argmin(q)
+        return {"closest": q[k], "closest_pair": jnp.stack([i[k], j[k]]).astype(jnp.int32)}
+
     def run_constants(self, d: Derived, state: State) -> Derived:
         """``d`` with what stays constant over a run of ``state`` (x0 never changes):
         the fused bond kernel's x0_i - x0_j (3, nb), which saves it gathering x0."""
@@ -449,7 +485,8 @@ class Model:
         frames of blocks 0 to ``active`` are observed (the last of them is the state
         after the last step); the rest of the frames and reactions are zeros. So one
         compiled program serves every chunk of a run: the shorter last one, and the
-        run's last frame (``active`` = 0), as the runner uses it."""
+        run's last frame (``active`` = 0), as the runner uses it. Each frame carries
+        :meth:`health_probe` too."""
         d = self.run_constants(self.derived(params, state), state)
         n_sub = steps_per_frame // steps_per_reaction
 
@@ -460,7 +497,11 @@ class Model:
             s, r = lax.scan(one, s, None, length=steps_per_reaction)
             return s, jnp.mean(r, axis=0)
 
-        observe = lambda s: self.observe(params, d, s)
+        def observe(s):
+            frame = self.observe(params, d, s)
+            frame.update(self.health_probe(params, d, s))   # jaxdem.health's overlap check
+            return frame
+
         steps = lambda s: lax.scan(sample, s, None, length=n_sub)
 
         def block(s, k):
