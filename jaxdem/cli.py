@@ -10,7 +10,7 @@ from .errors import SceneError
 
 def _cache_switch(args) -> None:
     """JAX's persistent compilation cache (jaxdem.cache), switched on before the first
-    import that compiles (jax_md compiles a hundred small programs as it is imported)."""
+    import that compiles (jaxdem.jaxmd leaves out the part of jax_md that compiles as it is imported)."""
     from .cache import use_compilation_cache
     use_compilation_cache(False if args.no_compilation_cache else None)
 

@@ -455,6 +455,8 @@ class Model:
         q = jnp.concatenate([c[0] for c in cands])
         i = jnp.concatenate([c[1] for c in cands])
         j = jnp.concatenate([c[2] for c in cands])
+        if q.shape[0] == 0:   # a list of no room yet (it grows after the chunk) and no bonds
+            return {"closest": jnp.asarray(jnp.inf, st.x0.dtype), "closest_pair": jnp.zeros(2, jnp.int32)}
         k = jnp.argmin(q)
         return {"closest": q[k], "closest_pair": jnp.stack([i[k], j[k]]).astype(jnp.int32)}
 

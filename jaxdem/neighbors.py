@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 import jax.numpy as jnp
 from jax import lax
-from jax_md import partition, space
+from .jaxmd import partition, space
 
 from . import native as NV
 from .contacts import dot3

@@ -283,7 +283,7 @@ def _restore_state(model: Model, arrays: dict, meta: dict) -> State:
           for f in dataclasses.fields(State) if f.name not in ("nbrs", "topology")}
     nbrs = None
     if model.features.contacts:
-        from jax_md import partition
+        from .jaxmd import partition
         base = model.contact_list.allocate(jnp.asarray(model.a["position"], model.dtype))
         cap = int(meta["nbrs_cell_list_capacity"])
         nbrs = dataclasses.replace(
