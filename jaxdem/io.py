@@ -21,7 +21,9 @@ moment leaves the previous checkpoint usable) and the root attribute ``complete`
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import socket
 from pathlib import Path
 
 import h5py
@@ -43,6 +45,61 @@ def total_energy(e: dict):
     dissipated + fracture - boundary work - external work [J]."""
     return (e["kinetic_leapfrog"] + e["elastic"] + e["gravity"] + e["dissipated"] + e["fracture"]
             - e["boundary_work"] - e["external_work"])
+
+
+def lock_path(out) -> Path:
+    """The lock of a result file: ``<out>.lock``."""
+    return Path(str(out) + ".lock")
+
+
+def lock_holder(out) -> dict | None:
+    """The run that holds ``out`` ({"pid", "host"} from its lock), or None: no lock, or
+    a stale one (its process is gone on this host; another host's is taken as live)."""
+    try:
+        pid, host = lock_path(out).read_text().split()[:2]
+        pid = int(pid)
+    except (OSError, ValueError):
+        return None
+    if host == socket.gethostname():
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return None
+        except PermissionError:   # alive, another user's
+            pass
+    return {"pid": pid, "host": host}
+
+
+@contextlib.contextmanager
+def holding(out):
+    """Hold ``out`` for this process while a run writes it: ``<out>.lock`` holds the
+    process id and host, made atomically (O_EXCL; a stale lock is replaced), removed
+    at the end. HDF5's own lock does not protect a file from a second writer: opening
+    it with "w" truncates it before the lock is tried, so the first run's file was
+    destroyed while the second was refused. :func:`jaxdem.runner.simulate` refuses,
+    before it builds anything, an ``out`` whose lock another live run holds."""
+    path = lock_path(out)
+    me = f"{os.getpid()} {socket.gethostname()}\n"
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            if lock_holder(out) is not None:
+                raise
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()   # stale: its process is gone
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(me)
+        break
+    else:
+        raise FileExistsError(path)
+    try:
+        yield path
+    finally:
+        with contextlib.suppress(OSError):
+            if path.read_text() == me:
+                path.unlink()
 
 
 class ResultWriter:

@@ -3,6 +3,7 @@ handled by reallocating and redoing the chunk, frames and boundary reactions wri
 to HDF5 as they are produced."""
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -25,7 +26,7 @@ from .cache import use_compilation_cache
 from .checks import check_memory
 from .config import scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
-from .io import ENERGY_KEYS, FRAME_KEYS, ResultWriter, read_checkpoint
+from .io import ENERGY_KEYS, FRAME_KEYS, ResultWriter, holding, lock_holder, lock_path, read_checkpoint
 from .build import build
 from .health import HealthMonitor, describe as describe_violation
 from .model import Model, State
@@ -175,7 +176,7 @@ def simulate(scene: Scene, out: str | Path | None = None, *, precision: str | No
         _check_out(scene, Path(out), resume, overwrite)
     elif resume:
         raise SceneError("resume", True, "a result file to resume (out)")
-    with jax.enable_x64(scene.run.precision == "float64"):
+    with held(out), jax.enable_x64(scene.run.precision == "float64"):
         model = build(scene)
         clock.lap("build")
         if params is not None and float(params.dt) != model.dt:
@@ -224,9 +225,39 @@ def _first_difference(a, b, path=""):
     return None if a == b else (path, a, b)
 
 
+def _held_error(out, holder: dict) -> SceneError:
+    return SceneError("out", str(out), f"a file no other run is writing: process {holder['pid']} on "
+                      f"{holder['host']} holds it (its lock {lock_path(out)}); let that run finish "
+                      "or stop it, or write elsewhere")
+
+
+@contextlib.contextmanager
+def held(out):
+    """Hold ``out`` (:func:`jaxdem.io.holding`) while a run writes it; a run holding it
+    already is refused with a :class:`SceneError` that names its process."""
+    if out is None:
+        yield
+        return
+    try:
+        lock = holding(out)
+        lock.__enter__()
+    except FileExistsError:
+        raise _held_error(out, lock_holder(out) or {"pid": "?", "host": "?"}) from None
+    except OSError:
+        lock = None   # a folder jaxdem cannot write: _check_out or the writer says so
+    try:
+        yield
+    finally:
+        if lock is not None:
+            lock.__exit__(None, None, None)
+
+
 def _check_out(scene: Scene, out: Path, resume: bool, overwrite: bool) -> None:
     """Refuse, before anything is built, an output path that cannot be used."""
     from .results import open_result
+    holder = lock_holder(out)
+    if holder is not None:   # another run is writing it (--overwrite would destroy it)
+        raise _held_error(out, holder)
     if resume:
         with open_result(out) as f:
             version = int(f.attrs["format_version"])

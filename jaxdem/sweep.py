@@ -69,7 +69,7 @@ from .build import Features, build, model_of
 from .coefficients import MATERIAL_PARAMS
 from .model import Model
 from .neighbors import ContactList
-from .runner import RunRecord, SimulationError, _check_out, _plan, frame_count
+from .runner import RunRecord, SimulationError, _check_out, _plan, frame_count, held
 from .runner import _attrs as _run_attrs
 from .scene import Scene
 
@@ -429,7 +429,7 @@ def sweep(scene: Scene, grid, out: str | Path | None = None, *, precision: str |
     keys, combos, scenes = member_scenes(scene, grid)
     if out is not None:
         _check_out(scene, Path(out), False, overwrite)
-    with jax.enable_x64(scene.run.precision == "float64"):
+    with held(out if jax.process_index() == 0 else None), jax.enable_x64(scene.run.precision == "float64"):
         models = [build(s) for s in scenes]
         model = batch_model(models, keys, combos)
         return _sweep(model, models, keys, combos, scenes, out, progress, devices,

@@ -1,0 +1,63 @@
+"""A result file is written by one run at a time: ``<out>.lock`` holds the writer's
+process id and host (jaxdem.io.holding), a second run given the same ``out`` (with
+--overwrite or --resume) is refused before it builds anything, with a message that
+names the holder, and the first run's file is left as it was. (Without it, the second
+run's h5py.File(out, "w") truncated the file before HDF5's own lock refused it: the
+first run then failed on a destroyed file.) A stale lock (its process gone) is
+replaced; the lock is removed when the run ends."""
+import dataclasses
+import os
+import socket
+import subprocess
+import sys
+
+import pytest
+
+import jaxdem as jd
+import jaxdem.io as io
+from jaxdem.cli import main
+from conftest import two_spheres
+
+
+def _scene():
+    sc = two_spheres()
+    return dataclasses.replace(sc, run=dataclasses.replace(sc.run, t_end=2e-4, dt=1e-6, frame_interval=1e-4))
+
+
+def test_a_file_another_run_writes_is_refused_and_kept(tmp_path, capsys):
+    out = tmp_path / "same.h5"
+    out.write_bytes(b"the first run's frames")
+    # a live process of this host holds it: this test's parent (pytest's)
+    io.lock_path(out).write_text(f"{os.getppid()} {socket.gethostname()}\n")
+    with pytest.raises(jd.SceneError) as e:
+        jd.simulate(_scene(), out, overwrite=True)
+    msg = str(e.value)
+    assert "out" in msg and f"process {os.getppid()}" in msg and "same.h5.lock" in msg
+    with pytest.raises(jd.SceneError):
+        jd.simulate(_scene(), out, resume=True)
+    scene = tmp_path / "s.toml"
+    scene.write_text(jd.scene_to_toml(_scene()))
+    assert main(["run", str(scene), "--out", str(out), "--overwrite", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"process {os.getppid()}" in err and "Traceback" not in err
+    assert out.read_bytes() == b"the first run's frames"   # untouched
+    assert io.lock_path(out).exists()                        # and still the holder's
+
+
+def test_a_stale_lock_is_replaced_held_while_writing_and_removed(tmp_path, monkeypatch):
+    out = tmp_path / "run.h5"
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)
+    io.lock_path(out).write_text(f"{int(gone.stdout)} {socket.gethostname()}\n")   # its process ended
+    seen = []
+    append = io.ResultWriter.append
+
+    def spy(self, *a, **kw):
+        seen.append(io.lock_holder(out))
+        return append(self, *a, **kw)
+
+    monkeypatch.setattr(io.ResultWriter, "append", spy)
+    res = jd.simulate(_scene(), out)
+    assert res.complete and seen
+    assert all(h == {"pid": os.getpid(), "host": socket.gethostname()} for h in seen)
+    assert not io.lock_path(out).exists()
