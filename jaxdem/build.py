@@ -18,12 +18,12 @@ from . import native as NV
 from . import terms as T
 from .bonds import find_bonds
 from .coefficients import MATERIAL_PARAMS
-from .errors import PerformanceWarning, SceneError
+from .errors import AccuracyWarning, PerformanceWarning, SceneError
 from .extremes import check_scales, impact_limit
 from .model import Model
 from .neighbors import ContactList
 from .scene import Box, Plane, Scene
-from .timestep import multibody_lambda, stable_dt
+from .timestep import contact_kinds, contact_steps_needed, multibody_lambda, stable_dt
 
 
 @dataclass(frozen=True)
@@ -237,8 +237,14 @@ def features(scene: Scene, a: dict, mt: dict) -> Features:
 
 def time_step(scene: Scene, a: dict, mt: dict, feats: Features) -> tuple[dict, float]:
     """(the stability estimate of :func:`jaxdem.timestep.stable_dt` with the impact
-    limit of :mod:`jaxdem.extremes`, the time step): run.dt_safety x the limit, or
-    run.dt checked against it. Refuses an impact the barrier cannot hold."""
+    limit of :mod:`jaxdem.extremes` and the contact kinds of
+    :func:`jaxdem.timestep.contact_kinds`, the time step): the smaller of run.dt_safety
+    x the limit and the largest dt that gives every contact kind the steps
+    run.contact_steps asks (:func:`resolve_contacts`), or run.dt checked against the
+    limit (and warned about where it under-resolves a contact kind). Refuses an impact
+    the barrier cannot hold. ``info["dt_rule"]``: "stability", "contacts" or "given";
+    ``info["contacts"]``: per kind its name, collision duration, damping ratio, the
+    steps it needs and the steps it spans."""
     B, run, pairs = scene.boundaries, scene.run, a["pairs"]
     mass = mt["density"][a["material"]] * a["volume"]
     walls = [{"young": b.young, "damping_ratio": b.damping_ratio, "friction": b.friction,
@@ -270,15 +276,64 @@ def time_step(scene: Scene, a: dict, mt: dict, feats: Features) -> tuple[dict, f
     if imp["dt"] < info["limit"]:
         info["limit"], info["limited_by"] = imp["dt"], "impact"
     limit = info["limit"]
+    kinds = contact_kinds(scene, a, mass, mt)
+    info["contacts"], info["contact_dt"] = resolve_contacts(kinds, run.contact_steps)
     if run.dt is None:
         if not math.isfinite(limit):
             raise SceneError("run.dt", None, "a time step: this scene has no stiffness to estimate one from")
-        return info, run.dt_safety * limit
-    dt = float(run.dt)
-    if dt > limit and not run.force_dt:
-        raise SceneError("run.dt", dt, f"at most the estimated stability limit {limit:.4g} s "
-                         f"(limited by {info['limited_by']}); set run.force_dt = true to run anyway")
+        dt = run.dt_safety * limit
+        info["dt_rule"] = "stability"
+        if info["contact_dt"] < dt:
+            dt, info["dt_rule"] = info["contact_dt"], "contacts"
+    else:
+        dt = float(run.dt)
+        info["dt_rule"] = "given"
+        if dt > limit and not run.force_dt:
+            raise SceneError("run.dt", dt, f"at most the estimated stability limit {limit:.4g} s "
+                             f"(limited by {info['limited_by']}); set run.force_dt = true to run anyway")
+    for c in info["contacts"]:
+        c["steps"] = c["duration"] / dt
+    _warn_contacts(info["contacts"], run)
     return info, dt
+
+
+def resolve_contacts(kinds: list[dict], setting) -> tuple[list[dict], float]:
+    """(the contact kinds with the steps each must span, the largest dt that gives
+    them): ``setting`` = run.contact_steps, "auto" (each kind's
+    :func:`jaxdem.timestep.contact_steps_needed` for its damping ratio: the restitution
+    of one collision within 1 % of the model's), a number N (N steps for every kind) or
+    0 (no requirement: the stability rule alone)."""
+    out = []
+    for c in kinds:
+        need = float(contact_steps_needed(c["damping_ratio"])) if setting == "auto" else float(setting)
+        out.append(dict(c, needed=need))
+    dts = [c["duration"] / c["needed"] for c in out if c["needed"] > 0]
+    return out, min(dts, default=math.inf)
+
+
+def dt_report(info: dict, dt: float) -> str:
+    """One line on the time step: dt, the stability limit, which rule set dt and the
+    steps each contact kind spans (and needs)."""
+    rule = {"stability": "dt_safety x the stability limit", "contacts": "the contacts' steps (run.contact_steps)",
+            "given": "run.dt"}[info["dt_rule"]]
+    kinds = ", ".join(f"{c['kind']} {c['steps']:.3g}" + (f" (needs {c['needed']:.3g})" if c["needed"] > 0 else "")
+                      for c in info["contacts"])
+    return (f"dt {dt:.4g} s, set by {rule}; stability limit {info['limit']:.4g} s ({info['limited_by']}); "
+            f"steps per contact: {kinds or 'no unbonded contact kinds (bonded-only: the stability rule)'}")
+
+
+def _warn_contacts(contacts: list[dict], run) -> None:
+    """An :class:`AccuracyWarning` for each contact kind that spans fewer steps than
+    run.contact_steps asks (only a given run.dt can do that)."""
+    for c in contacts:
+        if c["steps"] < c["needed"] * (1 - 1e-9):
+            what = ("the restitution of one collision within 1 % of the model's"
+                    if run.contact_steps == "auto" else f"run.contact_steps = {run.contact_steps}")
+            warnings.warn(f"{c['kind']} contacts span {c['steps']:.3g} steps at run.dt = {run.dt:.4g} s "
+                          f"(collision duration {c['duration']:.4g} s, damping ratio {c['damping_ratio']:.3g}); "
+                          f"{what} needs {c['needed']:.3g} (dt <= {c['duration'] / c['needed']:.4g} s): a smaller "
+                          f"run.dt resolves them, run.contact_steps = 0 accepts the error "
+                          "(docs/speed-accuracy.md, \"Steps per contact\")", AccuracyWarning, stacklevel=4)
 
 
 def contact_list(scene: Scene, a: dict, native: bool) -> ContactList:

@@ -21,6 +21,7 @@ def _run(args) -> int:
     from .io import total_energy
     from .runner import OutputError, SimulationError, simulate, stored_scene
     from .timing import line
+    from .build import dt_report
 
     if args.resume:
         if args.out and Path(args.out) != Path(args.resume):
@@ -68,6 +69,7 @@ def _run(args) -> int:
     print(f"particles {m.n}, bonds {m.n_bonds} ({broken} broken), steps {res.n_steps}, "
           f"dt {m.dt:.3g} s (limit {m.dt_info['limit']:.3g} s), frames {len(e['time'])}, "
           f"wall time {res.wall_time:.1f} s")
+    print(dt_report(m.dt_info, m.dt))
     total = total_energy(e)
     print(f"energy balance: initial {total[0]:.6g} J, final {total[-1]:.6g} J "
           f"(dissipated {e['dissipated'][-1]:.4g} J, fracture {e['fracture'][-1]:.4g} J)")

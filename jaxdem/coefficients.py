@@ -164,3 +164,30 @@ def wall_coefficients(e_prime, area_factor, lam_m, zt_m, radius, young, damping,
     xp = _xp(e_prime, radius, young)
     ae = contact_ae(area_factor, series_modulus(e_prime, young), radius, radius)
     return ae, xp.where(damping < 0, lam_m, damping), xp.where(viscosity < 0, zt_m, viscosity)
+
+
+def contact_frequency(k, m_eff):
+    """omega_0 = sqrt(k / m_eff) [rad/s] of a contact spring k on a reduced mass m_eff."""
+    return _xp(k, m_eff).sqrt(k / m_eff)
+
+
+def collision_duration(k, m_eff, ratio):
+    """Duration [s] of a binary collision of the clipped linear spring-dashpot (the
+    contact of Eq. 10 at small overlap; docs/model.md): with omega_0 = sqrt(k / m_eff)
+    and c = 2 ratio sqrt(m_eff k), the overlap x = v0 e^(-ratio omega_0 t)
+    sin(omega_d t) / omega_d carries the force k x + c x' proportional to
+    sin(omega_d t + 2 arcsin ratio), which reaches zero (the no-attraction clip ends the
+    contact) at t_c = (pi - 2 arcsin ratio) / omega_d, omega_d = omega_0 sqrt(1 - ratio^2):
+    pi / omega_0 undamped, shorter with damping."""
+    xp = _xp(k, m_eff, ratio)
+    wd = contact_frequency(k, m_eff) * xp.sqrt(1.0 - ratio**2)
+    return (math.pi - 2.0 * xp.arcsin(ratio)) / wd
+
+
+def restitution(ratio):
+    """The coefficient of restitution of one collision of the clipped linear
+    spring-dashpot, e = -x'(t_c) / v0 = exp(-ratio (pi - 2 arcsin ratio) / sqrt(1 - ratio^2))
+    (the unclipped model's exp(-pi ratio / sqrt(1 - ratio^2)) with the contact ended at
+    :func:`collision_duration`); independent of k, m_eff and the impact speed."""
+    xp = _xp(ratio)
+    return xp.exp(-ratio * (math.pi - 2.0 * xp.arcsin(ratio)) / xp.sqrt(1.0 - ratio**2))

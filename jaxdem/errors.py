@@ -6,6 +6,11 @@ class PerformanceWarning(UserWarning):
     """A scene that will run, but slower than it could (the message says how to mend it)."""
 
 
+class AccuracyWarning(UserWarning):
+    """A scene that will run, but less accurately than the defaults promise (the message
+    names what is under-resolved and the setting that mends or accepts it)."""
+
+
 class SceneError(ValueError):
     """Bad input: the message names the field, the value given and what was expected."""
 

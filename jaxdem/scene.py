@@ -348,8 +348,17 @@ class Load:
 class Run:
     """Run settings.
 
-    t_end: simulated time [s]. dt: time step [s], or None for dt_safety x the
-    estimated stability limit; a dt above the limit is refused unless force_dt.
+    t_end: simulated time [s]. dt: time step [s], or None for the smaller of dt_safety x
+    the estimated stability limit and the step that resolves every contact kind with
+    contact_steps steps per collision; a dt above the stability limit is refused unless
+    force_dt, one that under-resolves a contact kind is warned about
+    (jaxdem.errors.AccuracyWarning).
+    contact_steps: steps per binary collision (its duration over dt) the time step must
+    give every unbonded contact kind (grain-grain per material pair, grain-wall per
+    boundary): "auto" (default) 8 + 400 zeta for a kind of damping ratio zeta, which
+    holds the restitution of one collision within 1 % of the model's
+    (docs/speed-accuracy.md, "Steps per contact"); a number N >= 1: N for every kind; 0:
+    no requirement (the stability rule alone: fastest, restitution errors of 10-50 %).
     frame_interval / reaction_interval: output spacing [s] of particle frames and of
     boundary reactions (default: 50 frames per run, 10 reaction samples per frame).
     global_damping: gamma [1/s] of an extra viscous force -gamma m v (quasi-static runs).
@@ -386,6 +395,7 @@ class Run:
     max_memory: float | None = None
     tangential: str = "eq5"
     rotations: bool = False
+    contact_steps: Any = "auto"
 
     def validate(self, path="run"):
         _num(f"{path}.t_end", self.t_end, lo=0, lo_open=True)
@@ -409,6 +419,11 @@ class Run:
         if self.max_memory is not None:
             _num(f"{path}.max_memory", self.max_memory, lo=0, lo_open=True)
         _choice(f"{path}.tangential", self.tangential, ("eq5", "history"))
+        if self.contact_steps != "auto":
+            if isinstance(self.contact_steps, str):
+                raise SceneError(f"{path}.contact_steps", self.contact_steps,
+                                 "\"auto\" or a number of steps per contact >= 0 (0: no requirement)")
+            _num(f"{path}.contact_steps", self.contact_steps, lo=0, hi=1e6)
         if not isinstance(self.rotations, bool):
             raise SceneError(f"{path}.rotations", self.rotations, "true or false")
 

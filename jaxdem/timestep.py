@@ -27,6 +27,22 @@ import numpy as np
 from . import coefficients as K
 
 
+#: steps per contact that hold the restitution of one collision within 1 % of the
+#: model's (:func:`jaxdem.coefficients.restitution`) for every onset phase, float32 and
+#: float64: ELASTIC_STEPS + DAMPED_STEPS * zeta (measured by calibration/contact_steps.py,
+#: docs/speed-accuracy.md "Steps per contact"): undamped, the error comes from the onset
+#: and end falling between steps (0.9 % at 6 steps, 0.2 % at 10); with a dashpot the
+#: force jumps by c v0 at the onset, an O(zeta / N) error of either sign (about 3.2 zeta / N)
+ELASTIC_STEPS = 8
+DAMPED_STEPS = 400
+
+
+def contact_steps_needed(ratio):
+    """Steps per contact the default (``run.contact_steps = "auto"``) resolves a contact
+    of damping ratio ``ratio`` with: ELASTIC_STEPS + DAMPED_STEPS * ratio."""
+    return ELASTIC_STEPS + DAMPED_STEPS * np.asarray(ratio, np.float64)
+
+
 def bond_stiffness(radius, material, pairs, r_e, mat_table):
     """k = A E' / r_e of every bond, the stiffness of the bond term
     (:func:`jaxdem.coefficients.bond_ae`)."""
@@ -149,4 +165,76 @@ def stable_dt(mass, radius, material, pairs, r_e, mat_table, walls, *,
     out["limit"] = limit
     out["limited_by"] = min((v, k) for k, v in out.items() if k != "limit")[1]
     out["particle"] = int(np.argmax(lam)) if np.max(lam) > 0 else 0
+    return out
+
+
+def _extremes(R, m):
+    """The distinct (R, m) of a set of particles, or, where there are many, the
+    particles of the smallest and largest R and m: the collision duration of a pair is
+    shortest at one of them (k / m_eff = a_c pi (R_i + R_j) E' / 2 (1/m_i + 1/m_j) is
+    convex in each particle's R and m)."""
+    rows = np.unique(np.stack([R, m], axis=1), axis=0)
+    if len(rows) > 8:
+        rows = rows[np.unique([np.argmin(rows[:, 0]), np.argmax(rows[:, 0]),
+                               np.argmin(rows[:, 1]), np.argmax(rows[:, 1])])]
+    return rows
+
+
+def contact_kinds(scene, a: dict, mass, mat_table) -> list[dict]:
+    """The unbonded contact kinds a scene can form, each with its shortest binary
+    collision (:func:`jaxdem.coefficients.collision_duration` of the clipped linear
+    spring-dashpot with the touching stiffness k and the reduced mass of the terms):
+
+    * grain-grain of each material pair of particles that can meet: of two bodies, or of
+      one body that is not bonded throughout (inside a body whose every particle holds a
+      bond, contacts arise only where bonds broke: the bonded regime of the stability
+      rule). k = a_c A0 E' / (R_i + R_j) with the pair's mixed a_c, E' and damping ratio.
+    * grain-wall of each boundary and material: k = a_c A0 E' / R with E' in series with
+      the boundary's E, m_eff = m, the boundary's damping ratio or the material's
+      (:func:`jaxdem.coefficients.wall_coefficients`).
+
+    A scene of one fully bonded body and no boundaries has none (bonded-only: the
+    stability rule alone sets its dt). Returns dicts of kind (a name), duration [s] and
+    damping_ratio."""
+    R, mat, body = np.asarray(a["radius"], float), np.asarray(a["material"]), np.asarray(a["body"])
+    m = np.asarray(mass, float)
+    names = [mm.name for mm in scene.materials]
+    n = len(R)
+    bonded = np.zeros(n, bool)
+    if len(a["pairs"]):
+        bonded[a["pairs"].ravel()] = True
+    # materials whose particles may touch a particle of material b: (a, b) pairs
+    pairs = set()
+    for b in range(len(scene.bodies)):
+        sel = body == b
+        if not np.any(sel):
+            continue
+        mb = int(mat[sel][0])
+        if not np.all(bonded[sel]) and np.count_nonzero(sel) > 1:
+            pairs.add((mb, mb))
+        for c in range(b + 1, len(scene.bodies)):
+            if np.any(body == c):
+                mc = int(mat[body == c][0])
+                pairs.add((min(mb, mc), max(mb, mc)))
+    sets = {k: _extremes(R[mat == k], m[mat == k]) for k in set(mat.tolist())}
+    tab = lambda name: K.pair_table(name, mat_table[name])
+    out = []
+    for i, j in sorted(pairs):
+        Ri, mi = sets[i][:, 0][:, None], sets[i][:, 1][:, None]
+        Rj, mj = sets[j][:, 0][None, :], sets[j][:, 1][None, :]
+        k = K.stiffness(K.contact_ae(tab("contact_area_factor")[i, j], tab("e_prime")[i, j], Ri, Rj), Ri + Rj)
+        zeta = float(tab("damping_ratio")[i, j])
+        tc = K.collision_duration(k, K.reduced_mass(mi, mj), zeta)
+        out.append(dict(kind=f"grain-grain {names[i]}/{names[j]}", duration=float(np.min(tc)),
+                        damping_ratio=zeta))
+    for b in scene.boundaries:
+        for i in sorted(sets):
+            Ri, mi = sets[i][:, 0], sets[i][:, 1]
+            ae, lam, _ = K.wall_coefficients(mat_table["e_prime"][i], mat_table["contact_area_factor"][i],
+                                             mat_table["damping_ratio"][i], 0.0, Ri, b.young,
+                                             -1.0 if b.damping_ratio is None else b.damping_ratio, -1.0)
+            zeta = float(lam)
+            tc = K.collision_duration(K.stiffness(ae, Ri), mi, zeta)
+            out.append(dict(kind=f"grain-wall {names[i]}/{b.name}", duration=float(np.min(tc)),
+                            damping_ratio=zeta))
     return out
