@@ -11,6 +11,7 @@ the clipped linear spring-dashpot). Every case of one geometry and precision is 
 vmapped program (zeta and dt are Params, the gap the initial position).
 
     python calibration/contact_steps.py            # writes calibration/contact_steps.json
+    python calibration/contact_steps.py --render   # the table of docs/speed-accuracy.md
 
 The measured duration (steps with a non-zero contact force) is checked against t_c at the
 finest N.
@@ -118,7 +119,11 @@ def measure(geometry: str, precision: str, cases) -> list[dict]:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=str(Path(__file__).with_suffix(".json")))
+    ap.add_argument("--render", action="store_true", help="print the markdown table of the JSON")
     args = ap.parse_args(argv)
+    if args.render:
+        print(render(json.loads(Path(args.out).read_text())))
+        return
     rows, rule = [], []
     grid = [(zi, ni) for zi in ZETAS for ni in STEPS]
     at_rule = [(zi, int(np.ceil(contact_steps_needed(zi)))) for zi in ZETAS]
@@ -150,6 +155,26 @@ def main(argv=None):
     print("worst |error| [%] by steps per contact (over geometries, precisions, zeta):")
     for ni in STEPS:
         print(f"  {ni:4d}: {100 * max(abs(r['err_worst']) for r in rows if r['steps_per_contact'] == ni):.3f}")
+
+
+def render(d: dict) -> str:
+    """Worst |e / e_model - 1| [%] over the geometries, precisions and onset phases, by
+    steps per contact and zeta, and at the default rule."""
+    zs = (0.0, 0.05, 0.1, 0.2, 0.3)
+    worst = lambda rows, z, n=None: 100 * max(abs(r["err_worst"]) for r in rows if r["zeta"] == z
+                                              and (n is None or r["steps_per_contact"] == n))
+    lines = ["| steps per contact | " + " | ".join(f"zeta = {z:g}" for z in zs) + " |",
+             "|---:|" + "---:|" * len(zs)]
+    for n in (3, 4, 6, 8, 10, 15, 20, 30, 50, 70, 100, 150, 200):
+        lines.append(f"| {n} | " + " | ".join(f"{worst(d['rows'], z, n):.2f} %" for z in zs) + " |")
+    lines.append("| **default** (8 + 400 zeta) | " + " | ".join(
+        f"{worst(d['at_default'], z):.2f} % ({int(np.ceil(contact_steps_needed(z)))})" for z in zs) + " |")
+    gap = max(abs(a["err_worst"] - b["err_worst"]) for a in d["rows"] for b in d["rows"]
+              if a["precision"] == "float32" and b["precision"] == "float64" and a["geometry"] == b["geometry"]
+              and a["zeta"] == b["zeta"] and a["steps_per_contact"] == b["steps_per_contact"])
+    lines.append("")
+    lines.append(f"float32 and float64 differ by at most {100 * gap:.2f} points in these worst cases.")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

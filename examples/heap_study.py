@@ -135,8 +135,12 @@ def heap_scene(mu, mu_r=0.0, tangential="history", rotations=True, n=N_GRAINS, t
               jd.Box("tube_xp", center=(a + t, 0, h), half_size=(t, a + 2 * t, h), **lift),
               jd.Box("tube_ym", center=(0, -a - t, h), half_size=(a, t, h), **lift),
               jd.Box("tube_yp", center=(0, a + t, h), half_size=(a, t, h), **lift)]
+    # a quasi-static heap at the stability rule alone (contact_steps = 0): its contacts span
+    # about 6 steps, so single collisions are not resolved (docs/speed-accuracy.md, "Steps
+    # per contact"); the default would take about 21x the steps at lambda_d = 0.3
     run = jd.Run(t_end=t_end, gravity=(0.0, 0.0, -9.81), frame_interval=FRAME, reaction_interval=FRAME,
-                 tangential=tangential, rotations=rotations, dt_safety=0.9, precision=precision)
+                 tangential=tangential, rotations=rotations, dt_safety=0.9, precision=precision,
+                 contact_steps=0)
     return jd.Scene([mat], [body], walls, run=run, name="heap")
 
 

@@ -57,7 +57,9 @@ def small_cutting(nx=10, ny=3, nz=5, R=0.01, speed=0.5, mu=0.1, wall_mu=0.1, t_s
               jd.Plane("right", point=(L, 0, 0), normal=(-1, 0, 0), **wall),
               jd.Plane("front", point=(0, 0, 0), normal=(0, 1, 0), **wall),
               jd.Plane("back", point=(0, W, 0), normal=(0, -1, 0), **wall)]
-    run = jd.Run(precision="float64", gravity=(0, 0, -9.81), dt_safety=0.9)
+    # the cutting scene's step: the stability rule alone (contacts span 4.7-6.5 steps;
+    # the draft does not move with dt, docs/speed-accuracy.md)
+    run = jd.Run(precision="float64", gravity=(0, 0, -9.81), dt_safety=0.9, contact_steps=0)
     return jd.Scene([soil], [bed], [blade] + planes, run=run, name="small-cutting")
 
 
