@@ -23,7 +23,10 @@ def scene():
               jd.Body("grain", "grain", lattice="explicit", positions=[[0.02, 0.02, 0.058]], radius=0.01,
                       velocity=(0, 0, -1.0))]
     floor = jd.Plane("floor", point=(0, 0, -0.003), normal=(0, 0, 1), young=1e7)
-    return jd.Scene([block, grain], bodies, [floor], run=jd.Run(precision="float64", gravity=(0, 0, -9.81)))
+    # the stability rule alone (contact_steps = 0): the test differentiates through a
+    # bounce within N_STEPS steps, which the default's 10x smaller dt would not reach
+    return jd.Scene([block, grain], bodies, [floor], run=jd.Run(precision="float64", gravity=(0, 0, -9.81),
+                                                               contact_steps=0))
 
 
 N_STEPS = 400

@@ -26,7 +26,9 @@ def resting_scene(mu=0.0, zeta=0.3, vx=0.0, zt=0.1):
                       friction_viscosity_ratio=zt)
     body = jd.Body("p", "grain", lattice="explicit", positions=[[0.0, 0.0, h]], radius=R, velocity=(vx, 0, 0))
     floor = jd.Plane("floor", point=(0, 0, 0), normal=(0, 0, 1), young=EW, friction=mu)
-    run = jd.Run(precision="float64", gravity=(0, 0, -G))
+    # the stability rule alone (contact_steps = 0): these tests check the resting
+    # reaction and Eq. 5's friction, not a collision, and the default would take 36x the steps
+    run = jd.Run(precision="float64", gravity=(0, 0, -G), contact_steps=0)
     return jd.Scene([mat], [body], [floor], run=run), m, ae / R
 
 

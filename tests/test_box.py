@@ -40,7 +40,9 @@ def pushed_grain(dt_safety=0.5):
     floor = jd.Plane("floor", point=(0, 0, 0), normal=(0, 0, 1), young=1e8, friction=MU)
     blade = jd.Box("blade", center=(-R - 0.005, 0, 0.025), half_size=(0.005, 0.05, 0.02),
                    young=1e8, velocity=(V, 0, 0))
-    run = jd.Run(precision="float64", gravity=(0, 0, -G), dt_safety=dt_safety)
+    # the stability rule alone (contact_steps = 0): a pushed grain, not a collision; the
+    # default would take 25x the steps
+    run = jd.Run(precision="float64", gravity=(0, 0, -G), dt_safety=dt_safety, contact_steps=0)
     return jd.Scene([mat], [grain], [floor, blade], run=run)
 
 

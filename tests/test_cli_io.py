@@ -33,11 +33,18 @@ def test_overrides():
     assert "block" in str(e.value)
 
 
+# the demo runs below check the command line and the files, not collisions: they keep the
+# stability rule (run.contact_steps = 0; the default takes 10x the steps of these runs)
+
 def test_cli_run_writes_the_result_layout(tmp_path, capsys):
     out = tmp_path / "demo.h5"
     assert main(["run", "demo", "--set", "run.t_end=0.004", "--set", "run.frame_interval=0.001",
-                 "--out", str(out), "--quiet"]) == 0
-    assert "energy balance" in capsys.readouterr().out
+                 "--set", "run.contact_steps=0", "--out", str(out), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "energy balance" in text
+    # the time step's line: dt, the rule that set it, its limit and each contact kind's steps
+    assert "set by dt_safety x the stability limit; stability limit" in text
+    assert "steps per contact: grain-grain grain/grain" in text and "grain-wall brittle/floor" in text
     with h5py.File(out) as f:
         for k in ("jaxdem_version", "scene", "dt", "precision", "units", "format_version"):
             assert k in f.attrs
@@ -71,7 +78,7 @@ def test_xdmf_reads_back_with_meshio(tmp_path):
     import meshio
 
     out = tmp_path / "demo.h5"
-    sc = jd.load_scene("demo", ["run.t_end=0.003", "run.frame_interval=0.001"])
+    sc = jd.load_scene("demo", ["run.t_end=0.003", "run.frame_interval=0.001", "run.contact_steps=0"])
     res = jd.simulate(sc, out)
     n, nf = res.model.n, len(res.frames["time"])
     with meshio.xdmf.TimeSeriesReader(out.with_suffix(".xdmf")) as reader:
@@ -89,7 +96,7 @@ def test_xdmf_reads_back_with_meshio(tmp_path):
 
 def test_info_plot_and_animate(tmp_path, capsys):
     out = tmp_path / "demo.h5"
-    jd.simulate(jd.load_scene("demo", ["run.t_end=0.003", "run.frame_interval=0.001"]), out)
+    jd.simulate(jd.load_scene("demo", ["run.t_end=0.003", "run.frame_interval=0.001", "run.contact_steps=0"]), out)
     assert main(["info", str(out)]) == 0
     text = capsys.readouterr().out
     assert "energy balance" in text and "boundary floor: peak reaction" in text and "broken bonds" in text

@@ -44,7 +44,9 @@ def sphere_on_floor(v=(1.0, 0, 0), mu=0.3, tangential="history", rolling=0.0, z=
                       rolling_friction=rolling)
     body = jd.Body("s", "g", lattice="explicit", positions=[[0, 0, z]], radius=R, velocity=v)
     floor = jd.Plane("floor", point=(0, 0, 0), normal=(0, 0, 1), young=1e7, friction=mu)
-    kw = dict(precision="float64", tangential=tangential, rotations=True)
+    # the stability rule alone (contact_steps = 0): rolling and sliding, not collisions;
+    # the default would take 36x the steps
+    kw = dict(precision="float64", tangential=tangential, rotations=True, contact_steps=0)
     kw.update(run)
     return jd.Scene([mat], [body], [floor], run=jd.Run(**kw))
 
@@ -108,8 +110,10 @@ def block_on_incline(theta, mu, tangential, t_end, **kw):
     body = jd.Body("block", "b", lattice="cubic", lo=(0, 0, 0), hi=(4 * R, 4 * R, 4 * R), radius=R)
     floor = jd.Plane("floor", point=(0, 0, 0), normal=(0, 0, 1), young=2e6, friction=mu)
     g = (G * np.sin(theta), 0.0, -G * np.cos(theta))
+    # the stability rule alone (contact_steps = 0): static and sliding friction, not
+    # collisions; the default would take 11x the steps
     return jd.Scene([mat], [body], [floor], run=jd.Run(precision="float64", gravity=g, t_end=t_end,
-                                                         tangential=tangential, **kw))
+                                                         tangential=tangential, contact_steps=0, **kw))
 
 
 def test_block_on_incline_static_below_tan_mu_and_slides_above(x64):

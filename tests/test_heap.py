@@ -61,8 +61,10 @@ def slot_pile(mu=0.5, mu_r=0.0, tangential="history", rotations=True, nx=8, nz=1
              jd.Plane("end", point=(0.4, 0, 0), normal=(-1, 0, 0), young=YOUNG),
              jd.Plane("front", point=(0, -1.12 * R, 0), normal=(0, 1, 0), young=YOUNG),
              jd.Plane("back", point=(0, 1.12 * R, 0), normal=(0, -1, 0), young=YOUNG)]
+    # the stability rule alone (contact_steps = 0), as examples/heap_study.py: a pile at
+    # rest, not collisions; the default would take about 21x the steps
     run = jd.Run(t_end=t_end, gravity=(0, 0, -9.81), frame_interval=0.025, tangential=tangential,
-                 rotations=rotations, dt_safety=0.9)
+                 rotations=rotations, dt_safety=0.9, contact_steps=0)
     body = jd.Body("pile", "g", lattice="explicit", positions=pos, radii=rad)
     return jd.Scene([mat], [body], walls, run=run, name="slot-pile")
 

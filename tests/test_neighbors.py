@@ -70,8 +70,10 @@ def falling_column():
     mat = jd.Material("g", density=2500.0, young=1e6, damping_ratio=0.3)
     body = jd.Body("column", "g", lattice="explicit", positions=pos, radius=0.005)
     floor = jd.Plane("floor", point=(0, 0, 0), normal=(0, 0, 1), young=1e7)
+    # the stability rule alone (contact_steps = 0): list overflow and regrowth, not
+    # collisions; the default would take 25x the steps
     run = jd.Run(t_end=0.15, frame_interval=0.01, precision="float64", gravity=(0, 0, -9.81),
-                 chunk_steps=200, neighbor_skin=0.002)
+                 chunk_steps=200, neighbor_skin=0.002, contact_steps=0)
     return jd.Scene([mat], [body], [floor], run=run)
 
 

@@ -38,8 +38,10 @@ def column(t_end=0.2):
     mat = jd.Material("g", density=2500.0, young=1e6, damping_ratio=0.3)
     body = jd.Body("column", "g", lattice="explicit", positions=pos, radius=0.005)
     floor = jd.Plane("floor", point=(0, 0, 0), normal=(0, 0, 1), young=1e7)
+    # the stability rule alone (contact_steps = 0): checkpoints and list regrowth, not
+    # collisions; the default would take 25x the steps
     run = jd.Run(t_end=t_end, frame_interval=0.005, gravity=(0, 0, -9.81), chunk_steps=100,
-                 neighbor_skin=0.002)
+                 neighbor_skin=0.002, contact_steps=0)
     return jd.Scene([mat], [body], [floor], run=run, name="column")
 
 
