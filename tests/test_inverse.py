@@ -28,7 +28,10 @@ def block_scene():
               jd.Body("grain", "grain", lattice="explicit", positions=[[0.021, 0.02, 0.058]], radius=0.01,
                       velocity=(0, 0, -1.0))]
     floor = jd.Plane("floor", point=(0, 0, -0.003), normal=(0, 0, 1), young=1e7)
-    return jd.Scene([block, grain], bodies, [floor], run=jd.Run(precision="float64", gravity=(0, 0, -9.81)))
+    # the stability rule alone (contact_steps = 0), as test_autodiff.py: gradients
+    # through a fixed number of steps, not collision accuracy
+    return jd.Scene([block, grain], bodies, [floor], run=jd.Run(precision="float64", gravity=(0, 0, -9.81),
+                                                               contact_steps=0))
 
 
 N = 300

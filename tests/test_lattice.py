@@ -82,7 +82,10 @@ def test_spatial_order_is_the_same_physics(tmp_path):
         mat = jd.Material("g", density=2500.0, young=1e6, damping_ratio=0.3, friction=0.4)
         body = jd.Body("grains", "g", lattice="explicit", positions=pos, radius=R, order=order)
         floor = jd.Plane("floor", point=(0, 0, 0), normal=(0, 0, 1), young=1e7)
-        run = jd.Run(t_end=0.1, frame_interval=0.01, precision="float64", gravity=(0, 0, -9.81))
+        # the stability rule alone (contact_steps = 0): the order of the sums, not
+        # collisions; the default would take 25x the steps
+        run = jd.Run(t_end=0.1, frame_interval=0.01, precision="float64", gravity=(0, 0, -9.81),
+                     contact_steps=0)
         return jd.Scene([mat], [body], [floor], run=run)
 
     given = jd.simulate(scene("given"))

@@ -499,8 +499,10 @@ def _scene(precision="float64"):
     side = jd.Plane("side", point=(-0.001, 0, 0), normal=(1, 0.1, 0), young=1e8, damping_ratio=0.0)
     blade = jd.Box("blade", center=(0.113, 0.05, 0.02), half_size=(0.01, 0.06, 0.03), young=1e9,
                    friction=0.2, velocity=(-2.0, 0.0, 0.0))
+    # the stability rule alone (contact_steps = 0): the kernels against the reference
+    # over a fixed number of steps, in which the block must reach the bed
     return jd.Scene([grain, rock], [bed, block], [floor, side, blade],
-                    run=jd.Run(precision=precision, gravity=(0, 0, -9.81)))
+                    run=jd.Run(precision=precision, gravity=(0, 0, -9.81), contact_steps=0))
 
 
 def _pair(precision="float64"):
