@@ -87,7 +87,10 @@ def granular_scene(n: int, precision: str = "float32", *, friction=True, gravity
                                 ("y0", lo, (0, 1, 0)), ("y1", hi, (0, -1, 0))):
         walls.append(jd.Plane(name, point=list(map(float, point)), normal=list(map(float, normal)),
                               young=g["wall_young"], friction=g["wall_friction"] if friction else 0.0))
-    run = jd.Run(t_end=1.0, gravity=(0.0, 0.0, -g["gravity"] if gravity else 0.0), precision=precision)
+    # the stability rule alone (contact_steps = 0): the benchmark times a step, and its
+    # timed block keeps the state (contacts formed) of the recorded runs and of the peers
+    run = jd.Run(t_end=1.0, gravity=(0.0, 0.0, -g["gravity"] if gravity else 0.0), precision=precision,
+                 contact_steps=0)
     scene = jd.Scene([mat], [body], walls, run=run, name=f"bench-granular-{n}")
     return scene, vel
 
@@ -127,7 +130,7 @@ def bonded_scene(n: int, precision: str = "float32"):
                       hi=[cx + k * R, cy + k * R, z0 + k * d], radius=R,
                       velocity=(0.0, 0.0, -b["speed"]))]
     floor = jd.Plane("floor", point=[0, 0, 0], normal=[0, 0, 1], young=b["steel_young"])
-    run = jd.Run(t_end=1.0, precision=precision)
+    run = jd.Run(t_end=1.0, precision=precision, contact_steps=0)    # as the granular case
     return jd.Scene([conc, steel], bodies, [floor], run=run, name=f"bench-bonded-{n}"), None
 
 
