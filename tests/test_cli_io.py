@@ -1,4 +1,6 @@
 """Scenes as TOML, --set overrides, the CLI and the HDF5 result layout."""
+import contextlib
+import io
 import tomllib
 
 import h5py
@@ -33,14 +35,28 @@ def test_overrides():
     assert "block" in str(e.value)
 
 
-# the demo runs below check the command line and the files, not collisions: they keep the
-# stability rule (run.contact_steps = 0; the default takes 10x the steps of these runs)
+# the demo run below checks the command line and the files, not collisions: it keeps the
+# stability rule (run.contact_steps = 0; the default takes 10x the steps of this run).
+# One run serves the three tests that read its file (they share an xdist group, so one
+# worker runs them and the run once).
+DEMO_GROUP = pytest.mark.xdist_group("cli_demo_run")
 
-def test_cli_run_writes_the_result_layout(tmp_path, capsys):
-    out = tmp_path / "demo.h5"
-    assert main(["run", "demo", "--set", "run.t_end=0.004", "--set", "run.frame_interval=0.001",
-                 "--set", "run.contact_steps=0", "--out", str(out), "--quiet"]) == 0
-    text = capsys.readouterr().out
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    """`jaxdem run demo` for 3 ms, frames every 1 ms: (the result file, what it printed)."""
+    out = tmp_path_factory.mktemp("demo") / "demo.h5"
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text):
+        rc = main(["run", "demo", "--set", "run.t_end=0.003", "--set", "run.frame_interval=0.001",
+                   "--set", "run.contact_steps=0", "--out", str(out), "--quiet"])
+    assert rc == 0
+    return out, text.getvalue()
+
+
+@DEMO_GROUP
+def test_cli_run_writes_the_result_layout(demo_run):
+    out, text = demo_run
     assert "energy balance" in text
     # the time step's line: dt, the rule that set it, its limit and each contact kind's steps
     assert "set by dt_safety x the stability limit; stability limit" in text
@@ -53,7 +69,7 @@ def test_cli_run_writes_the_result_layout(tmp_path, capsys):
         for k in ("radius", "mass", "material", "body"):
             assert f[f"particles/{k}"].shape == (n,)
         nf = f["frames/time"].shape[0]
-        assert nf >= 5
+        assert nf == 4
         assert f["frames/position"].shape == (nf, n, 3) == f["frames/velocity"].shape
         nb = f["bonds/pairs"].shape[0]
         assert nb > 0 and f["frames/bond_intact"].shape == (nf, nb)
@@ -62,7 +78,7 @@ def test_cli_run_writes_the_result_layout(tmp_path, capsys):
         t, F = f["boundaries/floor/time"][:], f["boundaries/floor/force"][:]
         assert F.shape == (len(t), 3) and len(t) > nf
         scene = scene_from_dict(tomllib.loads(f.attrs["scene"]))
-        assert scene.run.t_end == 0.004
+        assert scene.run.t_end == 0.003
 
 
 def test_cli_reports_bad_input_without_traceback(tmp_path, capsys):
@@ -72,31 +88,33 @@ def test_cli_reports_bad_input_without_traceback(tmp_path, capsys):
     assert main(["run", "nosuchscene"]) == 2
 
 
-def test_xdmf_reads_back_with_meshio(tmp_path):
+@DEMO_GROUP
+def test_xdmf_reads_back_with_meshio(demo_run):
     # meshio (tests only) reads the XDMF + HDF5 time series: geometry of frame 0 and,
     # for every frame, the per-particle fields with the right shapes and values
     import meshio
 
-    out = tmp_path / "demo.h5"
-    sc = jd.load_scene("demo", ["run.t_end=0.003", "run.frame_interval=0.001", "run.contact_steps=0"])
-    res = jd.simulate(sc, out)
-    n, nf = res.model.n, len(res.frames["time"])
+    out, _ = demo_run
+    with h5py.File(out) as f:
+        n = f["particles/radius"].shape[0]
+        frames = {k: f["frames"][k][:] for k in ("time", "stress", "displacement")}
+    nf = len(frames["time"])
     with meshio.xdmf.TimeSeriesReader(out.with_suffix(".xdmf")) as reader:
         points, cells = reader.read_points_cells()
         assert points.shape == (n, 3) and cells[0].type == "vertex" and len(cells[0].data) == n
         assert reader.num_steps == nf
         for k in range(nf):
             t, pd, _ = reader.read_data(k)
-            assert t == pytest.approx(res.frames["time"][k], rel=1e-6)
+            assert t == pytest.approx(frames["time"][k], rel=1e-6)
             assert pd["velocity"].shape == (n, 3) and pd["displacement"].shape == (n, 3)
             assert pd["broken_bonds"].shape == (n,) and pd["stress"].shape == (n, 9)
-            np.testing.assert_array_equal(pd["stress"].reshape(n, 3, 3), res.frames["stress"][k])
-            np.testing.assert_array_equal(pd["displacement"], res.frames["displacement"][k])
+            np.testing.assert_array_equal(pd["stress"].reshape(n, 3, 3), frames["stress"][k])
+            np.testing.assert_array_equal(pd["displacement"], frames["displacement"][k])
 
 
-def test_info_plot_and_animate(tmp_path, capsys):
-    out = tmp_path / "demo.h5"
-    jd.simulate(jd.load_scene("demo", ["run.t_end=0.003", "run.frame_interval=0.001", "run.contact_steps=0"]), out)
+@DEMO_GROUP
+def test_info_plot_and_animate(demo_run, tmp_path, capsys):
+    out, _ = demo_run
     assert main(["info", str(out)]) == 0
     text = capsys.readouterr().out
     assert "energy balance" in text and "boundary floor: peak reaction" in text and "broken bonds" in text
