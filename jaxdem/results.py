@@ -1,6 +1,7 @@
 """Reading result files back: :func:`load` and the summary behind ``jaxdem info``."""
 from __future__ import annotations
 
+import time
 import tomllib
 from pathlib import Path
 
@@ -8,7 +9,7 @@ import h5py
 import numpy as np
 
 from .errors import SceneError
-from .io import ENERGY_KEYS, FORMAT_VERSION, READABLE_FORMATS, total_energy
+from .io import ENERGY_KEYS, FORMAT_VERSION, READABLE_FORMATS, lock_holder, read_checkpoint, total_energy
 
 
 def open_result(path) -> h5py.File:
@@ -17,7 +18,7 @@ def open_result(path) -> h5py.File:
     if not path.exists():
         raise SceneError("result", str(path), "an existing jaxdem .h5 result file")
     try:
-        f = h5py.File(path, "r")
+        f = _open(path)
     except OSError as e:
         raise SceneError("result", str(path), f"an HDF5 file ({e})") from None
     version = f.attrs.get("format_version")
@@ -42,14 +43,38 @@ def open_result(path) -> h5py.File:
     return f
 
 
+def _open(path, tries: int = 10) -> h5py.File:
+    """h5py.File(path, "r"); a file a run is writing (HDF5's lock refuses a reader) is
+    opened without the lock, retried while a chunk's write leaves it unreadable."""
+    try:
+        return h5py.File(path, "r")
+    except BlockingIOError:
+        pass
+    for k in range(tries):
+        try:
+            return h5py.File(path, "r", locking=False)
+        except OSError:
+            if k == tries - 1:
+                raise
+            time.sleep(0.2)
+
+
 def load(path) -> dict:
     """The whole result as NumPy arrays: attrs, particles, bonds, frames, energy,
-    boundaries (name -> {time, force})."""
+    boundaries (name -> {time, force}). A file a run is writing (it holds the file's
+    lock, :func:`jaxdem.io.lock_holder`) is read as of its last checkpoint, a
+    consistent snapshot: the frames and reactions written before it (``live`` True)."""
+    live = lock_holder(path) is not None
     with open_result(path) as f:
-        out = {"attrs": dict(f.attrs), "path": Path(path)}
-        for g in ("particles", "bonds", "frames", "energy"):
+        out = {"attrs": dict(f.attrs), "path": Path(path), "live": live}
+        ck = read_checkpoint(f, arrays=False) if live else None
+        nf = int(ck["meta"]["n_frames"]) if ck else None
+        nr = int(ck["meta"]["n_reactions"]) if ck else None
+        for g in ("particles", "bonds"):
             out[g] = {k: f[g][k][()] for k in f[g]} if g in f else {}
-        out["boundaries"] = {name: {k: f["boundaries"][name][k][()] for k in f["boundaries"][name]}
+        for g in ("frames", "energy"):
+            out[g] = {k: f[g][k][:nf] for k in f[g]} if g in f else {}
+        out["boundaries"] = {name: {k: f["boundaries"][name][k][:nr] for k in f["boundaries"][name]}
                              for name in f["boundaries"]}
         if "parameters" in f:   # a sweep file (jaxdem.sweep): the swept values [S] or [S, 3]
             g = f["parameters"]
@@ -97,7 +122,11 @@ def summary(res: dict) -> str:
     a, fr, e = res["attrs"], res["frames"], res["energy"]
     nb = len(res["bonds"].get("pairs", []))
     lines = _head(res, f"scene {res['scene'].get('name', '?')!r}")
-    if "complete" in a and not bool(a["complete"]):
+    holder = lock_holder(res["path"]) if res.get("live") else None
+    if holder is not None:
+        lines.append(f"being written by process {holder['pid']} on {holder['host']}: "
+                     "the frames up to its last checkpoint")
+    elif "complete" in a and not bool(a["complete"]):
         lines.append(f"incomplete run (stopped or killed): continue it with "
                      f"`jaxdem run --resume {res['path']}`")
     lines += _frames_line(res)

@@ -61,3 +61,31 @@ def test_a_stale_lock_is_replaced_held_while_writing_and_removed(tmp_path, monke
     assert res.complete and seen
     assert all(h == {"pid": os.getpid(), "host": socket.gethostname()} for h in seen)
     assert not io.lock_path(out).exists()
+
+
+WRITER = r"""
+import sys, time, h5py
+f = h5py.File(sys.argv[1], "r+")   # holds HDF5's lock, as a run writing it does
+print("ready", flush=True)
+time.sleep(120)
+"""
+
+
+def test_info_and_plot_read_a_file_a_run_is_writing(tmp_path, capsys):
+    """A file held by a writing run (HDF5's lock and jaxdem's) is read by `jaxdem info`
+    and `jaxdem plot` as of its last checkpoint (before, h5py refused it: 'unable to
+    lock file')."""
+    out = tmp_path / "live.h5"
+    jd.simulate(_scene(), out)
+    w = subprocess.Popen([sys.executable, "-c", WRITER, str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert w.stdout.readline().strip() == "ready"
+        io.lock_path(out).write_text(f"{w.pid} {socket.gethostname()}\n")
+        assert main(["info", str(out)]) == 0
+        text = capsys.readouterr().out
+        assert f"being written by process {w.pid}" in text and "frames" in text
+        assert main(["plot", str(out), "--out-dir", str(tmp_path / "fig")]) == 0
+        assert any((tmp_path / "fig").iterdir())
+    finally:
+        w.kill()
+        w.communicate()
