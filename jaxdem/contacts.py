@@ -31,13 +31,22 @@ def relative_position(x0, u, i, j):
     return (x0[i] - x0[j]) + (u[i] - u[j])
 
 
-def pair_vectors(x0, u, v, i, j):
-    """(x_i - x_j, v_i - v_j) with the arithmetic of :func:`relative_position`, from one
-    gather per side of the packed (N, 9) block [x0, u, v]; the fracture test and the
+def bond_vectors(x0, u, v, i, j):
+    """(x0_i - x0_j, u_i - u_j, v_i - v_j), from one gather per side of the packed
+    (N, 9) block [x0, u, v]: the reference vector and the displacement difference of a
+    bond apart, for its strain without cancellation (:func:`jaxdem.potential.bond_stretch`),
+    their sum the arithmetic of :func:`relative_position`. The fracture test and the
     bond term make the identical gather, which XLA's common-subexpression pass merges."""
     s = jnp.concatenate([x0, u, v], axis=1)
-    si, sj = s[i], s[j]
-    return (si[:, 0:3] - sj[:, 0:3]) + (si[:, 3:6] - sj[:, 3:6]), si[:, 6:9] - sj[:, 6:9]
+    d = s[i] - s[j]
+    return d[:, 0:3], d[:, 3:6], d[:, 6:9]
+
+
+def pair_vectors(x0, u, v, i, j):
+    """(x_i - x_j, v_i - v_j) with the arithmetic of :func:`relative_position`, from the
+    gather of :func:`bond_vectors`."""
+    d0, du, dv = bond_vectors(x0, u, v, i, j)
+    return d0 + du, dv
 
 
 def dot3(a, b):
@@ -97,21 +106,32 @@ def contact_pairs(dx, dv, rbar, ae, alpha, c_coef, eta_coef, mu, mask, *, dampin
     return f, energy, f_diss
 
 
-def bond_pairs(dx, dv, r_e, rbar, ae, alpha, c_coef, mask, *, damping, soft=None):
-    """Bonded pair: the potential of Eqs. 3-4 in tension and compression, plus the
-    dashpot of Eq. 10 on the normal relative velocity. ``soft`` = (eps_c, band) uses the
-    smooth damage surrogate (:func:`jaxdem.potential.soft_bond_force`). Returns (force
-    on i, energy, dissipative part of the force)."""
+def bond_geometry(d0, du, r_e, mask=None):
+    """(x_i - x_j = d0 + du, its length r (r_e where it is 0), the stretch u = (r - r_e) / r_e
+    of :func:`jaxdem.potential.bond_stretch` (0 where r = 0), r > 0 and ``mask``) of
+    bonds with reference vectors d0 and displacement differences du."""
+    dx = d0 + du
     r, ok = safe_norm(dx, mask)
-    n = dx / jnp.where(ok, r, 1.0)[..., None]
     r_use = jnp.where(ok, r, r_e)
+    return dx, r_use, jnp.where(ok, potential.bond_stretch(d0, du, r_use, r_e), 0.0), ok
+
+
+def bond_pairs(d0, du, dv, r_e, rbar, ae, alpha, c_coef, mask, *, damping, soft=None):
+    """Bonded pair: the potential of Eqs. 3-4 in tension and compression, plus the
+    dashpot of Eq. 10 on the normal relative velocity, for the bond vector d0 + du (the
+    reference vector and the displacement difference: the strain without cancellation,
+    :func:`bond_geometry`). ``soft`` = (eps_c, band) uses the smooth damage surrogate
+    (:func:`jaxdem.potential.soft_bond_force`). Returns (force on i, energy,
+    dissipative part of the force)."""
+    dx, r_use, u, ok = bond_geometry(d0, du, r_e, mask)
+    n = dx / jnp.where(ok, r_use, 1.0)[..., None]
     if soft is None:
-        dphi = potential.bond_force(r_use, r_e, rbar, alpha, ae)
-        energy = jnp.where(ok, potential.bond_energy(r_use, r_e, rbar, alpha, ae), 0.0)
+        dphi = potential.bond_force(r_use, r_e, rbar, alpha, ae, u)
+        energy = jnp.where(ok, potential.bond_energy(r_use, r_e, rbar, alpha, ae, u), 0.0)
     else:
         with jax.named_scope("damage_surrogate"):
-            dphi = potential.soft_bond_force(r_use, r_e, rbar, alpha, ae, *soft)
-            energy = jnp.where(ok, potential.soft_bond_energy(r_use, r_e, rbar, alpha, ae, *soft), 0.0)
+            dphi = potential.soft_bond_force(r_use, r_e, rbar, alpha, ae, *soft, u)
+            energy = jnp.where(ok, potential.soft_bond_energy(r_use, r_e, rbar, alpha, ae, *soft, u), 0.0)
     fmag = jnp.where(ok, -dphi, 0.0)
     fd = jnp.zeros_like(fmag)
     if damping:

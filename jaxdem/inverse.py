@@ -54,7 +54,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import potential
-from .contacts import dot3, relative_position
+from .contacts import bond_geometry, bond_vectors
 
 Record = Callable[[Any, dict, Any, dict], Any]
 
@@ -254,10 +254,12 @@ def energies(model) -> Record:
 
 
 def bond_strain(model, d, state):
-    """eps of every bond at the state's positions (Eq. 3's r-form bar strain)."""
+    """eps of every bond at the state's positions (Eq. 3's bar strain, from the bond's
+    reference vector and displacement difference: the bond term's, without cancellation,
+    :func:`jaxdem.contacts.bond_geometry`)."""
     b = d.bond
-    dx = relative_position(state.x0, state.u, b.i, b.j)
-    return potential.bar_strain(jnp.sqrt(dot3(dx, dx)), b.r_e)
+    d0, du, _ = bond_vectors(state.x0, state.u, state.v, b.i, b.j)
+    return potential.strain_of_stretch(bond_geometry(d0, du, b.r_e)[2])
 
 
 def broken_bonds(model) -> Record:

@@ -316,9 +316,8 @@ class Model:
             slots = lax.cond(rebuilt, lambda s: self._carry_slots(st.nbrs.idx, nbrs.idx, s, pairs),
                              lambda s: s, slots)
         intact, fused = st.intact, self.fused_fracture(stress)
-        r = None
         if ft.bonds and not fused:
-            intact, r = T.fracture_test(d.bond, st.x0, st.u, st.v, st.intact)
+            intact = T.fracture_test(d.bond, st.x0, st.u, st.v, st.intact)
         springs = T.Springs(contact_tangential=slots.contact_tangential,
                             contact_rolling=slots.contact_rolling,
                             wall_tangential=st.wall_tangential, wall_rolling=st.wall_rolling)
@@ -327,7 +326,7 @@ class Model:
                              fracture_test=fused)
         intact, fr = tot.intact, st.fracture
         if ft.bonds:
-            fr = fr + fracture.released(self, params, d, st, intact, r, tot.n_broken)
+            fr = fr + fracture.released(self, params, d, st, intact, tot.n_broken)
         if ft.multibody:
             fr = fr + fracture.released_multibody(self, params, d, st, intact, tot)
         v_half = st.v + dt * F * d.inv_mass[:, None]

@@ -32,7 +32,7 @@ from . import multibody as MB
 from . import native as NV
 from .bonds import break_bonds
 from .boundaries import wall_forces, wall_geometry
-from .potential import bar_strain
+from .potential import strain_of_stretch
 from .derive import CONTACT_TABLE, pytree_dataclass
 
 
@@ -206,10 +206,11 @@ def bonds(model, inp: Inputs) -> Contribution:
     ft, b, n = model.features, inp.d.bond, model.n
     with jax.named_scope("bond_forces"):
         w = inp.intact.astype(inp.x0.dtype)[:, None]
-        dx, dv = C.pair_vectors(inp.x0, inp.u, inp.v, b.i, b.j)
+        d0, du, dv = C.bond_vectors(inp.x0, inp.u, inp.v, b.i, b.j)
         soft = (b.eps_c, b.band) if ft.damage_band else None
-        f, e, fd = C.bond_pairs(dx, dv, b.r_e, b.rbar, b.ae, b.alpha, b.c, jnp.ones(b.i.shape, bool),
+        f, e, fd = C.bond_pairs(d0, du, dv, b.r_e, b.rbar, b.ae, b.alpha, b.c, jnp.ones(b.i.shape, bool),
                                 damping=ft.pair_damping, soft=soft)
+        dx = d0 + du
         return Contribution(force=_scatter(n, b.i, b.j, f * w),
                             dissipative=_scatter(n, b.i, b.j, fd * w) if ft.pair_damping else None,
                             elastic=jnp.sum(e * w[:, 0]),
@@ -217,11 +218,12 @@ def bonds(model, inp: Inputs) -> Contribution:
 
 
 def fracture_test(bond, x0, u, v, intact):
-    """(status after the sharp fracture test at x0 + u, the bond lengths): a bond intact
-    before stays intact while its strain is below eps_c (:func:`jaxdem.bonds.break_bonds`)."""
-    dx = C.pair_vectors(x0, u, v, bond.i, bond.j)[0]   # the bond term's own gather
-    r = jnp.sqrt(C.dot3(dx, dx))
-    return break_bonds(intact, bar_strain(r, bond.r_e), bond.eps_c), r
+    """Status after the sharp fracture test at x0 + u: a bond intact before stays intact
+    while its strain (from its reference vector and displacement difference,
+    :func:`jaxdem.contacts.bond_geometry`) is below eps_c (:func:`jaxdem.bonds.break_bonds`)."""
+    d0, du, _ = C.bond_vectors(x0, u, v, bond.i, bond.j)   # the bond term's own gather
+    stretch = C.bond_geometry(d0, du, bond.r_e)[2]
+    return break_bonds(intact, strain_of_stretch(stretch), bond.eps_c)
 
 
 def bonds_tested(model, inp: Inputs) -> Contribution:
@@ -229,7 +231,7 @@ def bonds_tested(model, inp: Inputs) -> Contribution:
     then :func:`bonds` on the bonds left intact."""
     if not inp.fracture_test:
         return bonds(model, inp)._replace(intact=inp.intact)
-    on = fracture_test(inp.d.bond, inp.x0, inp.u, inp.v, inp.intact)[0]
+    on = fracture_test(inp.d.bond, inp.x0, inp.u, inp.v, inp.intact)
     return bonds(model, dataclasses.replace(inp, intact=on))._replace(
         intact=on, n_broken=jnp.sum(inp.intact & ~on, dtype=jnp.int32))
 

@@ -581,7 +581,7 @@ def test_released_energy_from_the_broken_list(x64):
     assert room < nb
     rng = np.random.default_rng(5)
     d_fast, d_ref = fast.derived(p, s), ref.derived(p, s)
-    book = lambda m, d, after, k: jax.jit(lambda s, a: released(m, p, d, s, a, None, jnp.int32(k)))(s, after)
+    book = lambda m, d, after, k: jax.jit(lambda s, a: released(m, p, d, s, a, jnp.int32(k)))(s, after)
     for k in (0, 1, 7, room, room + 1):
         after = np.ones(nb, bool)
         after[rng.choice(nb, k, replace=False)] = False

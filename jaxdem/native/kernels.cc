@@ -8,7 +8,9 @@
 // matters), which stays the path for autodiff and for accelerators.
 //
 // Physics (docstrings of jaxdem/potential.py and jaxdem/contacts.py):
-//   bar strain of Eq. 3, eps = u + u^2/2, u = (r - r_e) / r_e; bar energy of Eq. 4,
+//   bar strain of Eq. 3, eps = u + u^2/2, u = (r - r_e) / r_e (of a bond, from its
+//   reference vector d0 and displacement difference du without cancellation,
+//   potential.bond_stretch: u = (2 d0.du + du.du) / ((r + r_e) r_e)); bar energy of Eq. 4,
 //   A E' r_e (u^2/2 + u^3/6); the no-penetration barrier on s = r - r_ref + 2 delta;
 //   the pair dashpot of Eq. 10 and the tangential force of Eq. 5.
 #include <cmath>
@@ -191,16 +193,25 @@ ffi::Error Contacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
   return ffi::Error::Success();
 }
 
+// The stretch u = (r - r_e) / r_e of a bond from its reference vector d0 and
+// displacement difference du (potential.bond_stretch), r = |d0 + du|.
+template <typename T>
+inline T bond_stretch(T d0x, T d0y, T d0z, T dux, T duy, T duz, T r, T r_e) {
+  const T q = T(2) * (d0x * dux + d0y * duy + d0z * duz) + (dux * dux + duy * duy + duz * duz);
+  return q / ((r + r_e) * r_e);
+}
+
 // One bond, scalar, with the barrier (the rare case of a bond compressed into it).
 template <typename T>
-inline void bond_one(const T* dx, const T* dv, T r_e, T rbar, T ae, T alpha, T kd, T wt, bool damping,
-                     T* f, T* g, T& en) {
+inline void bond_one(const T* d0, const T* du, const T* dv, T r_e, T rbar, T ae, T alpha, T kd, T wt,
+                     bool damping, T* f, T* g, T& en) {
+  const T dx[3] = {d0[0] + du[0], d0[1] + du[1], d0[2] + du[2]};
   const T r2 = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2];
   const bool ok = r2 > T(0);
   const T r = ok ? std::sqrt(r2) : r_e;
   const T inv = ok ? T(1) / r : T(0);
   const T r_ref = r_e < T(2) * rbar ? r_e : T(2) * rbar;
-  const T uu = (r - r_e) / r_e;
+  const T uu = ok ? bond_stretch(d0[0], d0[1], d0[2], du[0], du[1], du[2], r, r_e) : T(0);
   T fb, ebar;
   barrier(r, r_ref, rbar, alpha, ae, fb, ebar);
   en = ok ? wt * (ae * r_e * (T(0.5) * uu * uu + uu * uu * uu * T(1.0 / 6.0)) + ebar) : T(0);
@@ -271,9 +282,8 @@ void bonds_pass1(BondBlock<T>& p, int64_t b0, int m) {
       const T d0x = H0 ? D0[b] : x0[i] - x0[j];
       const T d0y = H0 ? D0[nb + b] : x0[i + 1] - x0[j + 1];
       const T d0z = H0 ? D0[2 * nb + b] : x0[i + 2] - x0[j + 2];
-      const T dx = d0x + (u[i] - u[j]);
-      const T dy = d0y + (u[i + 1] - u[j + 1]);
-      const T dz = d0z + (u[i + 2] - u[j + 2]);
+      const T dux = u[i] - u[j], duy = u[i + 1] - u[j + 1], duz = u[i + 2] - u[j + 2];
+      const T dx = d0x + dux, dy = d0y + duy, dz = d0z + duz;
       const T r2 = dx * dx + dy * dy + dz * dz;
       const T r_e = re[b], rbar = rb[b], ae = AE[b];
       // branch free and without conditional loads, so that the loop vectorises:
@@ -281,7 +291,7 @@ void bonds_pass1(BondBlock<T>& p, int64_t b0, int m) {
       const T ok = r2 > T(0) ? T(1) : T(0);
       const T r = std::sqrt(r2 > T(0) ? r2 : r_e * r_e);
       const T inv = ok / r;
-      const T uu = (r - r_e) / r_e;
+      const T uu = ok * bond_stretch(d0x, d0y, d0z, dux, duy, duz, r, r_e);
       const T eps = uu + T(0.5) * uu * uu;
       const T w_prev = T(W[b]), eps_c = EC[b];
       const T wt = FR ? w_prev * (eps < eps_c ? T(1) : T(0)) : w_prev;
@@ -371,13 +381,13 @@ ffi::Error Bonds(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
     for (int q = 0; q < m; ++q) {
       const int64_t b = b0 + q, i = I[b], j = J[b];
       if (bar[q] != T(0)) {   // inside the barrier: the whole bond again, scalar
-        T dx[3], dv[3], f[3], g[3], e;
+        T d0[3], du[3], dv[3], f[3], g[3], e;
         for (int k = 0; k < 3; ++k) {
-          const T d0k = has_d0 ? D0[k * nb + b] : x0[3 * i + k] - x0[3 * j + k];
-          dx[k] = d0k + (u[3 * i + k] - u[3 * j + k]);
+          d0[k] = has_d0 ? D0[k * nb + b] : x0[3 * i + k] - x0[3 * j + k];
+          du[k] = u[3 * i + k] - u[3 * j + k];
           dv[k] = v[3 * i + k] - v[3 * j + k];
         }
-        bond_one(dx, dv, re[b], rb[b], AE[b], AL[b], KD[b], on[q], damping, f, g, e);
+        bond_one(d0, du, dv, re[b], rb[b], AE[b], AL[b], KD[b], on[q], damping, f, g, e);
         fx[q] = f[0], fy[q] = f[1], fz[q] = f[2], gx[q] = g[0], gy[q] = g[1], gz[q] = g[2], en[q] = e;
       }
       energy += double(en[q]);
