@@ -106,24 +106,31 @@ def contact_pairs(dx, dv, rbar, ae, alpha, c_coef, eta_coef, mu, mask, *, dampin
     return f, energy, f_diss
 
 
-def bond_geometry(d0, du, r_e, mask=None):
+def bond_geometry(d0, du, ref, r_e, mask=None):
     """(x_i - x_j = d0 + du, its length r (r_e where it is 0), the stretch u = (r - r_e) / r_e
     of :func:`jaxdem.potential.bond_stretch` (0 where r = 0), r > 0 and ``mask``) of
-    bonds with reference vectors d0 and displacement differences du."""
+    bonds from d0 = x0_i - x0_j and du = u_i - u_j of the step's inputs and ``ref``, the
+    reference bond vectors X_i - X_j of which r_e is the length
+    (:attr:`jaxdem.derive.BondData.dX`). The displacement from the reference is
+    (d0 - ref) + du: in the step x0 is the reference configuration and d0 - ref is
+    exactly 0 (one subtraction, the same as derive's), so the strain carries the
+    rounding of du only; positions given otherwise (x0 = x, u = 0) are exact too, with
+    the rounding of x_i - x_j. ``ref`` None: d0."""
     dx = d0 + du
     r, ok = safe_norm(dx, mask)
     r_use = jnp.where(ok, r, r_e)
-    return dx, r_use, jnp.where(ok, potential.bond_stretch(d0, du, r_use, r_e), 0.0), ok
+    ref, w = (d0, du) if ref is None else (ref, (d0 - ref) + du)
+    return dx, r_use, jnp.where(ok, potential.bond_stretch(ref, w, r_use, r_e), 0.0), ok
 
 
-def bond_pairs(d0, du, dv, r_e, rbar, ae, alpha, c_coef, mask, *, damping, soft=None):
+def bond_pairs(d0, du, dv, r_e, rbar, ae, alpha, c_coef, mask, *, damping, soft=None, ref=None):
     """Bonded pair: the potential of Eqs. 3-4 in tension and compression, plus the
-    dashpot of Eq. 10 on the normal relative velocity, for the bond vector d0 + du (the
-    reference vector and the displacement difference: the strain without cancellation,
-    :func:`bond_geometry`). ``soft`` = (eps_c, band) uses the smooth damage surrogate
+    dashpot of Eq. 10 on the normal relative velocity, for the bond vector d0 + du
+    (x0_i - x0_j and u_i - u_j; ``ref`` the reference bond vectors: the strain without
+    cancellation, :func:`bond_geometry`). ``soft`` = (eps_c, band) uses the smooth damage surrogate
     (:func:`jaxdem.potential.soft_bond_force`). Returns (force on i, energy,
     dissipative part of the force)."""
-    dx, r_use, u, ok = bond_geometry(d0, du, r_e, mask)
+    dx, r_use, u, ok = bond_geometry(d0, du, ref, r_e, mask)
     n = dx / jnp.where(ok, r_use, 1.0)[..., None]
     if soft is None:
         dphi = potential.bond_force(r_use, r_e, rbar, alpha, ae, u)

@@ -72,7 +72,10 @@ class BondData:
     (in the working precision, from the step's own x_i - x_j), the mean radius rbar,
     A E' (``ae``), alpha, the dashpot scale 2 lambda_d sqrt(m_eff) (``c``), the critical
     strain eps_c, the damage band; ``kd`` the fused kernel's dashpot coefficient
-    c sqrt(ae / r_e) and ``d0`` its x0_i - x0_j (3, n_b), both None off the kernel."""
+    c sqrt(ae / r_e) and ``d0`` its x0_i - x0_j (3, n_b) where x0 is the reference
+    configuration (:meth:`jaxdem.model.Model.run_constants`), both None off the kernel;
+    ``dX`` (n_b, 3) the reference bond vectors X_i - X_j, r_e = |dX| (the strain's
+    reference, :func:`jaxdem.contacts.bond_geometry`)."""
 
     pairs: Any
     i: Any
@@ -86,6 +89,7 @@ class BondData:
     band: Any
     kd: Any = None
     d0: Any = None
+    dX: Any = None
 
 
 @pytree_dataclass
@@ -153,7 +157,8 @@ def bond_data(params, topo: Topology, pair: PairCoefficients, R, mass, dx0, nati
     ae = K.bond_ae(tb[0], tb[1], topo.r_e, Ri, Rj, tb[3])
     c = K.dashpot_scale(tb[5], K.reduced_mass(m_i, m_j))
     return BondData(pairs=p, i=i, j=j, r_e=r_e, rbar=0.5 * (Ri + Rj), ae=ae, alpha=tb[4], c=c,
-                    eps_c=tb[2], band=tb[6], kd=K.damper(c, K.stiffness(ae, r_e)) if native else None)
+                    eps_c=tb[2], band=tb[6], kd=K.damper(c, K.stiffness(ae, r_e)) if native else None,
+                    dX=dx0)
 
 
 def derive(params, topo: Topology, features, n: int, n_materials: int, dtype, native: bool) -> Derived:

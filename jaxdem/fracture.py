@@ -33,7 +33,8 @@ def _booked(model, params, d, st, sel, gone):
     pick = (lambda a: a) if sel is None else (lambda a: a[sel])
     i, j, r_e = pick(b.i), pick(b.j), pick(b.r_e)
     d0, du, dv = C.bond_vectors(st.x0, st.u, st.v, i, j)
-    dx, r_use, u, ok = C.bond_geometry(d0, du, r_e)
+    ref = None if b.dX is None else pick(b.dX)
+    dx, r_use, u, ok = C.bond_geometry(d0, du, ref, r_e)
     delta = params.dt * dv   # v_{n-1/2}: x_n - x_{n-1} = dt v
     ddx = dx - delta
     r_prev = jnp.sqrt(C.dot3(ddx, ddx))
@@ -80,10 +81,12 @@ def released_multibody(model, params, d, st, intact, tot):
     leapfrog kinetic energy did not see (the booking of :func:`released`). ``tot``: the
     step's :class:`jaxdem.terms.Totals` (the term's forces and energy with ``intact``)."""
     b = d.bond
-    dx = C.relative_position(st.x0, st.u, b.i, b.j)
+    d0, du, _ = C.bond_vectors(st.x0, st.u, st.v, b.i, b.j)
+    dx = d0 + du
 
     def gone(_):
-        f_old, w_old = MB.terms(dx, b.i, b.j, st.intact.astype(dx.dtype), d.multibody, model.n)
+        f_old, w_old = MB.terms(dx, b.i, b.j, st.intact.astype(dx.dtype), d.multibody, model.n,
+                                du=(d0 - d.multibody.dX) + du)
         ddx = params.dt * (st.v[b.i] - st.v[b.j])
         return (jnp.sum(w_old) - tot.multibody_energy
                 + 0.5 * jnp.sum((f_old - tot.multibody_force) * ddx))

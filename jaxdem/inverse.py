@@ -259,7 +259,7 @@ def bond_strain(model, d, state):
     :func:`jaxdem.contacts.bond_geometry`)."""
     b = d.bond
     d0, du, _ = bond_vectors(state.x0, state.u, state.v, b.i, b.j)
-    return potential.strain_of_stretch(bond_geometry(d0, du, b.r_e)[2])
+    return potential.strain_of_stretch(bond_geometry(d0, du, b.dX, b.r_e)[2])
 
 
 def broken_bonds(model) -> Record:

@@ -97,11 +97,16 @@ def setup(dX, i, j, n, vol, shear, radius, group, n_groups) -> Constants:
     return Constants(dX=dX, det0=jnp.where(spans, det0, jnp.inf), vg=c * vol * shear)
 
 
-def terms(dx, i, j, w, const: Constants, n):
+def terms(dx, i, j, w, const: Constants, n, du=None):
     """(pair forces f [B, 3] on i (minus on j), energy per particle W [N]) of the term.
 
     ``dx``: current bond vectors x_i - x_j; ``w`` in [0, 1] the bond weights (intact
-    flags); ``const`` from :func:`setup` (its ``dX`` the reference bond vectors)."""
+    flags); ``const`` from :func:`setup` (its ``dX`` the reference bond vectors).
+    ``du``: the displacements from the reference, dx - dX (u_i - u_j in the step), from which the
+    displacement gradient H = F - I = (sum_b w_b du_b (x) dX_b) K_p^-1 and
+    E = (H + H^T + H^T H) / 2 are computed without the cancellation of F^T F - I (whose
+    rounding, ~eps_work, is the whole of a 1e-6 strain in float32); without it
+    H = (sum_b w_b dx_b (x) dX_b) K_p^-1 - I."""
     dX = const.dX
     K = shape_tensor(dX, i, j, w, n)
     ratio = det3(K) / const.det0
@@ -109,8 +114,13 @@ def terms(dx, i, j, w, const: Constants, n):
     eye = jnp.eye(3, dtype=dx.dtype)
     Kinv = jnp.where(active[:, None, None],
                      adjugate3(K) / jnp.where(active, ratio * const.det0, 1.0)[:, None, None], 0.0)
-    F = _outer_sum(dx, dX, w, i, j, n) @ Kinv
-    E = 0.5 * (jnp.swapaxes(F, 1, 2) @ F - eye)
+    if du is None:
+        H = _outer_sum(dx, dX, w, i, j, n) @ Kinv - eye
+    else:
+        H = _outer_sum(du, dX, w, i, j, n) @ Kinv
+    F = eye + H
+    Ht = jnp.swapaxes(H, 1, 2)
+    E = 0.5 * (H + Ht + Ht @ H)
     dev = E - jnp.trace(E, axis1=1, axis2=2)[:, None, None] / 3.0 * eye
     coef = jnp.where(active, const.vg * ratio * ratio, 0.0)
     W = coef * jnp.sum(dev * dev, axis=(1, 2))

@@ -59,10 +59,11 @@ def bond_stretch(d0, du, r, r_e):
     without the cancellation of r - r_e: u = (2 d0.du + du.du) / ((r + r_e) r_e).
 
     ``d0`` (.., 3): the reference bond vector X_i - X_j, of which r_e is the length
-    (:func:`jaxdem.derive.derive` computes r_e = |d0| in the working precision; the
+    (:func:`jaxdem.derive.bond_data` computes r_e = |d0| in the working precision; the
     rounding of that length, |d0|^2 - r_e^2 ~ eps_work r_e^2, is taken as exactly 0, so
     that a bond of the reference configuration has u = 0 exactly and no prestrain of
-    ~eps_work). ``du`` (.., 3): u_i - u_j. Exact in real arithmetic for r_e = |d0|, and
+    ~eps_work). ``du`` (.., 3): the displacement difference from it, x_i - x_j - d0
+    (u_i - u_j in the step: :func:`jaxdem.contacts.bond_geometry`). Exact in real arithmetic for r_e = |d0|, and
     so are its derivatives (d(r - r_e)/d(du) = (d0 + du) / r); in floating point its
     relative error is a few eps_work whatever the strain, where (r - r_e) / r_e of two
     lengths has an absolute error of a few eps_work. With a large du it stays exact;

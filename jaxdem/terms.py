@@ -209,7 +209,7 @@ def bonds(model, inp: Inputs) -> Contribution:
         d0, du, dv = C.bond_vectors(inp.x0, inp.u, inp.v, b.i, b.j)
         soft = (b.eps_c, b.band) if ft.damage_band else None
         f, e, fd = C.bond_pairs(d0, du, dv, b.r_e, b.rbar, b.ae, b.alpha, b.c, jnp.ones(b.i.shape, bool),
-                                damping=ft.pair_damping, soft=soft)
+                                damping=ft.pair_damping, soft=soft, ref=b.dX)
         dx = d0 + du
         return Contribution(force=_scatter(n, b.i, b.j, f * w),
                             dissipative=_scatter(n, b.i, b.j, fd * w) if ft.pair_damping else None,
@@ -222,7 +222,7 @@ def fracture_test(bond, x0, u, v, intact):
     while its strain (from its reference vector and displacement difference,
     :func:`jaxdem.contacts.bond_geometry`) is below eps_c (:func:`jaxdem.bonds.break_bonds`)."""
     d0, du, _ = C.bond_vectors(x0, u, v, bond.i, bond.j)   # the bond term's own gather
-    stretch = C.bond_geometry(d0, du, bond.r_e)[2]
+    stretch = C.bond_geometry(d0, du, bond.dX, bond.r_e)[2]
     return break_bonds(intact, strain_of_stretch(stretch), bond.eps_c)
 
 
@@ -244,10 +244,17 @@ def bonds_kernel(model, inp: Inputs) -> Contribution:
     ft, b = model.features, inp.d.bond
     with jax.named_scope("bond_forces"):
         flags = NV.DAMPING * ft.pair_damping + NV.FRACTURE * inp.fracture_test
-        d0 = jnp.zeros((3, 0), inp.x0.dtype) if b.d0 is None else b.d0
+        # d0 given (a run's constant): x0 is the reference and the kernel gathers no x0;
+        # else it gathers x0 and takes dX as the reference (bonds' bond_geometry)
+        gather = b.d0 is None
+        if gather:
+            ref = b.dX if b.dX is not None else C.relative_position(inp.x0, jnp.zeros_like(inp.u), b.i, b.j)
+            d0 = jnp.transpose(ref)
+        else:
+            d0 = b.d0
         with NV.scopes(pair_damping=ft.pair_damping):
             F, Fd, e, on, broken = NV.bonds(flags, inp.x0, inp.u, inp.v, b.i, b.j, b.r_e, b.rbar, b.ae,
-                                            b.alpha, b.c, inp.intact, b.eps_c, b.kd, d0)
+                                            b.alpha, b.c, inp.intact, b.eps_c, b.kd, d0, gather)
         if not inp.fracture_test:
             on, broken = inp.intact, None
         return Contribution(force=F, dissipative=Fd, elastic=e, intact=on, n_broken=broken)
@@ -257,8 +264,10 @@ def multibody(model, inp: Inputs) -> Contribution:
     """The optional non-central term of the bonded particles (:mod:`jaxdem.multibody`)."""
     b = inp.d.bond
     with jax.named_scope("multibody"):
-        dx = C.relative_position(inp.x0, inp.u, b.i, b.j)
-        fm, wm = MB.terms(dx, b.i, b.j, inp.intact.astype(dx.dtype), inp.d.multibody, model.n)
+        d0, du, _ = C.bond_vectors(inp.x0, inp.u, inp.v, b.i, b.j)
+        dx = d0 + du
+        fm, wm = MB.terms(dx, b.i, b.j, inp.intact.astype(dx.dtype), inp.d.multibody, model.n,
+                          du=(d0 - inp.d.multibody.dX) + du)
         return Contribution(force=_scatter(model.n, b.i, b.j, fm), elastic=jnp.sum(wm),
                             virial=_virial(model.n, b.i, b.j, fm, dx) if inp.stress else None,
                             multibody_force=fm, multibody_energy=jnp.sum(wm))

@@ -51,7 +51,7 @@ class BondFlag(enum.IntFlag):
     has the value of ContactFlag.DAMPING: callers build either set from ``DAMPING``."""
     DAMPING = 1     # the bond dashpot
     FRACTURE = 2    # the fracture test (bonds.break_bonds) first
-    HAS_D0 = 4      # d0 = x0_i - x0_j is given (set by :func:`bonds` from d0's shape)
+    HAS_D0 = 4      # x0 is the reference: d0 = x0_i - x0_j, no x0 gathered (:func:`bonds`' gather)
 
 
 class WallFlag(enum.IntFlag):
@@ -169,20 +169,26 @@ def contacts(flags, x0, u, v, idx, radius, mass, material, tables, slot, intact)
 
 
 # -------------------------------------------------------------------- bonds
-def bonds(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, eps_c, kd, d0):
+def bonds(flags, x0, u, v, i, j, r_e, rbar, ae, alpha, c, w, eps_c, kd, d0, gather=False):
     """Bonds with the sharp criterion (:func:`jaxdem.terms.bonds`, fused; ``flags`` a
     :class:`BondFlag` set): with ``FRACTURE`` a bond intact before (``w``, bool) stays
     intact while its strain is below ``eps_c`` (:func:`jaxdem.bonds.break_bonds`); the
     intact ones act. Returns (force (N, 3), dissipative part (N, 3), energy of the
     intact bonds, status after the test (bool), number of bonds the test broke).
-    ``kd`` (c sqrt(ae / r_e), the dashpot coefficient) and ``d0`` (x0_i - x0_j,
-    (3, nb), or (3, 0): gathered) are what the kernel takes precomputed."""
+    ``kd`` (c sqrt(ae / r_e), the dashpot coefficient) and ``d0`` (3, nb), the
+    reference bond vectors X_i - X_j (r_e = |d0|) of the strain without cancellation
+    (:func:`jaxdem.contacts.bond_geometry`), are what the kernel takes precomputed.
+    ``gather`` False: x0 is the reference configuration (d0 = x0_i - x0_j; no x0 is
+    gathered); True: x0 is any positions, gathered, the displacement from the reference
+    (x0_i - x0_j - d0) + (u_i - u_j)."""
     n, dt = x0.shape[0], x0.dtype
     if 3 * n >= 2**31:
         raise ValueError(f"bonds: {n} particles; the kernel's 32-bit offsets need 3 N < 2^31")
     outs = (jax.ShapeDtypeStruct((n, 8), dt), jax.ShapeDtypeStruct((1,), dt),
             jax.ShapeDtypeStruct(i.shape, jnp.bool_), jax.ShapeDtypeStruct((1,), jnp.int32))
-    has_d0 = BondFlag.HAS_D0 if d0.shape[-1] == i.shape[0] and i.shape[0] > 0 else BondFlag(0)
+    if d0.shape != (3,) + i.shape:
+        raise ValueError(f"bonds: d0 has shape {d0.shape}, expected (3, {i.shape[0]})")
+    has_d0 = BondFlag(0) if gather else BondFlag.HAS_D0
     G, e, on, broken = _call("Bonds", outs, x0, u, v, i.astype(jnp.int32), j.astype(jnp.int32),
                              r_e, rbar, ae, alpha, w.astype(bool), eps_c, kd, d0,
                              flags=BondFlag(flags) | has_d0)

@@ -43,7 +43,7 @@ constexpr int kExclusive = 4;  // an intact bond masks its slot of the contact l
 namespace bond_flag {
 constexpr int kDamping = 1;    // the bond dashpot
 constexpr int kFracture = 2;   // the fracture test (bonds.break_bonds) first
-constexpr int kHasD0 = 4;      // d0 = x0_i - x0_j is given (not gathered from x0)
+constexpr int kHasD0 = 4;      // x0 is the reference, d0 = x0_i - x0_j (no x0 gathered)
 }  // namespace bond_flag
 
 namespace wall_flag {
@@ -203,15 +203,15 @@ inline T bond_stretch(T d0x, T d0y, T d0z, T dux, T duy, T duz, T r, T r_e) {
 
 // One bond, scalar, with the barrier (the rare case of a bond compressed into it).
 template <typename T>
-inline void bond_one(const T* d0, const T* du, const T* dv, T r_e, T rbar, T ae, T alpha, T kd, T wt,
-                     bool damping, T* f, T* g, T& en) {
+inline void bond_one(const T* d0, const T* du, const T* ref, const T* w, const T* dv, T r_e, T rbar,
+                     T ae, T alpha, T kd, T wt, bool damping, T* f, T* g, T& en) {
   const T dx[3] = {d0[0] + du[0], d0[1] + du[1], d0[2] + du[2]};
   const T r2 = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2];
   const bool ok = r2 > T(0);
   const T r = ok ? std::sqrt(r2) : r_e;
   const T inv = ok ? T(1) / r : T(0);
   const T r_ref = r_e < T(2) * rbar ? r_e : T(2) * rbar;
-  const T uu = ok ? bond_stretch(d0[0], d0[1], d0[2], du[0], du[1], du[2], r, r_e) : T(0);
+  const T uu = ok ? bond_stretch(ref[0], ref[1], ref[2], w[0], w[1], w[2], r, r_e) : T(0);
   T fb, ebar;
   barrier(r, r_ref, rbar, alpha, ae, fb, ebar);
   en = ok ? wt * (ae * r_e * (T(0.5) * uu * uu + uu * uu * uu * T(1.0 / 6.0)) + ebar) : T(0);
@@ -279,11 +279,16 @@ void bonds_pass1(BondBlock<T>& p, int64_t b0, int m) {
       // 32-bit offsets (3 N < 2^31, checked by the caller): gcc gathers with them
       const int64_t b = b0 + q;
       const int32_t i = 3 * I[b], j = 3 * J[b];
-      const T d0x = H0 ? D0[b] : x0[i] - x0[j];
-      const T d0y = H0 ? D0[nb + b] : x0[i + 1] - x0[j + 1];
-      const T d0z = H0 ? D0[2 * nb + b] : x0[i + 2] - x0[j + 2];
+      // the reference bond vector and the displacement from it (potential.bond_stretch):
+      // x0 the reference (H0), u_i - u_j; else (x0_i - x0_j - d0) + (u_i - u_j)
+      const T rx = D0[b], ry = D0[nb + b], rz = D0[2 * nb + b];
+      const T d0x = H0 ? rx : x0[i] - x0[j];
+      const T d0y = H0 ? ry : x0[i + 1] - x0[j + 1];
+      const T d0z = H0 ? rz : x0[i + 2] - x0[j + 2];
       const T dux = u[i] - u[j], duy = u[i + 1] - u[j + 1], duz = u[i + 2] - u[j + 2];
       const T dx = d0x + dux, dy = d0y + duy, dz = d0z + duz;
+      const T wx = H0 ? dux : (d0x - rx) + dux, wy = H0 ? duy : (d0y - ry) + duy,
+              wz = H0 ? duz : (d0z - rz) + duz;
       const T r2 = dx * dx + dy * dy + dz * dz;
       const T r_e = re[b], rbar = rb[b], ae = AE[b];
       // branch free and without conditional loads, so that the loop vectorises:
@@ -291,7 +296,7 @@ void bonds_pass1(BondBlock<T>& p, int64_t b0, int m) {
       const T ok = r2 > T(0) ? T(1) : T(0);
       const T r = std::sqrt(r2 > T(0) ? r2 : r_e * r_e);
       const T inv = ok / r;
-      const T uu = ok * bond_stretch(d0x, d0y, d0z, dux, duy, duz, r, r_e);
+      const T uu = ok * bond_stretch(rx, ry, rz, wx, wy, wz, r, r_e);
       const T eps = uu + T(0.5) * uu * uu;
       const T w_prev = T(W[b]), eps_c = EC[b];
       const T wt = FR ? w_prev * (eps < eps_c ? T(1) : T(0)) : w_prev;
@@ -332,8 +337,10 @@ constexpr void (*kPass1[8])(BondBlock<T>&, int64_t, int) = {
 // bonds.break_bonds: a bond intact before (w_prev = 1) stays intact while its strain
 // eps = u + u^2/2 < eps_c (bond_flag::kFracture), and only intact bonds act. flags:
 // bond_flag (dashpot, fracture test, d0 given). kd = c sqrt(ae / r_e) (the dashpot)
-// is a constant of the bond; d0 (3, nb) = x0_i - x0_j, constant over a run, saves the
-// gathers of x0.
+// is a constant of the bond; d0 (3, nb) the reference bond vectors X_i - X_j
+// (r_e = |d0|), constant over a run; with bond_flag::kHasD0 x0 is the reference
+// (d0 = x0_i - x0_j) and is not gathered, else x0 is gathered and the displacement from
+// the reference is (x0_i - x0_j - d0) + (u_i - u_j).
 // Pass 1 (vectorised, blocks of 256 bonds) evaluates the bar, pass 2 adds the forces to
 // the particles and redoes, scalar, the rare bonds the barrier acts on. Returns the
 // force and its dissipative part on every particle as (N, 8) rows (F, 0, F_d, 0),
@@ -381,13 +388,15 @@ ffi::Error Bonds(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
     for (int q = 0; q < m; ++q) {
       const int64_t b = b0 + q, i = I[b], j = J[b];
       if (bar[q] != T(0)) {   // inside the barrier: the whole bond again, scalar
-        T d0[3], du[3], dv[3], f[3], g[3], e;
+        T d0[3], du[3], ref[3], w[3], dv[3], f[3], g[3], e;
         for (int k = 0; k < 3; ++k) {
-          d0[k] = has_d0 ? D0[k * nb + b] : x0[3 * i + k] - x0[3 * j + k];
+          ref[k] = D0[k * nb + b];
+          d0[k] = has_d0 ? ref[k] : x0[3 * i + k] - x0[3 * j + k];
           du[k] = u[3 * i + k] - u[3 * j + k];
+          w[k] = has_d0 ? du[k] : (d0[k] - ref[k]) + du[k];
           dv[k] = v[3 * i + k] - v[3 * j + k];
         }
-        bond_one(d0, du, dv, re[b], rb[b], AE[b], AL[b], KD[b], on[q], damping, f, g, e);
+        bond_one(d0, du, ref, w, dv, re[b], rb[b], AE[b], AL[b], KD[b], on[q], damping, f, g, e);
         fx[q] = f[0], fy[q] = f[1], fz[q] = f[2], gx[q] = g[0], gy[q] = g[1], gz[q] = g[2], en[q] = e;
       }
       energy += double(en[q]);
