@@ -68,7 +68,7 @@ def bond_stretch(d0, du, r, r_e):
     relative error is a few eps_work whatever the strain, where (r - r_e) / r_e of two
     lengths has an absolute error of a few eps_work. With a large du it stays exact;
     only the gain over the r-form goes (a rigid motion is du = 0)."""
-    q = 2.0 * _dot3(d0, du) + _dot3(du, du)
+    q = _dot3(2.0 * d0 + du, du)   # = 2 d0.du + du.du, in 6 operations a component less
     return q / ((r + r_e) * r_e)
 
 

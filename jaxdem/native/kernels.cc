@@ -197,7 +197,8 @@ ffi::Error Contacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
 // displacement difference du (potential.bond_stretch), r = |d0 + du|.
 template <typename T>
 inline T bond_stretch(T d0x, T d0y, T d0z, T dux, T duy, T duz, T r, T r_e) {
-  const T q = T(2) * (d0x * dux + d0y * duy + d0z * duz) + (dux * dux + duy * duy + duz * duz);
+  // (2 d0 + du).du = 2 d0.du + du.du
+  const T q = (T(2) * d0x + dux) * dux + (T(2) * d0y + duy) * duy + (T(2) * d0z + duz) * duz;
   return q / ((r + r_e) * r_e);
 }
 
