@@ -32,7 +32,7 @@ from . import multibody as MB
 from . import native as NV
 from .bonds import break_bonds
 from .boundaries import wall_forces, wall_geometry
-from .potential import bar_strain
+from .potential import strain_of_stretch
 from .derive import CONTACT_TABLE, pytree_dataclass
 
 
@@ -206,10 +206,11 @@ def bonds(model, inp: Inputs) -> Contribution:
     ft, b, n = model.features, inp.d.bond, model.n
     with jax.named_scope("bond_forces"):
         w = inp.intact.astype(inp.x0.dtype)[:, None]
-        dx, dv = C.pair_vectors(inp.x0, inp.u, inp.v, b.i, b.j)
+        d0, du, dv = C.bond_vectors(inp.x0, inp.u, inp.v, b.i, b.j)
         soft = (b.eps_c, b.band) if ft.damage_band else None
-        f, e, fd = C.bond_pairs(dx, dv, b.r_e, b.rbar, b.ae, b.alpha, b.c, jnp.ones(b.i.shape, bool),
-                                damping=ft.pair_damping, soft=soft)
+        f, e, fd = C.bond_pairs(d0, du, dv, b.r_e, b.rbar, b.ae, b.alpha, b.c, jnp.ones(b.i.shape, bool),
+                                damping=ft.pair_damping, soft=soft, ref=b.dX)
+        dx = d0 + du
         return Contribution(force=_scatter(n, b.i, b.j, f * w),
                             dissipative=_scatter(n, b.i, b.j, fd * w) if ft.pair_damping else None,
                             elastic=jnp.sum(e * w[:, 0]),
@@ -217,11 +218,12 @@ def bonds(model, inp: Inputs) -> Contribution:
 
 
 def fracture_test(bond, x0, u, v, intact):
-    """(status after the sharp fracture test at x0 + u, the bond lengths): a bond intact
-    before stays intact while its strain is below eps_c (:func:`jaxdem.bonds.break_bonds`)."""
-    dx = C.pair_vectors(x0, u, v, bond.i, bond.j)[0]   # the bond term's own gather
-    r = jnp.sqrt(C.dot3(dx, dx))
-    return break_bonds(intact, bar_strain(r, bond.r_e), bond.eps_c), r
+    """Status after the sharp fracture test at x0 + u: a bond intact before stays intact
+    while its strain (from its reference vector and displacement difference,
+    :func:`jaxdem.contacts.bond_geometry`) is below eps_c (:func:`jaxdem.bonds.break_bonds`)."""
+    d0, du, _ = C.bond_vectors(x0, u, v, bond.i, bond.j)   # the bond term's own gather
+    stretch = C.bond_geometry(d0, du, bond.dX, bond.r_e)[2]
+    return break_bonds(intact, strain_of_stretch(stretch), bond.eps_c)
 
 
 def bonds_tested(model, inp: Inputs) -> Contribution:
@@ -229,7 +231,7 @@ def bonds_tested(model, inp: Inputs) -> Contribution:
     then :func:`bonds` on the bonds left intact."""
     if not inp.fracture_test:
         return bonds(model, inp)._replace(intact=inp.intact)
-    on = fracture_test(inp.d.bond, inp.x0, inp.u, inp.v, inp.intact)[0]
+    on = fracture_test(inp.d.bond, inp.x0, inp.u, inp.v, inp.intact)
     return bonds(model, dataclasses.replace(inp, intact=on))._replace(
         intact=on, n_broken=jnp.sum(inp.intact & ~on, dtype=jnp.int32))
 
@@ -242,10 +244,17 @@ def bonds_kernel(model, inp: Inputs) -> Contribution:
     ft, b = model.features, inp.d.bond
     with jax.named_scope("bond_forces"):
         flags = NV.DAMPING * ft.pair_damping + NV.FRACTURE * inp.fracture_test
-        d0 = jnp.zeros((3, 0), inp.x0.dtype) if b.d0 is None else b.d0
+        # d0 given (a run's constant): x0 is the reference and the kernel gathers no x0;
+        # else it gathers x0 and takes dX as the reference (bonds' bond_geometry)
+        gather = b.d0 is None
+        if gather:
+            ref = b.dX if b.dX is not None else C.relative_position(inp.x0, jnp.zeros_like(inp.u), b.i, b.j)
+            d0 = jnp.transpose(ref)
+        else:
+            d0 = b.d0
         with NV.scopes(pair_damping=ft.pair_damping):
             F, Fd, e, on, broken = NV.bonds(flags, inp.x0, inp.u, inp.v, b.i, b.j, b.r_e, b.rbar, b.ae,
-                                            b.alpha, b.c, inp.intact, b.eps_c, b.kd, d0)
+                                            b.alpha, b.c, inp.intact, b.eps_c, b.kd, d0, gather)
         if not inp.fracture_test:
             on, broken = inp.intact, None
         return Contribution(force=F, dissipative=Fd, elastic=e, intact=on, n_broken=broken)
@@ -255,8 +264,10 @@ def multibody(model, inp: Inputs) -> Contribution:
     """The optional non-central term of the bonded particles (:mod:`jaxdem.multibody`)."""
     b = inp.d.bond
     with jax.named_scope("multibody"):
-        dx = C.relative_position(inp.x0, inp.u, b.i, b.j)
-        fm, wm = MB.terms(dx, b.i, b.j, inp.intact.astype(dx.dtype), inp.d.multibody, model.n)
+        d0, du, _ = C.bond_vectors(inp.x0, inp.u, inp.v, b.i, b.j)
+        dx = d0 + du
+        fm, wm = MB.terms(dx, b.i, b.j, inp.intact.astype(dx.dtype), inp.d.multibody, model.n,
+                          du=(d0 - inp.d.multibody.dX) + du)
         return Contribution(force=_scatter(model.n, b.i, b.j, fm), elastic=jnp.sum(wm),
                             virial=_virial(model.n, b.i, b.j, fm, dx) if inp.stress else None,
                             multibody_force=fm, multibody_energy=jnp.sum(wm))
