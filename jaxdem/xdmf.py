@@ -5,7 +5,9 @@ Each frame k gets HDF5 *virtual* datasets ``/xdmf/<field>/<k>`` that map onto ro
 of ``/frames/<field>`` (no data is copied), and ``<result>.xdmf`` describes a temporal
 collection of Polyvertex grids: the frame's positions as geometry and, per particle,
 velocity, displacement (vectors), broken_bonds (scalar) and stress (tensor, 9
-components, row-major: the virial stress of Eq. 9). The XDMF is rewritten after
+components, row-major: the virial stress of Eq. 9), and the constant radius [m],
+material and body index of every particle (``/particles``, the same in every frame:
+ParaView's glyph filter sizes the spheres by the radius). The XDMF is rewritten after
 every chunk, so a run that stops leaves a readable one.
 """
 from __future__ import annotations
@@ -16,6 +18,8 @@ import h5py
 import numpy as np
 
 FIELDS = {"velocity": "Vector", "displacement": "Vector", "broken_bonds": "Scalar", "stress": "Tensor"}
+#: per-particle constants of /particles, given in every frame
+CONSTANTS = ("radius", "material", "body")
 
 
 def add_frame_views(f: h5py.File, start: int, stop: int) -> None:
@@ -55,9 +59,13 @@ def write_xdmf(f: h5py.File, h5_path: Path) -> Path:
     times = f["frames/time"][:]
     n = f["frames/position"].shape[1]
     pos_t = f["frames/position"].dtype
+    constant = "".join(
+        f'<Attribute Name="{c}" AttributeType="Scalar" Center="Node">'
+        f'{_item(name, f"/particles/{c}", (n,), f["particles"][c].dtype)}</Attribute>'
+        for c in CONSTANTS if "particles" in f and c in f["particles"])
     grids = []
     for k, t in enumerate(times):
-        attrs = []
+        attrs = [constant]
         for field, kind in FIELDS.items():
             ds = f[f"xdmf/{field}/{k:06d}"]
             attrs.append(f'<Attribute Name="{field}" AttributeType="{kind}" Center="Node">'

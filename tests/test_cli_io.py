@@ -91,13 +91,15 @@ def test_cli_reports_bad_input_without_traceback(tmp_path, capsys):
 @DEMO_GROUP
 def test_xdmf_reads_back_with_meshio(demo_run):
     # meshio (tests only) reads the XDMF + HDF5 time series: geometry of frame 0 and,
-    # for every frame, the per-particle fields with the right shapes and values
+    # for every frame, the per-particle fields with the right shapes and values, and the
+    # particles' radius, material and body
     import meshio
 
     out, _ = demo_run
     with h5py.File(out) as f:
         n = f["particles/radius"].shape[0]
         frames = {k: f["frames"][k][:] for k in ("time", "stress", "displacement")}
+        particles = {k: f["particles"][k][:] for k in ("radius", "material", "body")}
     nf = len(frames["time"])
     with meshio.xdmf.TimeSeriesReader(out.with_suffix(".xdmf")) as reader:
         points, cells = reader.read_points_cells()
@@ -110,6 +112,8 @@ def test_xdmf_reads_back_with_meshio(demo_run):
             assert pd["broken_bonds"].shape == (n,) and pd["stress"].shape == (n, 9)
             np.testing.assert_array_equal(pd["stress"].reshape(n, 3, 3), frames["stress"][k])
             np.testing.assert_array_equal(pd["displacement"], frames["displacement"][k])
+            for c in ("radius", "material", "body"):   # constants: ParaView sizes glyphs by radius
+                np.testing.assert_array_equal(pd[c], particles[c])
 
 
 @DEMO_GROUP
