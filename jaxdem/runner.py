@@ -228,7 +228,7 @@ def _first_difference(a, b, path=""):
 def _held_error(out, holder: dict) -> SceneError:
     return SceneError("out", str(out), f"a file no other run is writing: process {holder['pid']} on "
                       f"{holder['host']} holds it (its lock {lock_path(out)}); let that run finish "
-                      "or stop it, or write elsewhere")
+                      "or stop it, or write elsewhere (if no such run is going on, delete the lock)")
 
 
 @contextlib.contextmanager
