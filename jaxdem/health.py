@@ -110,6 +110,7 @@ class HealthMonitor:
     first: Violation | None = None               # the first violation of the run
     warned: set = field(default_factory=set)
     checked_frames: int = 0
+    energy_error: np.ndarray | None = None       # per frame of the last check: error / scale
 
     # ------------------------------------------------------------------ set-up
     @classmethod
@@ -207,6 +208,7 @@ class HealthMonitor:
         rounding = ROUNDING_FACTOR * self.eps * (sum(np.abs(v) for v in e.values()) + abs(tot0))
         err = np.abs(tot - tot0)
         ratio = np.where(scale > 0, np.maximum(err - rounding, 0.0) / np.where(scale > 0, scale, 1.0), 0.0)
+        self.energy_error = ratio   # per frame of the last check (jaxdem.thermo prints it)
         self.scale = float(scale[-1])
         self._note("energy", float(ratio.max()) / self.tolerance)
         bad = np.flatnonzero(ratio > self.tolerance)

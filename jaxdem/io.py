@@ -35,7 +35,7 @@ FORMAT_VERSION = 2
 READABLE_FORMATS = (1, 2)   # 1: the same layout without /checkpoint and `complete`
 # angular_velocity: only in runs with run.rotations (a key a frame lacks is not written)
 FRAME_KEYS = ("time", "position", "velocity", "displacement", "stress", "broken_bonds", "bond_intact",
-              "angular_velocity")
+              "angular_velocity", "contacts")
 ENERGY_KEYS = ("kinetic", "kinetic_leapfrog", "elastic", "gravity", "dissipated", "boundary_work",
                "external_work", "fracture")
 

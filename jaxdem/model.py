@@ -427,10 +427,11 @@ class Model:
         reduction for :mod:`jaxdem.health`): ``closest`` = min r / r0 over the contact
         list's pairs and the intact bonds, r0 = r_ref - 2 alpha rbar the barrier's
         minimum distance (where it diverges, :mod:`jaxdem.potential`; its linear tail
-        carries on to r = 0); ``closest_pair``: the two particles of that pair. Empty
-        without contacts and bonds."""
+        carries on to r = 0); ``closest_pair``: the two particles of that pair (none
+        without contacts and bonds); ``contacts``: the unbonded pairs touching
+        (r < R_i + R_j), the thermo line's and the file's contact count."""
         ft = self.features
-        cands = []
+        cands, touching = [], jnp.zeros((), jnp.int32)
         if ft.contacts:
             i, j = st.nbrs.idx[0], st.nbrs.idx[1]
             mask = i < self.n
@@ -443,6 +444,7 @@ class Model:
             law = T.pair_law(self, d, ic, jc)
             q = r / (2.0 * law.rbar * (1.0 - law.alpha))
             cands.append((jnp.where(mask, q, jnp.inf), ic, jc))
+            touching = jnp.sum(mask & (r < 2.0 * law.rbar), dtype=jnp.int32)
         if ft.bonds:
             b = d.bond
             dx = relative_position(st.x0, st.u, b.i, b.j)
@@ -450,14 +452,15 @@ class Model:
             q = r / (jnp.minimum(b.r_e, 2.0 * b.rbar) - 2.0 * b.alpha * b.rbar)
             cands.append((jnp.where(st.intact, q, jnp.inf), b.i, b.j))
         if not cands:
-            return {}
+            return {"contacts": touching}
         q = jnp.concatenate([c[0] for c in cands])
         i = jnp.concatenate([c[1] for c in cands])
         j = jnp.concatenate([c[2] for c in cands])
         if q.shape[0] == 0:   # a list of no room yet (it grows after the chunk) and no bonds
-            return {"closest": jnp.asarray(jnp.inf, st.x0.dtype), "closest_pair": jnp.zeros(2, jnp.int32)}
+            return {"closest": jnp.asarray(jnp.inf, st.x0.dtype), "closest_pair": jnp.zeros(2, jnp.int32),
+                    "contacts": touching}
         k = jnp.argmin(q)
-        return {"closest": q[k], "closest_pair": jnp.stack([i[k], j[k]]).astype(jnp.int32)}
+        return {"closest": q[k], "closest_pair": jnp.stack([i[k], j[k]]).astype(jnp.int32), "contacts": touching}
 
     def run_constants(self, d: Derived, state: State) -> Derived:
         """``d`` with what stays constant over a run of ``state`` (x0 never changes):

@@ -31,6 +31,7 @@ from .build import build
 from .health import HealthMonitor, describe as describe_violation
 from .model import Model, State
 from .scene import Scene
+from .thermo import Thermo
 from .timing import PhaseClock
 
 
@@ -453,11 +454,13 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
 
     chunk_fn = jax.jit(run_chunk)
     show = progress if progress is not None else (sys.stderr.isatty() and plan["n_steps"] >= 20000)
+    thermo = Thermo(model.scene.run.log_interval, model.dt)
     bar = None
     if show:
         from tqdm import tqdm
         bar = tqdm(total=plan["n_steps"], initial=done * plan["spf"], unit="step",
                    desc=model.scene.name, file=sys.stderr)
+        thermo.write = lambda line: bar.write(line, file=sys.stderr)
     dt = model.dt
     n_sub = plan["spf"] // plan["spr"]
     complete, chunks, finished, redone = False, 0, False, -1
@@ -471,9 +474,11 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
             active = min(k, plan["n_blocks"] - done)
             tc = time.perf_counter()
             clock.lap()
+            stepping0 = clock.seconds["stepping"]
             new_state, frames, reac = chunk_fn(params, state, active)
             blown = bool(_nonfinite(new_state.x, new_state.v).any())
             clock.lap("stepping")   # the chunk's compilation goes to "compile"
+            chunk_time = clock.seconds["stepping"] - stepping0
             # a state gone non-finite overflows the list too: redo once with more room,
             # then report the non-finite state rather than grow the list for ever
             if (model.features.contacts and bool(new_state.nbrs.did_buffer_overflow)
@@ -520,6 +525,7 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                 arrays, meta = _state_arrays(new_state)
                 _check_space(writer, counts()[0], frames, reac, arrays)
             _store(writer, frames_all, reac_all, reac_t_all, frames, reac, reac_t)
+            thermo.log(frames, health.energy_error, active * plan["spf"] * model.n / max(chunk_time, 1e-12))
             state = new_state
             done += active
             chunks += 1
@@ -540,6 +546,7 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                     stop_health(v, None, None, None)
                 nb = len(model.boundary_names)
                 _store(writer, frames_all, reac_all, reac_t_all, last, np.zeros((0, nb, 3)), np.zeros(0))
+                thermo.log(last, health.energy_error)
             complete = True
             clock.lap("output")
         finished = True

@@ -406,6 +406,7 @@ class Run:
     health: str = "stop"
     energy_tolerance: float = 0.1
     contact_steps: Any = "auto"
+    log_interval: int = 0
 
     def validate(self, path="run"):
         _num(f"{path}.t_end", self.t_end, lo=0, lo_open=True)
@@ -437,6 +438,9 @@ class Run:
         if not isinstance(self.rotations, bool):
             raise SceneError(f"{path}.rotations", self.rotations, "true or false")
         _choice(f"{path}.health", self.health, ("stop", "warn", "off"))
+        if isinstance(self.log_interval, bool) or not isinstance(self.log_interval, int) or self.log_interval < 0:
+            raise SceneError(f"{path}.log_interval", self.log_interval,
+                             "a whole number of steps >= 0 between thermo lines (0: none)")
         _num(f"{path}.energy_tolerance", self.energy_tolerance, lo=0, lo_open=True)
 
 
