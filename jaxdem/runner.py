@@ -128,7 +128,17 @@ def _plan(model: Model) -> dict:
     spr = max(1, min(spf, int(round(reaction_interval / dt))))
     spf = max(1, int(round(spf / spr))) * spr   # nearest multiple of the reaction interval
     per_chunk = max(1, run.chunk_steps // spf)
-    return dict(n_steps=n_blocks * spf, spf=spf, spr=spr, n_blocks=n_blocks, per_chunk=per_chunk)
+    # the blocks of the one chunk program (Model.chunk's n_frames); a short run: all
+    # of them and its last frame in one call
+    chunk_blocks = min(per_chunk, n_blocks + 1)
+    return dict(n_steps=n_blocks * spf, spf=spf, spr=spr, n_blocks=n_blocks, per_chunk=per_chunk,
+                chunk_blocks=chunk_blocks)
+
+
+def frames_kept(plan: dict, done: int, active: int) -> int:
+    """How many of a chunk's frames are the run's: those of its ``active`` blocks, and
+    the last frame too when the chunk ends the run with a block to spare."""
+    return active + (done + active == plan["n_blocks"] and active < plan["chunk_blocks"])
 
 
 MAX_STEPS = 2 ** 31 - 1   # the step counter is int32
@@ -236,21 +246,15 @@ def _held_error(out, holder: dict) -> SceneError:
 def held(out):
     """Hold ``out`` (:func:`jaxdem.io.holding`) while a run writes it; a run holding it
     already is refused with a :class:`SceneError` that names its process."""
-    if out is None:
+    with contextlib.ExitStack() as stack:
+        if out is not None:
+            try:
+                stack.enter_context(holding(out))
+            except FileExistsError:
+                raise _held_error(out, lock_holder(out) or {"pid": "?", "host": "?"}) from None
+            except OSError:
+                pass   # a folder jaxdem cannot write: _check_out or the writer says so
         yield
-        return
-    try:
-        lock = holding(out)
-        lock.__enter__()
-    except FileExistsError:
-        raise _held_error(out, lock_holder(out) or {"pid": "?", "host": "?"}) from None
-    except OSError:
-        lock = None   # a folder jaxdem cannot write: _check_out or the writer says so
-    try:
-        yield
-    finally:
-        if lock is not None:
-            lock.__exit__(None, None, None)
 
 
 def _check_out(scene: Scene, out: Path, resume: bool, overwrite: bool) -> None:
@@ -447,7 +451,7 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
 
     # one program for every chunk: `active` of the chunk's k blocks step (the last
     # chunk's tail and the run's last frame are masked blocks of the same program)
-    k = min(plan["per_chunk"], plan["n_blocks"] + 1)   # a short run: its last frame too
+    k = plan["chunk_blocks"]
 
     def run_chunk(p, s, active):
         return model.chunk(p, s, k, plan["spf"], plan["spr"], active)
@@ -497,7 +501,7 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                 state = model.with_neighbors(state, nbrs)   # springs follow their pairs
                 continue
             # the frames of blocks 0..active (the last one when this chunk ends the run)
-            n_keep = active + (done + active == plan["n_blocks"] and active < k)
+            n_keep = frames_kept(plan, done, active)
             frames = jax.tree_util.tree_map(lambda a: np.asarray(a)[:n_keep], frames)
             reac = np.asarray(reac)[:active * n_sub]
             if first_chunk == 0.0:

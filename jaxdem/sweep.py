@@ -69,7 +69,7 @@ from .build import Features, build, model_of
 from .coefficients import MATERIAL_PARAMS
 from .model import Model
 from .neighbors import ContactList
-from .runner import RunRecord, SimulationError, _check_out, _plan, frame_count, held
+from .runner import RunRecord, SimulationError, _check_out, _plan, frame_count, frames_kept, held
 from .runner import _attrs as _run_attrs
 from .scene import Scene
 
@@ -477,7 +477,7 @@ def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_real
 
     # one program for every chunk, as jaxdem.simulate: `active` of the k blocks step (the
     # same for every member: a cond, not a select), the last frame is a chunk of none
-    k = min(plan["per_chunk"], plan["n_blocks"] + 1)
+    k = plan["chunk_blocks"]
     members = lambda p, s, active: jax.vmap(
         lambda p1, s1: model.chunk(p1, s1, k, plan["spf"], plan["spr"], active))(p, s)
     chunk_fn = jax.jit(jax.shard_map(members, mesh=mesh, in_specs=(spec, spec, P()), out_specs=spec,
@@ -537,7 +537,7 @@ def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_real
                     state = dataclasses.replace(state, nbrs=_to_device(grown, sharding))
                 continue
             frames, reac = _to_host((frames, reac))
-            n_keep = active + (done + active == plan["n_blocks"] and active < k)   # blocks 0..active
+            n_keep = frames_kept(plan, done, active)
             frames = jax.tree_util.tree_map(lambda a: a[:S, :n_keep], frames)
             frames["time"] = frames["time"][0]
             reac = reac[:S, :active * (plan["spf"] // plan["spr"])]
