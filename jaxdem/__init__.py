@@ -20,7 +20,7 @@ _EXPORTS = {
     **dict.fromkeys(("HealthError", "OutputError", "Result", "SimulationError", "resume", "simulate"),
                    "runner"),
     "HealthWarning": "health",
-    **dict.fromkeys(("SweepResult", "load_sweep", "sweep"), "sweep"),
+    **dict.fromkeys(("SweepResult", "load_sweep", "resume_sweep", "sweep"), "sweep"),
 }
 __all__ = list(_EXPORTS)
 

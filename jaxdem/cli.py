@@ -24,6 +24,10 @@ def _run(args) -> int:
     from .build import dt_report
 
     if args.resume:
+        from .sweep import is_sweep_file
+        if is_sweep_file(args.resume):
+            raise SceneError("--resume", args.resume, "a single run's file; this is a sweep: "
+                             f"`jaxdem sweep --resume {args.resume}`")
         if args.out and Path(args.out) != Path(args.resume):
             raise SceneError("--out", args.out, f"no --out with --resume, or the same file {args.resume!r}")
         if args.overwrite:
@@ -158,7 +162,7 @@ def _bench(args) -> int:
         ([1000, 10000] if args.quick else [1000, 10000, 100000])
     precisions = ("float32", "float64") if args.precision == "both" else (args.precision,)
     suites = tuple(args.suite.split(",")) if args.suite else \
-        (("granular", "bonded") if args.quick else ("granular", "bonded", "cutting", "beam"))
+        (("granular", "bonded") if args.quick else ("granular", "bonded", "cutting", "beam", "runs"))
     bench(suites=suites, ns=ns, precisions=precisions, quick=args.quick, repeats=args.repeats,
           peer=args.peer, out=args.out, markdown_path=args.markdown, terms=not args.no_terms,
           log=lambda s: print(s, flush=True), kernels=args.kernels)
@@ -170,26 +174,57 @@ def _sweep(args) -> int:
     import numpy as np
 
     from .config import load_scene
-    from .runner import SimulationError
-    from .sweep import parse_param, sweep
+    from .runner import OutputError, SimulationError
+    from .sweep import parse_param, stored_members, sweep
 
-    scene = load_scene(args.scene, args.set or [])
-    grid, given = {}, {}
-    for item in args.param:
-        key, values = parse_param(item)
-        if key in grid:
-            raise SceneError(f"--param {key}", [given[key], item],
-                             f"one --param per key (the sweep is the product of the keys' lists): "
-                             f"{key} is given twice, by {given[key]!r} and {item!r}")
-        grid[key], given[key] = values, item
-    out = Path(args.out) if args.out else Path(f"{scene.name}-sweep.h5")
-    print(f"jaxdem: sweep of scene {scene.name!r} over {', '.join(grid)} -> {out}", file=sys.stderr)
+    if args.max_chunks is not None and args.max_chunks < 1:
+        raise SceneError("--max-chunks", args.max_chunks, "an integer >= 1")
+    if args.resume:
+        for flag, given in (("--param", args.param), ("--set", args.set), ("--overwrite", args.overwrite),
+                            ("scene", args.scene)):
+            if given:
+                raise SceneError(flag, given, "nothing of it with --resume: the scene and the members "
+                                 "are the ones stored in the file")
+        if args.out and Path(args.out) != Path(args.resume):
+            raise SceneError("--out", args.out, f"no --out with --resume, or the same file {args.resume!r}")
+        out = Path(args.resume)
+        scene, grid = stored_members(out)
+        names = list(grid[0])
+    else:
+        if args.scene is None or not args.param:
+            raise SceneError("scene" if args.scene is None else "--param", None,
+                             "a scene and at least one --param KEY=V1,V2,... (or --resume FILE.h5)")
+        scene = load_scene(args.scene, args.set or [])
+        grid, given = {}, {}
+        for item in args.param:
+            key, values = parse_param(item)
+            if key in grid:
+                raise SceneError(f"--param {key}", [given[key], item],
+                                 f"one --param per key (the sweep is the product of the keys' lists): "
+                                 f"{key} is given twice, by {given[key]!r} and {item!r}")
+            grid[key], given[key] = values, item
+        names = list(grid)
+        out = Path(args.out) if args.out else Path(f"{scene.name}-sweep.h5")
+    verb = "resuming the sweep" if args.resume else "sweep"
+    print(f"jaxdem: {verb} of scene {scene.name!r} over {', '.join(names)} -> {out}", file=sys.stderr)
+    again = f"continue with `jaxdem sweep --resume {out}`"
     try:
         res = sweep(scene, grid, out, precision=args.precision, progress=not args.quiet,
-                    overwrite=args.overwrite)
+                    overwrite=args.overwrite, resume=bool(args.resume), max_chunks=args.max_chunks)
+    except OutputError as e:
+        print(f"jaxdem: output error: {e}", file=sys.stderr)
+        return 4
     except SimulationError as e:
         print(f"jaxdem: sweep stopped: {e}", file=sys.stderr)
         return 3
+    except KeyboardInterrupt:
+        print(f"jaxdem: interrupted; {again}", file=sys.stderr)
+        return 130
+    if not res.complete:
+        print(f"jaxdem: stopped after {args.max_chunks} chunks ({len(res.frames['time'])} frames); {again}",
+              file=sys.stderr)
+        print(f"wrote {out} (incomplete)")
+        return 0
     m = res.model
     print(f"scenarios {len(res.values)} on {res.devices} device(s), particles {m.n}, bonds {m.n_bonds}, "
           f"steps {res.n_steps}, dt {m.dt:.3g} s, frames {len(res.frames['time'])}, "
@@ -225,8 +260,8 @@ def main(argv=None) -> int:
                    help="compile every program anew: no persistent compilation cache "
                         "(default: on, in $JAXDEM_CACHE_DIR/xla or ~/.cache/jaxdem/xla)")
     sw = sub.add_parser("sweep", help="run many variants of a scene as one batched, sharded program")
-    sw.add_argument("scene")
-    sw.add_argument("--param", action="append", required=True, metavar="KEY=V1,V2,...",
+    sw.add_argument("scene", nargs="?", help="omit with --resume to use the scene stored in the file")
+    sw.add_argument("--param", action="append", metavar="KEY=V1,V2,...",
                     help="a swept parameter and its values, e.g. hammer.velocity=2,4,6,8 "
                          "(repeatable: the sweep is the Cartesian product)")
     sw.add_argument("--out", help="HDF5 sweep file (default: <scene name>-sweep.h5)")
@@ -235,13 +270,17 @@ def main(argv=None) -> int:
     sw.add_argument("--precision", choices=("float32", "float64"))
     sw.add_argument("--quiet", action="store_true", help="no progress bar")
     sw.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    sw.add_argument("--resume", metavar="FILE.h5",
+                    help="continue an interrupted sweep from its last checkpoint (appends to FILE.h5)")
+    sw.add_argument("--max-chunks", type=int, metavar="N",
+                    help="stop after N chunks, leaving a file to --resume")
     sw.add_argument("--no-compilation-cache", action="store_true",
                     help="no persistent compilation cache (as for run)")
     bn = sub.add_parser("bench", help="the performance suite (docs/performance.md)")
     bn.add_argument("--n", help="comma-separated particle counts (default 1e3,1e4,1e5; quick: 1e3,1e4)")
     bn.add_argument("--precision", choices=("float32", "float64", "both"), default="both")
-    bn.add_argument("--suite", help="comma-separated: granular,bonded,cutting,beam (default: all; quick: "
-                    "granular,bonded)")
+    bn.add_argument("--suite", help="comma-separated: granular,bonded,cutting,beam,runs (runs: each "
+                    "built-in scene end to end, cold and warm caches; default: all; quick: granular,bonded)")
     bn.add_argument("--quick", action="store_true", help="fewer steps and cases (about a minute)")
     bn.add_argument("--repeats", type=int, default=5,
                     help="timed runs of the same block per case (the best is kept)")

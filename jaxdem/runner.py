@@ -370,14 +370,15 @@ def _locate_nonfinite(model: Model, params, state, n_steps: int):
     return None
 
 
-def _health_error(v, frames_kept, out) -> HealthError:
+def _health_error(v, frames_kept, out, member: str = "") -> HealthError:
     kept = f"{frames_kept} good frames kept" + (f" in {out}" if out is not None else "")
-    return HealthError(f"health check failed {describe_violation(v)}; {kept} (run.health = "
+    return HealthError(f"health check failed{member} {describe_violation(v)}; {kept} (run.health = "
                        "\"warn\" to go on; check run.dt, the materials and the loads)",
                        violation=v, frames_kept=frames_kept)
 
 
-def _nonfinite_error(model, where, frames_kept, out, fallback_step, frame_step=None) -> SimulationError:
+def _nonfinite_error(model, where, frames_kept, out, fallback_step, frame_step=None,
+                     member: str = "") -> SimulationError:
     dt = model.dt
     kept = f"{frames_kept} good frames kept" + (f" in {out}" if out is not None else "")
     if frame_step is not None and (where is None or frame_step < where[0]):
@@ -385,7 +386,7 @@ def _nonfinite_error(model, where, frames_kept, out, fallback_step, frame_step=N
                  "e.g. a velocity past the float range)")
     if where is None:
         s = fallback_step
-        return SimulationError(f"non-finite state in the chunk from step {s} (t = {s * dt:.6g} s); "
+        return SimulationError(f"non-finite state{member} in the chunk from step {s} (t = {s * dt:.6g} s); "
                                f"{kept}", step=s, frames_kept=frames_kept)
     s, i, x, v = where
     b = int(model.a["body"][i])
@@ -393,85 +394,229 @@ def _nonfinite_error(model, where, frames_kept, out, fallback_step, frame_step=N
     local = int(model.a["source_index"][i])   # its row in the body's input (Body.order)
     vec = lambda a: "[" + ", ".join(f"{c:.4g}" for c in a) + "]"
     return SimulationError(
-        f"non-finite state at step {s} (t = {s * dt:.6g} s): first bad particle {i} "
+        f"non-finite state{member} at step {s} (t = {s * dt:.6g} s): first bad particle {i} "
         f"(particle {local} of body {name!r}) has position {vec(x)} m and velocity {vec(v)} m/s; "
         f"{kept} (check run.dt, the materials and the loads)",
         step=s, particle=i, body=name, frames_kept=frames_kept)
 
 
-def _simulate(model: Model, out, progress, params, max_reallocations, capacity, resume=False,
-              max_chunks=None, clock=None) -> Result:
+class OneRun:
+    """A single run as the chunk driver (:func:`drive`) sees it: a batch of one member.
+    The driver works on host arrays with a leading member axis ([S, F, ...] frames,
+    ``time`` [F]; [S, K, B, 3] reactions); :meth:`stored` drops it again for the
+    file and the :class:`Result`. :class:`jaxdem.sweep.Members` is the same interface
+    for S members with their own parameters, vmapped and sharded."""
+
+    batched = False
+
+    def __init__(self, model: Model, plan: dict, params, out):
+        self.model, self.plan, self.params, self.out = model, plan, params, out
+        self.saves = out is not None   # checkpoints
+        self._chunk = None   # made at the first chunk: the file is opened (and refused) first
+
+    # ---------------------------------------------------------------- device
+    def start(self, capacity):
+        return self.model.init_state(self.params, neighbor_capacity=capacity)
+
+    def chunk(self, state, active: int):
+        if self._chunk is None:
+            model, plan, k = self.model, self.plan, self.plan["chunk_blocks"]
+
+            def run_chunk(p, s, active):
+                return model.chunk(p, s, k, plan["spf"], plan["spr"], active)
+
+            self._chunk = jax.jit(run_chunk)
+        return self._chunk(self.params, state, active)
+
+    def blown(self, state) -> np.ndarray:
+        """[S]: the members whose state is not finite."""
+        return np.array([_nonfinite(state.x, state.v).any()])
+
+    def overflowed(self, state) -> np.ndarray:
+        """[S]: the members whose contact list overflowed."""
+        return np.array([bool(state.nbrs.did_buffer_overflow)])
+
+    def grow(self, state):
+        """The state with a larger contact list (the springs follow their pairs), and
+        a line saying by how much."""
+        nbrs = self.model.contact_list.grow(state.nbrs)
+        note = (f"room {state.nbrs.idx.shape[1]} -> {nbrs.idx.shape[1]} pairs, cell room "
+                f"{state.nbrs.cell_list_capacity} -> {nbrs.cell_list_capacity}")
+        return self.model.with_neighbors(state, nbrs), note
+
+    def member(self, state, m: int):
+        """(params, state) of member m alone, to step it one step at a time."""
+        return self.params, state
+
+    def member_params(self):
+        return [self.params]
+
+    def where(self, m: int) -> str:
+        return ""
+
+    # ---------------------------------------------------------------- host
+    def host(self, frames, reac=None):
+        """A chunk's frames and reactions on the host, with the member axis."""
+        return self.batch(frames), None if reac is None else np.asarray(reac)[None]
+
+    def batch(self, frames: dict) -> dict:
+        """Frames as stored (:meth:`stored`) with the member axis again."""
+        return {k: (np.asarray(v) if k == "time" else np.asarray(v)[None]) for k, v in frames.items()}
+
+    def stored(self, frames: dict, reac):
+        """Frames and reactions as the file and the result hold them."""
+        return {k: (v if k == "time" else v[0]) for k, v in frames.items()}, reac[0]
+
+    def joined(self, parts: list[dict]) -> dict:
+        keys = [k for k in parts[0] if all(k in f for f in parts)]   # the last frame: no probe
+        return {k: np.concatenate([f[k] for f in parts]) for k in keys}
+
+    def no_reactions(self, n_boundaries: int):
+        return np.zeros((1, 0, n_boundaries, 3))
+
+    def checkpoint(self, state):
+        return _state_arrays(state)
+
+    def restore(self, arrays, meta):
+        return _restore_state(self.model, arrays, meta)
+
+    def writer(self):
+        m = self.model
+        return ResultWriter(self.out, attrs=_attrs(m), particles=_particles(m, self.params),
+                            bonds={"pairs": m.a["pairs"], "r_e": m.a["r_e"]},
+                            boundary_names=m.boundary_names)
+
+    def reopen(self, n_fr: int, n_re: int):
+        return ResultWriter.reopen(self.out, n_fr, n_re, self.model.boundary_names)
+
+    def read_frames(self, n_fr: int, n_re: int):
+        return _read_frames(self.out, n_fr, n_re, self.model.boundary_names)
+
+
+@dataclass
+class Driven:
+    """What :func:`drive` returns: the frames and reactions kept (each a list of
+    chunks, as :meth:`OneRun.stored` gives them), the final state, the counts."""
+
+    frames: list
+    reactions: list
+    reaction_times: list
+    state: object
+    reallocations: int
+    overflows: list
+    complete: bool
+    first_chunk_time: float
+    resumed_from: int
+    timings: dict
+    health: dict
+
+
+def _first_violation(monitors, frames: dict, record_only: bool = False):
+    """(violation, member) of the earliest failing frame over the members, or None."""
+    found = []
+    for m, mon in enumerate(monitors):
+        fr = {k: (v if k == "time" else v[m]) for k, v in frames.items()}
+        v = mon.check(fr, record_only=record_only)
+        if v is not None:
+            found.append((v.frame, m, v))
+    if not found:
+        return None
+    _, m, v = min(found, key=lambda t: t[:2])
+    return v, m
+
+
+def _health_attrs(monitors, stopped: bool) -> dict:
+    """The verdict for the file: the first member that failed (every member when there
+    is one), which member that is in a batch."""
+    failed = [m for m, mon in enumerate(monitors) if mon.first is not None]
+    m = failed[0] if failed else 0
+    out = monitors[m].attrs(stopped=stopped)
+    if len(monitors) > 1:
+        out["health_scenario"] = m
+        out["health_scenarios_failed"] = len(failed)
+    return out
+
+
+def drive(run, *, progress, max_reallocations: int, capacity=None, resume: bool = False,
+          max_chunks: int | None = None, clock: PhaseClock | None = None, label: str = "") -> Driven:
+    """The chunk loop of every run, single or batched (``run``: :class:`OneRun` or
+    :class:`jaxdem.sweep.Members`): chunk -> overflow check (grow, redo) -> non-finite
+    and health checks -> store -> checkpoint -> progress, then the last frame. One
+    compiled program serves every chunk and the last frame (``active`` blocks of
+    ``plan["chunk_blocks"]`` step). ``resume`` continues ``run.out`` from its
+    checkpoint, bit for bit."""
     t0 = time.perf_counter()
     clock = clock or PhaseClock()
-    plan = _plan(model)
-    params = model.params() if params is None else params
-    out = Path(out) if out is not None else None
+    model, plan, out = run.model, run.plan, run.out
     frames_all, reac_all, reac_t_all = [], [], []
-    done, reallocs, first_chunk, resumed_from = 0, 0, 0.0, 0
+    done, reallocs, first_chunk, resumed_from, overflows = 0, 0, 0.0, 0, []
     writer = None
     if resume:
         with h5py.File(out, "r") as f:
             ck = read_checkpoint(f)
         meta = ck["meta"]
-        for k in ("spf", "spr", "n_blocks"):
-            if int(meta.get(k, -1)) != plan[k]:
-                raise SceneError("--resume", str(out), f"a checkpoint of this run ({k} is "
-                                 f"{meta.get(k)} in the file, {plan[k]} here: another device or jaxdem?)")
-        state = _restore_state(model, ck["arrays"], meta)
+        for key in ("spf", "spr", "n_blocks"):
+            if int(meta.get(key, -1)) != plan[key]:
+                raise SceneError("--resume", str(out), f"a checkpoint of this run ({key} is "
+                                 f"{meta.get(key)} in the file, {plan[key]} here: another device or jaxdem?)")
+        state = run.restore(ck["arrays"], meta)
         done, reallocs = int(meta["blocks_done"]), int(meta["reallocations"])
         n_fr, n_re = int(meta["n_frames"]), int(meta["n_reactions"])
-        old = _read_frames(out, n_fr, n_re, model.boundary_names)
+        old = run.read_frames(n_fr, n_re)
         frames_all, reac_all, reac_t_all = [old[0]], [old[1]], [old[2]]
         resumed_from = n_fr
-        writer = _open_writer(out, lambda: ResultWriter.reopen(out, n_fr, n_re, model.boundary_names))
+        writer = _open_writer(out, lambda: run.reopen(n_fr, n_re))
     else:
         if out is not None:
-            writer = _open_writer(out, lambda: ResultWriter(
-                out, attrs=_attrs(model), particles=_particles(model, params),
-                bonds={"pairs": model.a["pairs"], "r_e": model.a["r_e"]},
-                boundary_names=model.boundary_names))
+            writer = _open_writer(out, run.writer)
         if capacity is None and model.features.contacts:
             capacity = max(model.n, int(model.contact_list.count_pairs(model.a["position"])
                                         * model.contact_list.capacity_multiplier))
-        state = model.init_state(params, neighbor_capacity=capacity)
-    health = HealthMonitor.of_model(model, params)
+        state = run.start(capacity)
+    monitors = [HealthMonitor.of_model(model, p) for p in run.member_params()]
+    mode = monitors[0].mode
     if resume:   # the balance's reference and the verdict so far, from the frames kept
-        health.check(frames_all[0], record_only=True)
+        _first_violation(monitors, run.batch(frames_all[0]), record_only=True)
     health_stop = False
+    counts = lambda: (sum(len(f["time"]) for f in frames_all), sum(len(r) for r in reac_t_all))
 
-    def stop_health(v, frames, reac, reac_t):
-        """Keep the frames before the failing one (v.frame) and raise the HealthError."""
+    def store(frames, reac, reac_t):
+        fr, re = run.stored(frames, reac)
+        frames_all.append(fr)
+        reac_all.append(re)
+        reac_t_all.append(reac_t)
+        if writer is not None:
+            n = sum(len(f["time"]) for f in frames_all[:-1])
+            _guard(writer, n, lambda: writer.append(fr, reac_t, re))
+
+    def stop_health(found, frames, reac, reac_t):
+        """Keep the frames before the failing one and raise the HealthError."""
         nonlocal health_stop
+        v, m = found
         if frames is not None:
             n_r = v.frame * (plan["spf"] // plan["spr"])
-            _store(writer, frames_all, reac_all, reac_t_all,
-                   jax.tree_util.tree_map(lambda a: a[:v.frame], frames), reac[:n_r], reac_t[:n_r])
+            store({k: (a[:v.frame] if k == "time" else a[:, :v.frame]) for k, a in frames.items()},
+                  reac[:, :n_r], reac_t[:n_r])
         health_stop = True
-        raise _health_error(v, counts()[0], out)
+        raise _health_error(v, counts()[0], out, run.where(m))
 
-    # one program for every chunk: `active` of the chunk's k blocks step (the last
-    # chunk's tail and the run's last frame are masked blocks of the same program)
     k = plan["chunk_blocks"]
-
-    def run_chunk(p, s, active):
-        return model.chunk(p, s, k, plan["spf"], plan["spr"], active)
-
-    chunk_fn = jax.jit(run_chunk)
     show = progress if progress is not None else (sys.stderr.isatty() and plan["n_steps"] >= 20000)
-    thermo = Thermo(model.scene.run.log_interval, model.dt)
+    thermo = Thermo(0 if run.batched else model.scene.run.log_interval, model.dt)
     bar = None
     if show:
         from tqdm import tqdm
         bar = tqdm(total=plan["n_steps"], initial=done * plan["spf"], unit="step",
-                   desc=model.scene.name, file=sys.stderr)
+                   desc=label or model.scene.name, file=sys.stderr)
         thermo.write = lambda line: bar.write(line, file=sys.stderr)
     dt = model.dt
     n_sub = plan["spf"] // plan["spr"]
     complete, chunks, finished, redone = False, 0, False, -1
-    counts = lambda: (sum(len(f["time"]) for f in frames_all), sum(len(r) for r in reac_t_all))
     try:
-        if not resume and _nonfinite(state.x, state.v).any():
-            raise _nonfinite_error(model, _locate_nonfinite(model, params, state, 0), 0, out, 0)
+        if not resume and run.blown(state).any():
+            m = int(np.argmax(run.blown(state)))
+            where = _locate_nonfinite(model, *run.member(state, m), 0)
+            raise _nonfinite_error(model, where, 0, out, 0, member=run.where(m))
         while done < plan["n_blocks"]:
             if max_chunks is not None and chunks >= max_chunks:
                 break
@@ -479,57 +624,60 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
             tc = time.perf_counter()
             clock.lap()
             stepping0 = clock.seconds["stepping"]
-            new_state, frames, reac = chunk_fn(params, state, active)
-            blown = bool(_nonfinite(new_state.x, new_state.v).any())
+            new_state, frames, reac = run.chunk(state, active)
+            blown = run.blown(new_state)
             clock.lap("stepping")   # the chunk's compilation goes to "compile"
             chunk_time = clock.seconds["stepping"] - stepping0
             # a state gone non-finite overflows the list too: redo once with more room,
             # then report the non-finite state rather than grow the list for ever
-            if (model.features.contacts and bool(new_state.nbrs.did_buffer_overflow)
-                    and not (blown and redone == done)):
-                redone = done
-                reallocs += 1
-                if reallocs > max_reallocations:
-                    raise SimulationError(f"the contact list overflowed {reallocs} times; "
-                                          "the particles may have exploded (check run.dt)")
-                nbrs = model.contact_list.grow(state.nbrs)
-                if show:
-                    print(f"jaxdem: contact list overflow in the chunk from step {done * plan['spf']}: "
-                          f"room {state.nbrs.idx.shape[1]} -> {nbrs.idx.shape[1]} pairs, "
-                          f"cell room {state.nbrs.cell_list_capacity} -> {nbrs.cell_list_capacity}; "
-                          "redoing the chunk", file=sys.stderr)
-                state = model.with_neighbors(state, nbrs)   # springs follow their pairs
-                continue
+            if model.features.contacts and not (blown.any() and redone == done):
+                over = run.overflowed(new_state)
+                if over.any():
+                    redone = done
+                    reallocs += 1
+                    if reallocs > max_reallocations:
+                        raise SimulationError(f"the contact list overflowed {reallocs} times; "
+                                              "the particles may have exploded (check run.dt)")
+                    overflows.append((done * plan["spf"], np.flatnonzero(over).tolist()))
+                    state, note = run.grow(state)
+                    if show:
+                        print(f"jaxdem: contact list overflow in the chunk from step {done * plan['spf']}: "
+                              f"{note}; redoing the chunk", file=sys.stderr)
+                    continue
             # the frames of blocks 0..active (the last one when this chunk ends the run)
             n_keep = frames_kept(plan, done, active)
-            frames = jax.tree_util.tree_map(lambda a: np.asarray(a)[:n_keep], frames)
-            reac = np.asarray(reac)[:active * n_sub]
+            frames, reac = run.host(frames, reac)
+            frames = {key: (a[:n_keep] if key == "time" else a[:, :n_keep]) for key, a in frames.items()}
+            reac = reac[:, :active * n_sub]
             if first_chunk == 0.0:
                 first_chunk = time.perf_counter() - tc
             s0 = done * plan["spf"]
-            reac_t = (s0 + np.arange(len(reac)) * plan["spr"] + 0.5 * (plan["spr"] - 1)) * dt
-            bad = np.any(_nonfinite(frames["position"], frames["velocity"]), axis=1)
-            if bad.any() or blown:
-                keep = int(np.argmax(bad)) if bad.any() else len(bad)
-                good = jax.tree_util.tree_map(lambda a: a[:keep], frames)
-                v = health.check(good) if keep else None   # an earlier sign of the blow-up
-                if v is not None and health.mode == "stop":
-                    stop_health(v, frames, reac, reac_t)
-                r = reac[:keep * n_sub]
-                fin = np.all(np.isfinite(r), axis=(1, 2))
-                nr = int(np.argmin(fin)) if not fin.all() else len(r)
-                _store(writer, frames_all, reac_all, reac_t_all, good, r[:nr], reac_t[:nr])
-                where = _locate_nonfinite(model, params, state, active * plan["spf"])
+            reac_t = (s0 + np.arange(reac.shape[1]) * plan["spr"] + 0.5 * (plan["spr"] - 1)) * dt
+            bad = np.any(_nonfinite(frames["position"], frames["velocity"]), axis=-1)   # [S, F]
+            if bad.any() or blown.any():
+                m = int(np.argmax(bad.any(axis=1))) if bad.any() else int(np.argmax(blown))
+                keep = int(bad.any(axis=0).argmax()) if bad.any() else bad.shape[1]
+                good = {key: (a[:keep] if key == "time" else a[:, :keep]) for key, a in frames.items()}
+                found = _first_violation(monitors, good) if keep else None   # an earlier sign
+                if found is not None and mode == "stop":
+                    stop_health(found, frames, reac, reac_t)
+                r = reac[:, :keep * n_sub]
+                fin = np.all(np.isfinite(r), axis=(0, 2, 3))
+                nr = int(np.argmin(fin)) if not fin.all() else r.shape[1]
+                store(good, r[:, :nr], reac_t[:nr])
+                where = _locate_nonfinite(model, *run.member(state, m), active * plan["spf"])
                 raise _nonfinite_error(model, where, counts()[0], out, s0,
-                                       s0 + keep * plan["spf"] if bad.any() else None)
-            v = health.check(frames)   # jaxdem.health: energy, containment, overlaps
-            if v is not None and health.mode == "stop":
-                stop_health(v, frames, reac, reac_t)
+                                       s0 + keep * plan["spf"] if bad.any() else None, member=run.where(m))
+            found = _first_violation(monitors, frames)   # jaxdem.health: energy, containment, overlaps
+            if found is not None and mode == "stop":
+                stop_health(found, frames, reac, reac_t)
+            if run.saves:   # on every process of a batch: its state is gathered from all
+                arrays, meta = run.checkpoint(new_state)
             if writer is not None:
-                arrays, meta = _state_arrays(new_state)
                 _check_space(writer, counts()[0], frames, reac, arrays)
-            _store(writer, frames_all, reac_all, reac_t_all, frames, reac, reac_t)
-            thermo.log(frames, health.energy_error, active * plan["spf"] * model.n / max(chunk_time, 1e-12))
+            store(frames, reac, reac_t)
+            thermo.log(run.stored(frames, reac)[0], monitors[0].energy_error,
+                       active * plan["spf"] * model.n / max(chunk_time, 1e-12))
             state = new_state
             done += active
             chunks += 1
@@ -538,19 +686,19 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                 meta.update(blocks_done=done, reallocations=reallocs, n_frames=n_fr, n_reactions=n_re,
                             spf=plan["spf"], spr=plan["spr"], n_blocks=plan["n_blocks"])
                 _guard(writer, n_fr, lambda: writer.write_checkpoint(arrays, meta))
-            clock.lap("output", particle_steps=active * plan["spf"] * model.n)
+            clock.lap("output", particle_steps=active * plan["spf"] * model.n * len(monitors))
             if bar is not None:
                 bar.update(active * plan["spf"])
         if done >= plan["n_blocks"]:
             if counts()[0] < plan["n_blocks"] + 1:   # the last frame: a chunk of no steps
-                last = chunk_fn(params, state, 0)[1]
-                last = jax.tree_util.tree_map(lambda a: np.asarray(a)[:1], last)
-                v = health.check(last)
-                if v is not None and health.mode == "stop":
-                    stop_health(v, None, None, None)
-                nb = len(model.boundary_names)
-                _store(writer, frames_all, reac_all, reac_t_all, last, np.zeros((0, nb, 3)), np.zeros(0))
-                thermo.log(last, health.energy_error)
+                last, _ = run.host(run.chunk(state, 0)[1])
+                last = {key: (a[:1] if key == "time" else a[:, :1]) for key, a in last.items()}
+                found = _first_violation(monitors, last)
+                if found is not None and mode == "stop":
+                    stop_health(found, None, None, None)
+                none = run.no_reactions(len(model.boundary_names))
+                store(last, none, np.zeros(0))
+                thermo.log(run.stored(last, none)[0], monitors[0].energy_error)
             complete = True
             clock.lap("output")
         finished = True
@@ -563,21 +711,36 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
         elif writer is not None:
             try:
                 writer.close(wall_time=time.perf_counter() - t0, reallocations=reallocs,
-                             complete=complete, **timings, **health.attrs(stopped=health_stop))
+                             complete=complete, **timings, **_health_attrs(monitors, health_stop))
             except (OSError, RuntimeError):
                 if finished:   # the file failed only now: report it (else the first error stands)
                     raise OutputError(f"cannot finish writing {out}; its frames and checkpoint "
                                       "are kept") from None
-    keys = [k for k in frames_all[0] if all(k in f for f in frames_all)]
-    frames = {k: np.concatenate([f[k] for f in frames_all]) for k in keys}
-    reac = np.concatenate(reac_all) if reac_all else np.zeros((0, len(model.boundary_names), 3))
-    reac_t = np.concatenate(reac_t_all) if reac_t_all else np.zeros(0)
+    return Driven(frames=frames_all, reactions=reac_all, reaction_times=reac_t_all, state=state,
+                  reallocations=reallocs, overflows=overflows, complete=complete,
+                  first_chunk_time=first_chunk, resumed_from=resumed_from, timings=timings,
+                  health=_health_attrs(monitors, False))
+
+
+def _simulate(model: Model, out, progress, params, max_reallocations, capacity, resume=False,
+              max_chunks=None, clock=None) -> Result:
+    t0 = time.perf_counter()
+    plan = _plan(model)
+    params = model.params() if params is None else params
+    out = Path(out) if out is not None else None
+    run = OneRun(model, plan, params, out)
+    d = drive(run, progress=progress, max_reallocations=max_reallocations, capacity=capacity,
+              resume=resume, max_chunks=max_chunks, clock=clock)
+    frames = run.joined(d.frames)
+    nb = len(model.boundary_names)
+    reac = np.concatenate(d.reactions) if d.reactions else np.zeros((0, nb, 3))
+    reac_t = np.concatenate(d.reaction_times) if d.reaction_times else np.zeros(0)
     reactions = {name: {"time": reac_t, "force": reac[:, b]} for b, name in enumerate(model.boundary_names)}
-    return Result(model=model, frames=frames, reactions=reactions, state=state,
+    return Result(model=model, frames=frames, reactions=reactions, state=d.state,
                   path=out, n_steps=plan["n_steps"],
-                  wall_time=time.perf_counter() - t0, first_chunk_time=first_chunk,
-                  reallocations=reallocs, complete=complete, resumed_from=resumed_from,
-                  timings=timings, health=health.attrs())
+                  wall_time=time.perf_counter() - t0, first_chunk_time=d.first_chunk_time,
+                  reallocations=d.reallocations, complete=d.complete, resumed_from=d.resumed_from,
+                  timings=d.timings, health=d.health)
 
 
 def _open_writer(out: Path, make):
@@ -627,15 +790,6 @@ def _guard(writer, n, fn):
         raise OutputError(f"cannot write {writer.path}: {_reason(e)}; the {n} frames and the "
                           f"checkpoint written before are kept in it (free space, then "
                           f"`jaxdem run --resume {writer.path}`)") from None
-
-
-def _store(writer, frames_all, reac_all, reac_t_all, frames, reac, reac_t):
-    frames_all.append(frames)
-    reac_all.append(reac)
-    reac_t_all.append(reac_t)
-    if writer is not None:
-        n = sum(len(f["time"]) for f in frames_all[:-1])
-        _guard(writer, n, lambda: writer.append(frames, reac_t, reac))
 
 
 def _attrs(model: Model) -> dict:

@@ -47,8 +47,8 @@ from __future__ import annotations
 import copy
 import dataclasses
 import itertools
-import sys
 import time
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -64,14 +64,15 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from .cache import use_compilation_cache
 from .config import apply_override, scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
-from .io import ENERGY_KEYS, FORMAT_VERSION, FRAME_KEYS
+from .io import ENERGY_KEYS, FORMAT_VERSION, FRAME_KEYS, ResultWriter
 from .build import Features, build, model_of
 from .coefficients import MATERIAL_PARAMS
-from .model import Model
+from .model import Model, State
 from .neighbors import ContactList
-from .runner import RunRecord, SimulationError, _check_out, _plan, frame_count, frames_kept, held
+from .runner import RunRecord, _check_out, _nonfinite, _plan, _state_arrays, drive, frame_count, held
 from .runner import _attrs as _run_attrs
 from .scene import Scene
+from .timing import PhaseClock
 
 #: fields that may vary within a sweep, by group of the scene
 SWEEPABLE = {
@@ -302,6 +303,10 @@ class SweepResult(RunRecord):
     overflows: list = dataclasses.field(default_factory=list)
     devices: int = 1
     processes: int = 1
+    complete: bool = True
+    resumed_from: int = 0
+    timings: dict | None = None
+    health: dict | None = None
 
     def member(self, k: int) -> dict:
         """Frames and reactions of scenario k, shaped as a single run's."""
@@ -310,9 +315,10 @@ class SweepResult(RunRecord):
         return {"frames": fr, "reactions": re}
 
 
-class SweepWriter:
+class SweepWriter(ResultWriter):
     """Writer of one sweep's HDF5 file (layout in the module docstring); frame data
-    grows along axis 1 and the file is flushed after every chunk."""
+    grows along axis 1 and the file is flushed after every chunk. Checkpoints
+    (:meth:`ResultWriter.write_checkpoint`) hold the members' states stacked."""
 
     def __init__(self, path, *, attrs, names, values, scenes, particles, bonds, boundary_names):
         self.path = Path(path)
@@ -322,6 +328,7 @@ class SweepWriter:
         self.f.attrs["format_version"] = FORMAT_VERSION
         self.f.attrs["kind"] = "sweep"
         self.f.attrs["n_scenarios"] = len(values)
+        self.f.attrs["complete"] = False
         g = self.f.create_group("parameters")
         g.attrs["names"] = list(names)
         for j, name in enumerate(names):
@@ -371,10 +378,24 @@ class SweepWriter:
             self._append(f"boundaries/{name}", "force", reactions[:, :, b, :], 1)
         self.f.flush()
 
-    def close(self, **attrs):
-        for k, v in attrs.items():
-            self.f.attrs[k] = v
-        self.f.close()
+    @classmethod
+    def reopen(cls, path, n_frames: int, n_reactions: int, boundary_names) -> "SweepWriter":
+        """Open an interrupted sweep to append to, cut back to ``n_frames`` frames and
+        ``n_reactions`` reaction samples (time along axis 0, the rest along axis 1)."""
+        self = cls.__new__(cls)
+        self.path = Path(path)
+        self.f = h5py.File(self.path, "r+")
+        self.boundary_names = list(boundary_names)
+        groups = [("frames", n_frames), ("energy", n_frames)]
+        groups += [(f"boundaries/{name}", n_reactions) for name in self.boundary_names]
+        for group, count in groups:
+            for name, ds in self.f[group].items():
+                axis = 0 if name == "time" else 1
+                if ds.shape[axis] > count:
+                    ds.resize(count, axis=axis)
+        self.f.attrs["complete"] = False
+        self.f.flush()
+        return self
 
 
 def load_sweep(path) -> dict:
@@ -411,179 +432,254 @@ def is_sweep_file(path) -> bool:
 
 
 # ------------------------------------------------------------------ the sweep
+class Members:
+    """The members of a sweep as the chunk driver (:func:`jaxdem.runner.drive`) sees
+    them: one vmapped chunk program sharded over the devices, host arrays with the
+    member axis first; the interface of :class:`jaxdem.runner.OneRun`."""
+
+    batched = True
+
+    def __init__(self, model, plan, params, velocities, keys, combos, scenes, out, devices):
+        self.model, self.plan, self.out, self.velocities = model, plan, out, velocities
+        self.params, self.keys, self.combos, self.scenes = params, keys, combos, scenes
+        self.S = S = len(params)
+        devs = list(jax.devices() if devices is None else devices)
+        self.D = D = len(devs)
+        self.S_pad = -(-S // D) * D
+        self.mesh = Mesh(np.array(devs), ("s",))
+        self.sharding = NamedSharding(self.mesh, P("s"))
+        self._chunk = None   # made at the start: the file is opened (and refused) first
+        # checkpoints gather the members from every process: all of them take part
+        # when process 0 writes a file (the others are given no out)
+        self.saves = out is not None
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+            self.saves = bool(multihost_utils.broadcast_one_to_all(np.int32(self.saves)))
+
+    def _programs(self):
+        """The parameters on the devices and the two programs: the initial state and
+        the chunk."""
+        if self._chunk is not None:
+            return
+        model, plan, mesh, spec = self.model, self.plan, self.mesh, P("s")
+        self.P_d = _to_device(_pad(_stack(self.params), self.S_pad), self.sharding)
+
+        def init(p, v, nb):
+            # without the topology (State.topology): vmapped, the batch would hold one copy
+            # of the bond pairs per member; the chunk reads the model's arrays instead
+            one = lambda p1, v1, n1: dataclasses.replace(model.init_state(p1, n1, velocity=v1), topology=None)
+            return jax.vmap(one)(p, v, nb)
+
+        self._init = jax.jit(jax.shard_map(init, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
+        # `active` of the k blocks step (the same for every member: a cond, not a select)
+        k = plan["chunk_blocks"]
+        members = lambda p, s, active: jax.vmap(
+            lambda p1, s1: model.chunk(p1, s1, k, plan["spf"], plan["spr"], active))(p, s)
+        self._chunk = jax.jit(jax.shard_map(members, mesh=mesh, in_specs=(spec, spec, P()),
+                                            out_specs=spec, check_vma=False))
+
+    # ---------------------------------------------------------------- device
+    def start(self, capacity):
+        self._programs()
+        m, dtype = self.model, self.model.dtype
+        vel = _pad(np.stack([np.asarray(v, dtype) for v in self.velocities]), self.S_pad)
+        nb = None
+        if m.features.contacts:
+            nb0 = m.contact_list.allocate(jnp.asarray(m.a["position"], dtype), capacity=capacity)
+            nb = _to_device(jax.tree_util.tree_map(
+                lambda a: np.repeat(np.asarray(a)[None], self.S_pad, axis=0), nb0), self.sharding)
+        return self._init(self.P_d, _to_device(vel, self.sharding), nb)
+
+    def chunk(self, state, active: int):
+        return self._chunk(self.P_d, state, jnp.asarray(active, jnp.int32))
+
+    def blown(self, state) -> np.ndarray:
+        x, v = _to_host((state.x, state.v))
+        return np.any(_nonfinite(x[:self.S], v[:self.S]), axis=-1)
+
+    def overflowed(self, state) -> np.ndarray:
+        return np.asarray(_to_host(state.nbrs.did_buffer_overflow))[:self.S]
+
+    def grow(self, state):
+        saved = _to_host(state.nbrs)
+        grown = _grow(self.model.contact_list, saved)
+        note = f"room {saved.idx.shape[-1]} -> {grown.idx.shape[-1]} pairs"
+        if self.model.features.slots:   # the springs follow their particle pairs
+            return _to_device(jax.vmap(self.model.with_neighbors)(_to_host(state), grown), self.sharding), note
+        return dataclasses.replace(state, nbrs=_to_device(grown, self.sharding)), note
+
+    def member(self, state, m: int):
+        return self.params[m], jax.tree_util.tree_map(lambda a: np.asarray(a)[m], _to_host(state))
+
+    def member_params(self):
+        return self.params
+
+    def where(self, m: int) -> str:
+        return f" in scenario {m} ({dict(zip(self.keys, self.combos[m]))})"
+
+    # ---------------------------------------------------------------- host
+    def host(self, frames, reac=None):
+        frames, reac = _to_host((frames, reac))
+        fr = {k: (a[0] if k == "time" else a[:self.S]) for k, a in frames.items()}
+        return fr, None if reac is None else reac[:self.S]
+
+    def batch(self, frames: dict) -> dict:
+        return frames
+
+    def stored(self, frames: dict, reac):
+        return frames, reac
+
+    def joined(self, parts: list[dict]) -> dict:
+        keys = [k for k in parts[0] if all(k in f for f in parts)]   # the last frame: no probe
+        return {k: np.concatenate([f[k] for f in parts], axis=0 if k == "time" else 1) for k in keys}
+
+    def no_reactions(self, n_boundaries: int):
+        return np.zeros((self.S, 0, n_boundaries, 3))
+
+    def checkpoint(self, state):
+        return _state_arrays(_to_host(state))
+
+    def restore(self, arrays, meta):
+        self._programs()
+        m = self.model
+        kw = {f.name: (arrays[f.name] if f.name in arrays else None)
+              for f in dataclasses.fields(State) if f.name not in ("nbrs", "topology")}
+        nbrs = None
+        if m.features.contacts:
+            from .jaxmd import partition
+            base = m.contact_list.allocate(jnp.asarray(m.a["position"], m.dtype))
+            cap = int(meta["nbrs_cell_list_capacity"])
+            nbrs = dataclasses.replace(
+                base, idx=arrays["nbrs_idx"], reference_position=arrays["nbrs_reference_position"],
+                error=partition.PartitionError(arrays["nbrs_error"]),
+                cell_list_capacity=None if cap < 0 else cap, max_occupancy=int(meta["nbrs_max_occupancy"]))
+        return _to_device(State(nbrs=nbrs, topology=None, **kw), self.sharding)
+
+    def writer(self):
+        m = self.model
+        masses = np.stack([m.mass(p) for p in self.params])   # the members share the topology
+        if jax.process_index() != 0:
+            return None
+        return SweepWriter(self.out, attrs=_attrs(m), names=self.keys, values=self.combos,
+                           scenes=[scene_to_toml(s) for s in self.scenes],
+                           particles={"radius": m.a["radius"], "mass": masses,
+                                      "material": m.a["material"], "body": m.a["body"],
+                                      "initial_position": m.a["position"],
+                                      "source_index": m.a["source_index"]},
+                           bonds={"pairs": m.a["pairs"], "r_e": m.a["r_e"]},
+                           boundary_names=m.boundary_names)
+
+    def reopen(self, n_fr: int, n_re: int):
+        return SweepWriter.reopen(self.out, n_fr, n_re, self.model.boundary_names)
+
+    def read_frames(self, n_fr: int, n_re: int):
+        with h5py.File(self.out, "r") as f:
+            fr = {k: (f["frames"][k][:n_fr] if k == "time" else f["frames"][k][:, :n_fr])
+                  for k in FRAME_KEYS if k in f["frames"]}
+            fr.update({k: f["energy"][k][:, :n_fr] for k in ENERGY_KEYS if k in f["energy"]})
+            nb = len(self.model.boundary_names)
+            reac, reac_t = np.zeros((self.S, n_re, nb, 3)), np.zeros(n_re)
+            for b, name in enumerate(self.model.boundary_names):
+                g = f[f"boundaries/{name}"]
+                if "force" in g:
+                    reac = reac.astype(g["force"].dtype)
+                    reac[:, :, b] = g["force"][:, :n_re]
+                    reac_t = g["time"][:n_re]
+        return fr, reac, reac_t
+
+
 def sweep(scene: Scene, grid, out: str | Path | None = None, *, precision: str | None = None,
           progress: bool | None = None, devices=None, max_reallocations: int = 20,
-          neighbor_capacity: int | None = None, overwrite: bool = True) -> SweepResult:
+          neighbor_capacity: int | None = None, overwrite: bool = True, resume: bool = False,
+          max_chunks: int | None = None) -> SweepResult:
     """Run the Cartesian product of ``grid`` = {parameter: [values]} (or the members of
     a list of {parameter: value} dicts) over ``scene`` as
     one vmapped, compiled program sharded over ``devices`` (default: ``jax.devices()``,
     every process's). Returns a :class:`SweepResult`; with ``out`` also writes one
-    HDF5 file (process 0). ``neighbor_capacity`` sets the initial room of the
-    contact lists (as in :func:`jaxdem.simulate`); ``overwrite=False`` refuses an
-    existing ``out``."""
+    HDF5 file (process 0), with a checkpoint of every member after each chunk.
+    ``neighbor_capacity`` sets the initial room of the contact lists (as in
+    :func:`jaxdem.simulate`); ``overwrite=False`` refuses an existing ``out``;
+    ``resume`` continues the interrupted sweep in ``out`` bit for bit
+    (:func:`resume_sweep` reads the scene and the members from the file);
+    ``max_chunks`` stops after that many chunks, leaving a file to resume. The chunk
+    loop is :func:`jaxdem.runner.drive`, the one of single runs: the members are
+    checked for non-finite states and run health (``run.health``) as a run is."""
     use_compilation_cache()   # JAX's persistent cache, once per process (jaxdem.cache)
+    clock = PhaseClock()
     if precision is not None:
         scene = dataclasses.replace(scene, run=dataclasses.replace(scene.run, precision=precision))
     scene.validate()
     frame_count(scene.run)
+    if max_chunks is not None and (isinstance(max_chunks, bool) or not isinstance(max_chunks, int)
+                                   or max_chunks < 1):
+        raise SceneError("max_chunks", max_chunks, "an integer >= 1")
     keys, combos, scenes = member_scenes(scene, grid)
     if out is not None:
-        _check_out(scene, Path(out), False, overwrite)
+        # the file stores member 0's scene (the model's) and the table of members
+        _check_out(scenes[0], Path(out), resume, overwrite)
+        if resume:
+            _check_members(Path(out), keys, combos)
+    elif resume:
+        raise SceneError("resume", True, "a sweep file to resume (out)")
     with held(out if jax.process_index() == 0 else None), jax.enable_x64(scene.run.precision == "float64"):
         models = [build(s) for s in scenes]
         model = batch_model(models, keys, combos)
-        return _sweep(model, models, keys, combos, scenes, out, progress, devices,
-                      max_reallocations, neighbor_capacity)
-
-
-def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_reallocations, capacity):
-    t0 = time.perf_counter()
-    S = len(models)
-    devs = list(jax.devices() if devices is None else devices)
-    D = len(devs)
-    S_pad = -(-S // D) * D
-    mesh = Mesh(np.array(devs), ("s",))
-    sharding = NamedSharding(mesh, P("s"))
-    spec = P("s")
-    smap = lambda f: jax.shard_map(f, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-    plan = _plan(model)
-    dtype = model.dtype
-
-    # parameters and initial velocities of the members, on the host, padded
-    params = []
-    for m in models:
-        p = m.params()
-        params.append(dataclasses.replace(p, dt=jnp.asarray(model.dt, dtype)))
-    params_h = _pad(_stack(params), S_pad)
-    vel_h = _pad(np.stack([np.asarray(m.a["velocity"], dtype) for m in models]), S_pad)
-    contacts = model.features.contacts
-    if contacts:
-        cl = model.contact_list
-        if capacity is None:
-            capacity = max(model.n, int(cl.count_pairs(model.a["position"]) * cl.capacity_multiplier))
-        nb0 = cl.allocate(jnp.asarray(model.a["position"], dtype), capacity=capacity)
-        nbrs_h = jax.tree_util.tree_map(lambda a: np.repeat(np.asarray(a)[None], S_pad, axis=0), nb0)
-    else:
-        nbrs_h = None
-    P_d = _to_device(params_h, sharding)
-
-    def init(p, v, nb):
-        # without the topology (State.topology): vmapped, the batch would hold one copy
-        # of the bond pairs per member; the chunk reads the model's arrays instead
-        one = lambda p1, v1, n1: dataclasses.replace(model.init_state(p1, n1, velocity=v1), topology=None)
-        return jax.vmap(one)(p, v, nb)
-
-    init_fn = jax.jit(smap(init))
-
-    # one program for every chunk, as jaxdem.simulate: `active` of the k blocks step (the
-    # same for every member: a cond, not a select), the last frame is a chunk of none
-    k = plan["chunk_blocks"]
-    members = lambda p, s, active: jax.vmap(
-        lambda p1, s1: model.chunk(p1, s1, k, plan["spf"], plan["spr"], active))(p, s)
-    chunk_fn = jax.jit(jax.shard_map(members, mesh=mesh, in_specs=(spec, spec, P()), out_specs=spec,
-                                     check_vma=False))
-    replicated = NamedSharding(mesh, P())
-    overflow_fn = jax.jit(lambda nb: jnp.any(nb.did_buffer_overflow), out_shardings=replicated)
-
-    def start(nbrs_host):
-        nb = _to_device(nbrs_host, sharding) if contacts else None
-        if contacts:
-            return init_fn(P_d, _to_device(vel_h, sharding), nb)
-        return init_fn(P_d, _to_device(vel_h, sharding), None)
-
-    state = start(nbrs_h)
-    writer = None
-    lead = jax.process_index() == 0
-    masses = np.stack([model.mass(p) for p in params])   # the members share the topology
-    if out is not None and lead:
-        writer = SweepWriter(out, attrs=_attrs(model, models), names=keys, values=combos,
-                             scenes=[scene_to_toml(s) for s in scenes],
-                             particles={"radius": model.a["radius"], "mass": masses,
-                                        "material": model.a["material"], "body": model.a["body"],
-                                        "initial_position": model.a["position"],
-                                        "source_index": model.a["source_index"]},
-                             bonds={"pairs": model.a["pairs"], "r_e": model.a["r_e"]},
-                             boundary_names=model.boundary_names)
-    frames_all, reac_all, reac_t_all = [], [], []
-    show = progress if progress is not None else (sys.stderr.isatty() and plan["n_steps"] >= 20000)
-    show = show and lead
-    bar = None
-    if show:
-        from tqdm import tqdm
-        bar = tqdm(total=plan["n_steps"], unit="step", desc=f"{model.scene.name} x{S}", file=sys.stderr)
-    done, reallocs, first_chunk, overflows = 0, 0, 0.0, []
-    dt = model.dt
-    try:
-        while done < plan["n_blocks"]:
-            active = min(k, plan["n_blocks"] - done)
-            tc = time.perf_counter()
-            new_state, frames, reac = chunk_fn(P_d, state, jnp.asarray(active, jnp.int32))
-            if contacts and bool(overflow_fn(new_state.nbrs)):
-                reallocs += 1
-                if reallocs > max_reallocations:
-                    raise SimulationError(f"the contact lists overflowed {reallocs} times; "
-                                          "the particles may have exploded (check run.dt)")
-                which = np.flatnonzero(_to_host(new_state.nbrs.did_buffer_overflow)[:S])
-                overflows.append((done * plan["spf"], which.tolist()))
-                saved = _to_host(state.nbrs)
-                grown = _grow(model.contact_list, saved)
-                if show:
-                    print(f"jaxdem: contact list overflow in the chunk from step {done * plan['spf']}: "
-                          f"room {saved.idx.shape[-1]} -> {grown.idx.shape[-1]} pairs; redoing the chunk",
-                          file=sys.stderr)
-                if model.features.slots:   # the springs follow their particle pairs
-                    state = _to_device(jax.vmap(model.with_neighbors)(_to_host(state), grown), sharding)
-                else:
-                    state = dataclasses.replace(state, nbrs=_to_device(grown, sharding))
-                continue
-            frames, reac = _to_host((frames, reac))
-            n_keep = frames_kept(plan, done, active)
-            frames = jax.tree_util.tree_map(lambda a: a[:S, :n_keep], frames)
-            frames["time"] = frames["time"][0]
-            reac = reac[:S, :active * (plan["spf"] // plan["spr"])]
-            if first_chunk == 0.0:
-                first_chunk = time.perf_counter() - tc
-            s0 = done * plan["spf"]
-            reac_t = (s0 + np.arange(reac.shape[1]) * plan["spr"] + 0.5 * (plan["spr"] - 1)) * dt
-            bad = ~np.all(np.isfinite(frames["position"]), axis=(2, 3))
-            if bad.any():
-                m = int(np.argwhere(bad)[0][0])
-                raise SimulationError(f"non-finite positions in scenario {m} ({dict(zip(keys, combos[m]))}) "
-                                      f"in the chunk starting at step {s0} (t = {s0 * dt:.6g} s)")
-            _store(writer, frames_all, reac_all, reac_t_all, frames, reac, reac_t)
-            state = new_state
-            done += active
-            if bar is not None:
-                bar.update(active * plan["spf"])
-        if sum(len(f["time"]) for f in frames_all) < plan["n_blocks"] + 1:   # the last frame
-            last = _to_host(chunk_fn(P_d, state, jnp.asarray(0, jnp.int32))[1])
-            last = jax.tree_util.tree_map(lambda a: a[:S, :1], last)
-            last["time"] = last["time"][0]
-            nb = len(model.boundary_names)
-            _store(writer, frames_all, reac_all, reac_t_all, last, np.zeros((S, 0, nb, 3)), np.zeros(0))
-    finally:
-        if bar is not None:
-            bar.close()
-        if writer is not None:
-            writer.close(wall_time=time.perf_counter() - t0, reallocations=reallocs)
-    frames = {k: np.concatenate([f[k] for f in frames_all], axis=0 if k == "time" else 1)
-              for k in frames_all[0] if all(k in f for f in frames_all)}   # the last frame: no probe
-    reac = np.concatenate(reac_all, axis=1)
-    reac_t = np.concatenate(reac_t_all)
+        clock.lap("build")
+        plan = _plan(model)
+        dtype = model.dtype
+        params = [dataclasses.replace(m.params(), dt=jnp.asarray(model.dt, dtype)) for m in models]
+        run = Members(model, plan, params, [m.a["velocity"] for m in models], keys, combos, scenes,
+                      Path(out) if out is not None else None, devices)
+        t0 = time.perf_counter()
+        d = drive(run, progress=(progress if jax.process_index() == 0 else False),
+                  max_reallocations=max_reallocations, capacity=neighbor_capacity, resume=resume,
+                  max_chunks=max_chunks, clock=clock, label=f"{model.scene.name} x{run.S}")
+    frames = run.joined(d.frames)
+    reac = np.concatenate(d.reactions, axis=1)
+    reac_t = np.concatenate(d.reaction_times)
     reactions = {name: {"time": reac_t, "force": reac[:, :, b]} for b, name in enumerate(model.boundary_names)}
     return SweepResult(model=model, names=keys, values=combos, scenes=scenes, frames=frames,
-                       reactions=reactions, state=state, path=Path(out) if out is not None else None,
+                       reactions=reactions, state=d.state, path=run.out,
                        n_steps=plan["n_steps"], wall_time=time.perf_counter() - t0,
-                       first_chunk_time=first_chunk, reallocations=reallocs, overflows=overflows, devices=D,
-                       processes=jax.process_count())
+                       first_chunk_time=d.first_chunk_time, reallocations=d.reallocations,
+                       overflows=d.overflows, devices=run.D, processes=jax.process_count(),
+                       complete=d.complete, resumed_from=d.resumed_from, timings=d.timings,
+                       health=d.health)
 
 
-def _store(writer, frames_all, reac_all, reac_t_all, frames, reac, reac_t):
-    frames_all.append(frames)
-    reac_all.append(reac)
-    reac_t_all.append(reac_t)
-    if writer is not None:
-        writer.append(frames, reac_t, reac)
+def stored_members(path) -> tuple[Scene, list[dict]]:
+    """(member 0's scene, the members as [{key: value}]) of a sweep file: what
+    :func:`sweep` needs to run that sweep again or resume it."""
+    from .results import open_result
+    with open_result(path) as f:
+        if f.attrs.get("kind") != "sweep":
+            raise SceneError("--resume", str(path), "a sweep file (kind = 'sweep'), written by jaxdem sweep")
+        g = f["parameters"]
+        names = [str(n) for n in g.attrs["names"]]
+        cols = [g[n][()] for n in names]
+        text = f.attrs["scene"]
+    members = [{n: np.asarray(c[k]).tolist() for n, c in zip(names, cols)} for k in range(len(cols[0]))]
+    return scene_from_dict(tomllib.loads(text)), members
+
+
+def resume_sweep(path, **kw) -> SweepResult:
+    """Continue the interrupted sweep stored in ``path`` (its scene and members are the
+    ones in the file); keywords as :func:`sweep`."""
+    scene, members = stored_members(path)
+    return sweep(scene, members, path, resume=True, **kw)
+
+
+def _check_members(out: Path, keys, combos) -> None:
+    """Refuse to resume a sweep file over other members than ``keys`` x ``combos``."""
+    _, members = stored_members(out)
+    names = list(members[0])
+    if names != list(keys) or len(members) != len(combos):
+        raise SceneError("--resume", str(out), f"a sweep over the same members: the file has "
+                         f"{len(members)} over {', '.join(names)}, here {len(combos)} over {', '.join(keys)}")
+    for k, (mem, combo) in enumerate(zip(members, combos)):
+        if [mem[n] for n in names] != [np.asarray(v).tolist() for v in combo]:
+            raise SceneError("--resume", str(out), f"a sweep over the same members: scenario {k} is "
+                             f"{mem} in the file, {dict(zip(keys, combo))} here")
 
 
 def _grow(cl: ContactList, saved, growth: float = 2.0):
@@ -609,7 +705,7 @@ def _grow(cl: ContactList, saved, growth: float = 2.0):
     return _stack(lists)
 
 
-def _attrs(model: Model, models) -> dict:
+def _attrs(model: Model) -> dict:
     """A single run's attributes (runner._attrs) and the devices and processes."""
     return {**_run_attrs(model), "devices": len(jax.devices()), "processes": jax.process_count()}
 

@@ -312,3 +312,78 @@ def test_two_processes_joined_by_jax_distributed_equal_unsharded(launched):
         for key in ("position", "velocity"):
             ok, err, tol = _close(dist["frames"][key][k], ref.frames[key][k])
             assert ok, f"distributed member {k}: {key} differs by {err:.3g} > {tol:.3g}"
+
+
+def test_an_interrupted_sweep_resumes_bit_for_bit(case):
+    """A sweep stopped after its first chunk (max_chunks, as a batch job's time limit
+    would) keeps a checkpoint of every member; `jaxdem sweep --resume` continues it
+    through the chunk driver of single runs. Reference: the uninterrupted sweep of the
+    same members and contact-list room (`case`); equal bit for bit (float64, the same
+    program on the same device: the checkpoint holds the state exactly)."""
+    d = case["dir"]
+    part = d / "part.h5"
+    first = jd.sweep(case["scene"], MEMBERS, part, neighbor_capacity=case["cap"], max_chunks=1)
+    assert not first.complete and 0 < len(first.frames["time"]) < len(case["res"].frames["time"])
+    with h5py.File(part) as f:
+        assert not f.attrs["complete"] and "checkpoint" in f
+    assert main(["sweep", "--resume", str(part), "--quiet"]) == 0
+    got, ref = load_sweep(part), load_sweep(d / "ref.h5")
+    assert got["attrs"]["complete"]
+    for grp in ("frames", "energy"):
+        for key, arr in ref[grp].items():
+            assert np.array_equal(got[grp][key], arr), f"{grp}/{key}"
+    for name, b in ref["boundaries"].items():
+        assert np.array_equal(got["boundaries"][name]["force"], b["force"]), name
+    # a finished sweep is refused by name
+    with pytest.raises(jd.SceneError, match="complete"):
+        jd.resume_sweep(part)
+
+
+FALL = """
+name = "fall"
+[run]
+t_end = 0.01
+dt = 2.0e-6
+frame_interval = 0.001
+chunk_steps = 1000
+precision = "float64"
+contact_steps = 0
+force_dt = true
+[materials.grain]
+density = 2500.0
+young = 1.0e7
+damping_ratio = 0.1
+[[bodies]]
+name = "a"
+material = "grain"
+lattice = "explicit"
+positions = [[0.0, 0.0, 0.0105]]
+radius = 0.01
+velocity = [0.0, 0.0, -2.0]
+[[boundaries]]
+type = "plane"
+name = "floor"
+point = [0.0, 0.0, 0.0]
+normal = [0.0, 0.0, 1.0]
+young = 1.0e7
+"""
+
+
+def test_a_member_failing_a_health_check_stops_the_sweep_and_is_named(tmp_path):
+    """Run health (jaxdem.health) checks every member of a sweep as it checks a run: a
+    grain dropped at 2 m/s onto a floor of E = 1 Pa (member 1; force_dt lets the
+    impact past the check before compiling) goes through the floor's barrier, and the
+    sweep stops with a HealthError naming scenario 1, the boundary and the step, with
+    the good frames of every member kept in the file; member 0 (E = 10 MPa) bounces
+    and passes. Reference: the barrier's minimum distance R (1 - alpha)."""
+    path = tmp_path / "fall.toml"
+    path.write_text(FALL)
+    scene = jd.load_scene(path)
+    with pytest.raises(jd.HealthError) as e:
+        jd.sweep(scene, {"floor.young": [1e7, 1.0]}, tmp_path / "fall.h5")
+    err = e.value
+    assert err.kind == "boundary" and err.boundary == "floor" and "scenario 1" in str(err)
+    with h5py.File(tmp_path / "fall.h5") as f:
+        assert f["frames/position"].shape[:2] == (2, err.frames_kept)
+        assert f.attrs["health"] == "stopped" and int(f.attrs["health_scenario"]) == 1
+        assert int(f.attrs["health_scenarios_failed"]) == 1   # member 0 passed its checks
