@@ -382,14 +382,14 @@ def write_markdown(res: dict, path: Path) -> None:
     path.write_text(text)
 
 
-def bench(suites=("granular", "bonded", "cutting", "beam"), ns=(1000, 10000, 100000),
+def bench(suites=("granular", "bonded", "cutting", "beam", "runs"), ns=(1000, 10000, 100000),
           precisions=("float32", "float64"), quick=False, repeats=5, peer=None,
           out="bench.json", markdown_path=None, terms=True, log=print, kernels="auto") -> dict:
     """Run the suite; returns the results (also written as JSON to ``out``). ``kernels``:
     "auto" (the fused CPU kernels where they apply), "jax" (pure JAX) or "both"."""
     from datetime import datetime, timezone
     rows = []
-    for suite in suites:
+    for suite in [s for s in suites if s != "runs"]:
         for prec in precisions:
             for n in ns:
                 steps = steps_for(n, quick)
@@ -408,6 +408,9 @@ def bench(suites=("granular", "bonded", "cutting", "beam"), ns=(1000, 10000, 100
     res["scaling"] = scaling([r for r in res["cases"] if r.get("kernels") != "jax" or kernels == "jax"])
     for k, v in res["scaling"].items():
         log(f"scaling {k}: time/step ~ N^{v['exponent']:.2f}")
+    if "runs" in suites:   # the built-in scenes end to end, cold and warm
+        from .end_to_end import end_to_end
+        res["end_to_end"] = end_to_end(log=log)
     if peer == "lammps":
         from .peer import peer_compare
         res["peer"] = peer_compare([n for n in ns if n <= 100000], quick=quick, log=log)
