@@ -145,7 +145,7 @@ def bond_force(r, r_e, rbar, alpha, ae, stretch=None):
     return ae * bar_strain(r, r_e, stretch) + barrier_force(r, r_ref, rbar, alpha, ae)
 
 
-# ---- the optional smooth damage surrogate (Material.damage_band; issue 8) ----------
+# ---- the optional smooth damage surrogate (Material.damage_band) ----------------------
 # 5-point Gauss-Legendre on [-1, 1]: exact for polynomials of degree <= 9
 _GL_X = (-0.9061798459386640, -0.5384693101056831, 0.0, 0.5384693101056831, 0.9061798459386640)
 _GL_W = (0.2369268850561891, 0.4786286704993665, 0.5688888888888889, 0.4786286704993665,

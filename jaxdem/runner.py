@@ -537,6 +537,221 @@ def _health_attrs(monitors, stopped: bool) -> dict:
     return out
 
 
+def _cut(frames: dict, stop: int) -> dict:
+    """Frames (member axis first, ``time`` without) up to frame ``stop``."""
+    return {k: (a[:stop] if k == "time" else a[:, :stop]) for k, a in frames.items()}
+
+
+class _Loop:
+    """One driven run (:func:`drive`): the state, the file and what is kept so far."""
+
+    def __init__(self, run, *, progress, max_reallocations, capacity, resume, max_chunks, clock, label):
+        self.run, self.model, self.plan, self.out = run, run.model, run.plan, run.out
+        self.max_reallocations, self.max_chunks = max_reallocations, max_chunks
+        self.clock = clock or PhaseClock()
+        self.t0 = time.perf_counter()
+        self.frames, self.reac, self.reac_t = [], [], []
+        self.done = self.reallocs = self.resumed_from = self.chunks = 0
+        self.first_chunk, self.overflows, self.redone = 0.0, [], -1
+        self.complete = self.health_stop = False
+        self.writer = None
+        if resume:
+            self._reopen()
+        else:
+            self._start(capacity)
+        self.monitors = [HealthMonitor.of_model(self.model, p) for p in run.member_params()]
+        if resume:   # the balance's reference and the verdict so far, from the frames kept
+            _first_violation(self.monitors, run.batch(self.frames[0]), record_only=True)
+        self._progress(progress, label)
+
+    def _reopen(self):
+        run, plan, out = self.run, self.plan, self.out
+        with h5py.File(out, "r") as f:
+            ck = read_checkpoint(f)
+        meta = ck["meta"]
+        for key in ("spf", "spr", "n_blocks"):
+            if int(meta.get(key, -1)) != plan[key]:
+                raise SceneError("--resume", str(out), f"a checkpoint of this run ({key} is "
+                                 f"{meta.get(key)} in the file, {plan[key]} here: another device or jaxdem?)")
+        self.state = run.restore(ck["arrays"], meta)
+        self.done, self.reallocs = int(meta["blocks_done"]), int(meta["reallocations"])
+        n_fr, n_re = int(meta["n_frames"]), int(meta["n_reactions"])
+        old = run.read_frames(n_fr, n_re)
+        self.frames, self.reac, self.reac_t = [old[0]], [old[1]], [old[2]]
+        self.resumed_from = n_fr
+        self.writer = _open_writer(out, lambda: run.reopen(n_fr, n_re))
+
+    def _start(self, capacity):
+        model = self.model
+        if self.out is not None:
+            self.writer = _open_writer(self.out, self.run.writer)
+        if capacity is None and model.features.contacts:
+            capacity = max(model.n, int(model.contact_list.count_pairs(model.a["position"])
+                                        * model.contact_list.capacity_multiplier))
+        self.state = self.run.start(capacity)
+
+    def _progress(self, progress, label):
+        plan, model = self.plan, self.model
+        self.show = progress if progress is not None else (sys.stderr.isatty() and plan["n_steps"] >= 20000)
+        self.thermo = Thermo(0 if self.run.batched else model.scene.run.log_interval, model.dt)
+        self.bar = None
+        if self.show:
+            from tqdm import tqdm
+            self.bar = tqdm(total=plan["n_steps"], initial=self.done * plan["spf"], unit="step",
+                            desc=label or model.scene.name, file=sys.stderr)
+            self.thermo.write = lambda line: self.bar.write(line, file=sys.stderr)
+
+    # ---------------------------------------------------------------- keeping
+    def counts(self) -> tuple[int, int]:
+        return sum(len(f["time"]) for f in self.frames), sum(len(r) for r in self.reac_t)
+
+    def store(self, frames, reac, reac_t):
+        fr, re = self.run.stored(frames, reac)
+        n = self.counts()[0]
+        self.frames.append(fr)
+        self.reac.append(re)
+        self.reac_t.append(reac_t)
+        if self.writer is not None:
+            _guard(self.writer, n, lambda: self.writer.append(fr, reac_t, re))
+
+    def check_health(self, frames, reac, reac_t):
+        """Stop (keeping the frames before the failing one) on a violation, if asked."""
+        found = _first_violation(self.monitors, frames)
+        if found is None or self.monitors[0].mode != "stop":
+            return
+        v, m = found
+        if frames is not None and reac is not None:
+            n_r = v.frame * (self.plan["spf"] // self.plan["spr"])
+            self.store(_cut(frames, v.frame), reac[:, :n_r], reac_t[:n_r])
+        self.health_stop = True
+        raise _health_error(v, self.counts()[0], self.out, self.run.where(m))
+
+    # ---------------------------------------------------------------- chunks
+    def check_start(self):
+        blown = self.run.blown(self.state)
+        if blown.any():
+            m = int(np.argmax(blown))
+            where = _locate_nonfinite(self.model, *self.run.member(self.state, m), 0)
+            raise _nonfinite_error(self.model, where, 0, self.out, 0, member=self.run.where(m))
+
+    def step(self):
+        """One chunk of ``active`` blocks: run it, redo it on overflow, check it, keep it."""
+        run, plan, clock = self.run, self.plan, self.clock
+        active = min(plan["chunk_blocks"], plan["n_blocks"] - self.done)
+        tc = time.perf_counter()
+        clock.lap()
+        stepping0 = clock.seconds["stepping"]
+        new_state, frames, reac = run.chunk(self.state, active)
+        blown = run.blown(new_state)
+        clock.lap("stepping")   # the chunk's compilation goes to "compile"
+        chunk_time = clock.seconds["stepping"] - stepping0
+        if self.overflowed(new_state, blown):
+            return
+        # the frames of blocks 0..active (the last one when this chunk ends the run)
+        frames, reac = run.host(frames, reac)
+        frames = _cut(frames, frames_kept(plan, self.done, active))
+        reac = reac[:, :active * (plan["spf"] // plan["spr"])]
+        if self.first_chunk == 0.0:
+            self.first_chunk = time.perf_counter() - tc
+        s0 = self.done * plan["spf"]
+        reac_t = (s0 + np.arange(reac.shape[1]) * plan["spr"] + 0.5 * (plan["spr"] - 1)) * self.model.dt
+        bad = np.any(_nonfinite(frames["position"], frames["velocity"]), axis=-1)   # [S, F]
+        if bad.any() or blown.any():
+            self.failed(frames, reac, reac_t, bad, blown, active)
+        self.check_health(frames, reac, reac_t)   # jaxdem.health: energy, containment, overlaps
+        self.commit(new_state, frames, reac, reac_t, active, chunk_time)
+
+    def overflowed(self, new_state, blown) -> bool:
+        """Grow the contact list and say so when the chunk overflowed it (then it is
+        redone). A state gone non-finite overflows the list too: redo once with more
+        room, then report the non-finite state rather than grow the list for ever."""
+        if not self.model.features.contacts or (blown.any() and self.redone == self.done):
+            return False
+        over = self.run.overflowed(new_state)
+        if not over.any():
+            return False
+        self.redone = self.done
+        self.reallocs += 1
+        if self.reallocs > self.max_reallocations:
+            raise SimulationError(f"the contact list overflowed {self.reallocs} times; "
+                                  "the particles may have exploded (check run.dt)")
+        step = self.done * self.plan["spf"]
+        self.overflows.append((step, np.flatnonzero(over).tolist()))
+        self.state, note = self.run.grow(self.state)
+        if self.show:
+            print(f"jaxdem: contact list overflow in the chunk from step {step}: {note}; "
+                  "redoing the chunk", file=sys.stderr)
+        return True
+
+    def failed(self, frames, reac, reac_t, bad, blown, active):
+        """A chunk that went non-finite: keep its good frames (or stop at an earlier
+        failed health check), find the first bad step and particle, raise."""
+        spf, n_sub = self.plan["spf"], self.plan["spf"] // self.plan["spr"]
+        m = int(np.argmax(bad.any(axis=1))) if bad.any() else int(np.argmax(blown))
+        keep = int(bad.any(axis=0).argmax()) if bad.any() else bad.shape[1]
+        good = _cut(frames, keep)
+        if keep:   # an earlier sign of the blow-up
+            self.check_health(good, reac, reac_t)
+        r = reac[:, :keep * n_sub]
+        fin = np.all(np.isfinite(r), axis=(0, 2, 3))
+        nr = int(np.argmin(fin)) if not fin.all() else r.shape[1]
+        self.store(good, r[:, :nr], reac_t[:nr])
+        s0 = self.done * spf
+        where = _locate_nonfinite(self.model, *self.run.member(self.state, m), active * spf)
+        raise _nonfinite_error(self.model, where, self.counts()[0], self.out, s0,
+                               s0 + keep * spf if bad.any() else None, member=self.run.where(m))
+
+    def commit(self, new_state, frames, reac, reac_t, active, chunk_time):
+        """Keep a good chunk: its frames, then the checkpoint of its final state."""
+        run, plan, writer = self.run, self.plan, self.writer
+        if run.saves:   # on every process of a batch: its state is gathered from all
+            arrays, meta = run.checkpoint(new_state)
+        if writer is not None:
+            _check_space(writer, self.counts()[0], frames, reac, arrays)
+        self.store(frames, reac, reac_t)
+        rate = active * plan["spf"] * self.model.n / max(chunk_time, 1e-12)
+        self.thermo.log(run.stored(frames, reac)[0], self.monitors[0].energy_error, rate)
+        self.state = new_state
+        self.done += active
+        self.chunks += 1
+        if writer is not None:
+            n_fr, n_re = self.counts()
+            meta.update(blocks_done=self.done, reallocations=self.reallocs, n_frames=n_fr,
+                        n_reactions=n_re, spf=plan["spf"], spr=plan["spr"], n_blocks=plan["n_blocks"])
+            _guard(writer, n_fr, lambda: writer.write_checkpoint(arrays, meta))
+        self.clock.lap("output", particle_steps=active * plan["spf"] * self.model.n * len(self.monitors))
+        if self.bar is not None:
+            self.bar.update(active * plan["spf"])
+
+    def last_frame(self):
+        """The frame at t_end, unless the last chunk observed it: a chunk of no steps."""
+        if self.counts()[0] < self.plan["n_blocks"] + 1:
+            last = _cut(self.run.host(self.run.chunk(self.state, 0)[1])[0], 1)
+            self.check_health(last, None, None)
+            none = self.run.no_reactions(len(self.model.boundary_names))
+            self.store(last, none, np.zeros(0))
+            self.thermo.log(self.run.stored(last, none)[0], self.monitors[0].energy_error)
+        self.complete = True
+        self.clock.lap("output")
+
+    def close(self, finished: bool):
+        self.timings = self.clock.summary()
+        if self.bar is not None:
+            self.bar.close()
+        writer = self.writer
+        if writer is not None and getattr(writer, "failed", False):
+            writer.abandon()
+        elif writer is not None:
+            try:
+                writer.close(wall_time=time.perf_counter() - self.t0, reallocations=self.reallocs,
+                             complete=self.complete, **self.timings,
+                             **_health_attrs(self.monitors, self.health_stop))
+            except (OSError, RuntimeError):
+                if finished:   # the file failed only now: report it (else the first error stands)
+                    raise OutputError(f"cannot finish writing {self.out}; its frames and checkpoint "
+                                      "are kept") from None
+
+
 def drive(run, *, progress, max_reallocations: int, capacity=None, resume: bool = False,
           max_chunks: int | None = None, clock: PhaseClock | None = None, label: str = "") -> Driven:
     """The chunk loop of every run, single or batched (``run``: :class:`OneRun` or
@@ -545,181 +760,23 @@ def drive(run, *, progress, max_reallocations: int, capacity=None, resume: bool 
     compiled program serves every chunk and the last frame (``active`` blocks of
     ``plan["chunk_blocks"]`` step). ``resume`` continues ``run.out`` from its
     checkpoint, bit for bit."""
-    t0 = time.perf_counter()
-    clock = clock or PhaseClock()
-    model, plan, out = run.model, run.plan, run.out
-    frames_all, reac_all, reac_t_all = [], [], []
-    done, reallocs, first_chunk, resumed_from, overflows = 0, 0, 0.0, 0, []
-    writer = None
-    if resume:
-        with h5py.File(out, "r") as f:
-            ck = read_checkpoint(f)
-        meta = ck["meta"]
-        for key in ("spf", "spr", "n_blocks"):
-            if int(meta.get(key, -1)) != plan[key]:
-                raise SceneError("--resume", str(out), f"a checkpoint of this run ({key} is "
-                                 f"{meta.get(key)} in the file, {plan[key]} here: another device or jaxdem?)")
-        state = run.restore(ck["arrays"], meta)
-        done, reallocs = int(meta["blocks_done"]), int(meta["reallocations"])
-        n_fr, n_re = int(meta["n_frames"]), int(meta["n_reactions"])
-        old = run.read_frames(n_fr, n_re)
-        frames_all, reac_all, reac_t_all = [old[0]], [old[1]], [old[2]]
-        resumed_from = n_fr
-        writer = _open_writer(out, lambda: run.reopen(n_fr, n_re))
-    else:
-        if out is not None:
-            writer = _open_writer(out, run.writer)
-        if capacity is None and model.features.contacts:
-            capacity = max(model.n, int(model.contact_list.count_pairs(model.a["position"])
-                                        * model.contact_list.capacity_multiplier))
-        state = run.start(capacity)
-    monitors = [HealthMonitor.of_model(model, p) for p in run.member_params()]
-    mode = monitors[0].mode
-    if resume:   # the balance's reference and the verdict so far, from the frames kept
-        _first_violation(monitors, run.batch(frames_all[0]), record_only=True)
-    health_stop = False
-    counts = lambda: (sum(len(f["time"]) for f in frames_all), sum(len(r) for r in reac_t_all))
-
-    def store(frames, reac, reac_t):
-        fr, re = run.stored(frames, reac)
-        frames_all.append(fr)
-        reac_all.append(re)
-        reac_t_all.append(reac_t)
-        if writer is not None:
-            n = sum(len(f["time"]) for f in frames_all[:-1])
-            _guard(writer, n, lambda: writer.append(fr, reac_t, re))
-
-    def stop_health(found, frames, reac, reac_t):
-        """Keep the frames before the failing one and raise the HealthError."""
-        nonlocal health_stop
-        v, m = found
-        if frames is not None:
-            n_r = v.frame * (plan["spf"] // plan["spr"])
-            store({k: (a[:v.frame] if k == "time" else a[:, :v.frame]) for k, a in frames.items()},
-                  reac[:, :n_r], reac_t[:n_r])
-        health_stop = True
-        raise _health_error(v, counts()[0], out, run.where(m))
-
-    k = plan["chunk_blocks"]
-    show = progress if progress is not None else (sys.stderr.isatty() and plan["n_steps"] >= 20000)
-    thermo = Thermo(0 if run.batched else model.scene.run.log_interval, model.dt)
-    bar = None
-    if show:
-        from tqdm import tqdm
-        bar = tqdm(total=plan["n_steps"], initial=done * plan["spf"], unit="step",
-                   desc=label or model.scene.name, file=sys.stderr)
-        thermo.write = lambda line: bar.write(line, file=sys.stderr)
-    dt = model.dt
-    n_sub = plan["spf"] // plan["spr"]
-    complete, chunks, finished, redone = False, 0, False, -1
+    loop = _Loop(run, progress=progress, max_reallocations=max_reallocations, capacity=capacity,
+                 resume=resume, max_chunks=max_chunks, clock=clock, label=label)
+    n_blocks, finished = run.plan["n_blocks"], False
     try:
-        if not resume and run.blown(state).any():
-            m = int(np.argmax(run.blown(state)))
-            where = _locate_nonfinite(model, *run.member(state, m), 0)
-            raise _nonfinite_error(model, where, 0, out, 0, member=run.where(m))
-        while done < plan["n_blocks"]:
-            if max_chunks is not None and chunks >= max_chunks:
-                break
-            active = min(k, plan["n_blocks"] - done)
-            tc = time.perf_counter()
-            clock.lap()
-            stepping0 = clock.seconds["stepping"]
-            new_state, frames, reac = run.chunk(state, active)
-            blown = run.blown(new_state)
-            clock.lap("stepping")   # the chunk's compilation goes to "compile"
-            chunk_time = clock.seconds["stepping"] - stepping0
-            # a state gone non-finite overflows the list too: redo once with more room,
-            # then report the non-finite state rather than grow the list for ever
-            if model.features.contacts and not (blown.any() and redone == done):
-                over = run.overflowed(new_state)
-                if over.any():
-                    redone = done
-                    reallocs += 1
-                    if reallocs > max_reallocations:
-                        raise SimulationError(f"the contact list overflowed {reallocs} times; "
-                                              "the particles may have exploded (check run.dt)")
-                    overflows.append((done * plan["spf"], np.flatnonzero(over).tolist()))
-                    state, note = run.grow(state)
-                    if show:
-                        print(f"jaxdem: contact list overflow in the chunk from step {done * plan['spf']}: "
-                              f"{note}; redoing the chunk", file=sys.stderr)
-                    continue
-            # the frames of blocks 0..active (the last one when this chunk ends the run)
-            n_keep = frames_kept(plan, done, active)
-            frames, reac = run.host(frames, reac)
-            frames = {key: (a[:n_keep] if key == "time" else a[:, :n_keep]) for key, a in frames.items()}
-            reac = reac[:, :active * n_sub]
-            if first_chunk == 0.0:
-                first_chunk = time.perf_counter() - tc
-            s0 = done * plan["spf"]
-            reac_t = (s0 + np.arange(reac.shape[1]) * plan["spr"] + 0.5 * (plan["spr"] - 1)) * dt
-            bad = np.any(_nonfinite(frames["position"], frames["velocity"]), axis=-1)   # [S, F]
-            if bad.any() or blown.any():
-                m = int(np.argmax(bad.any(axis=1))) if bad.any() else int(np.argmax(blown))
-                keep = int(bad.any(axis=0).argmax()) if bad.any() else bad.shape[1]
-                good = {key: (a[:keep] if key == "time" else a[:, :keep]) for key, a in frames.items()}
-                found = _first_violation(monitors, good) if keep else None   # an earlier sign
-                if found is not None and mode == "stop":
-                    stop_health(found, frames, reac, reac_t)
-                r = reac[:, :keep * n_sub]
-                fin = np.all(np.isfinite(r), axis=(0, 2, 3))
-                nr = int(np.argmin(fin)) if not fin.all() else r.shape[1]
-                store(good, r[:, :nr], reac_t[:nr])
-                where = _locate_nonfinite(model, *run.member(state, m), active * plan["spf"])
-                raise _nonfinite_error(model, where, counts()[0], out, s0,
-                                       s0 + keep * plan["spf"] if bad.any() else None, member=run.where(m))
-            found = _first_violation(monitors, frames)   # jaxdem.health: energy, containment, overlaps
-            if found is not None and mode == "stop":
-                stop_health(found, frames, reac, reac_t)
-            if run.saves:   # on every process of a batch: its state is gathered from all
-                arrays, meta = run.checkpoint(new_state)
-            if writer is not None:
-                _check_space(writer, counts()[0], frames, reac, arrays)
-            store(frames, reac, reac_t)
-            thermo.log(run.stored(frames, reac)[0], monitors[0].energy_error,
-                       active * plan["spf"] * model.n / max(chunk_time, 1e-12))
-            state = new_state
-            done += active
-            chunks += 1
-            if writer is not None:
-                n_fr, n_re = counts()
-                meta.update(blocks_done=done, reallocations=reallocs, n_frames=n_fr, n_reactions=n_re,
-                            spf=plan["spf"], spr=plan["spr"], n_blocks=plan["n_blocks"])
-                _guard(writer, n_fr, lambda: writer.write_checkpoint(arrays, meta))
-            clock.lap("output", particle_steps=active * plan["spf"] * model.n * len(monitors))
-            if bar is not None:
-                bar.update(active * plan["spf"])
-        if done >= plan["n_blocks"]:
-            if counts()[0] < plan["n_blocks"] + 1:   # the last frame: a chunk of no steps
-                last, _ = run.host(run.chunk(state, 0)[1])
-                last = {key: (a[:1] if key == "time" else a[:, :1]) for key, a in last.items()}
-                found = _first_violation(monitors, last)
-                if found is not None and mode == "stop":
-                    stop_health(found, None, None, None)
-                none = run.no_reactions(len(model.boundary_names))
-                store(last, none, np.zeros(0))
-                thermo.log(run.stored(last, none)[0], monitors[0].energy_error)
-            complete = True
-            clock.lap("output")
+        if not resume:
+            loop.check_start()
+        while loop.done < n_blocks and (max_chunks is None or loop.chunks < max_chunks):
+            loop.step()
+        if loop.done >= n_blocks:
+            loop.last_frame()
         finished = True
     finally:
-        timings = clock.summary()
-        if bar is not None:
-            bar.close()
-        if writer is not None and getattr(writer, "failed", False):
-            writer.abandon()
-        elif writer is not None:
-            try:
-                writer.close(wall_time=time.perf_counter() - t0, reallocations=reallocs,
-                             complete=complete, **timings, **_health_attrs(monitors, health_stop))
-            except (OSError, RuntimeError):
-                if finished:   # the file failed only now: report it (else the first error stands)
-                    raise OutputError(f"cannot finish writing {out}; its frames and checkpoint "
-                                      "are kept") from None
-    return Driven(frames=frames_all, reactions=reac_all, reaction_times=reac_t_all, state=state,
-                  reallocations=reallocs, overflows=overflows, complete=complete,
-                  first_chunk_time=first_chunk, resumed_from=resumed_from, timings=timings,
-                  health=_health_attrs(monitors, False))
+        loop.close(finished)
+    return Driven(frames=loop.frames, reactions=loop.reac, reaction_times=loop.reac_t, state=loop.state,
+                  reallocations=loop.reallocs, overflows=loop.overflows, complete=loop.complete,
+                  first_chunk_time=loop.first_chunk, resumed_from=loop.resumed_from,
+                  timings=loop.timings, health=_health_attrs(loop.monitors, False))
 
 
 def _simulate(model: Model, out, progress, params, max_reallocations, capacity, resume=False,
