@@ -13,7 +13,7 @@ __version__ = "0.1.0"
 #: each public name and the module it lives in
 _EXPORTS = {
     "SceneError": "errors",
-    **dict.fromkeys(("Body", "Box", "Load", "Material", "Plane", "Run", "Scene"), "scene"),
+    **dict.fromkeys(("Body", "Box", "Group", "Load", "Material", "Plane", "Run", "Scene"), "scene"),
     **dict.fromkeys(("load_scene", "scene_from_dict", "scene_to_toml"), "config"),
     **dict.fromkeys(("Model", "Params", "State"), "model"),
     "build": "build",

@@ -22,7 +22,8 @@ from .errors import AccuracyWarning, PerformanceWarning, SceneError
 from .extremes import check_loads, check_scales, impact_limit
 from .model import Model
 from .neighbors import ContactList
-from .scene import Box, Plane, Scene
+from .motion import constant_table, pad_tables
+from .scene import Box, Plane, Scene, select_groups
 from .timestep import contact_kinds, contact_steps_needed, multibody_lambda, stable_dt
 
 
@@ -44,6 +45,9 @@ class Features:
     history: bool = False
     rotations: bool = False
     rolling: bool = False
+    constraints: bool = False     # groups held or driven in the leapfrog (scene.Group)
+    group_loads: bool = False     # groups with a force
+    wall_tables: bool = False     # a boundary moves by a motion table (jaxdem.motion)
 
     @property
     def granular_terms(self) -> bool:
@@ -152,6 +156,7 @@ def build(scene: Scene, native: bool | None = None, extra_terms=()) -> Model:
     a.update(bonds(scene, a))
     a["params"] = parameters(scene, mt)
     a["load_body"] = np.array([[b.name for b in scene.bodies].index(ld.body) for ld in scene.loads], int)
+    a.update(groups(scene, a))
     feats = features(scene, a, mt)
     info, dt = time_step(scene, a, mt, feats)
     a["params"]["dt"] = np.float64(dt)
@@ -177,6 +182,30 @@ def particles(scene: Scene) -> dict:
         parts["velocity"].append(np.tile(np.asarray(body.velocity, np.float64), (k, 1)))
         parts["angular_velocity"].append(np.tile(np.asarray(body.angular_velocity, np.float64), (k, 1)))
     return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def groups(scene: Scene, a: dict) -> dict:
+    """The groups' arrays (:class:`jaxdem.scene.Group`): ``group_share`` [G, N] (1 / its
+    count on each member: a group's force shared equally), ``constraint_group`` [N] (the
+    constrained group of each particle, numbered among the constrained groups; their
+    count where none), ``constraint_mask`` [N, 3] (the components held) and
+    ``group_names`` (the constrained groups', whose reactions are recorded)."""
+    n, G = len(a["radius"]), scene.groups
+    share = np.zeros((len(G), n))
+    cgroup = np.full(n, sum(g.constrained for g in G), np.int32)
+    mask = np.zeros((n, 3), bool)
+    names = []
+    if G:
+        mats = scene.material_map()
+        sel = select_groups(scene, [b.particles(mats[b.material]) for b in scene.bodies])
+        for k, (g, idx) in enumerate(zip(G, sel)):
+            share[k, idx] = 1.0 / len(idx)
+            if g.constrained:
+                cgroup[idx] = len(names)
+                mask[idx] = g.held()[None, :]
+                names.append(g.name)
+    return {"group_share": share, "constraint_group": cgroup, "constraint_mask": mask,
+            "group_names": tuple(names), "group_members": [np.flatnonzero(r) for r in share]}
 
 
 def bonds(scene: Scene, a: dict) -> dict:
@@ -209,7 +238,31 @@ def parameters(scene: Scene, mt: dict) -> dict:
         global_damping=np.float64(run.global_damping),
         load_force=_stack([np.asarray(ld.force, float) for ld in scene.loads], (0, 3)),
         dt=np.float64(0.0),
+        **motion_tables(scene),
     )
+
+
+def motion_tables(scene: Scene) -> dict:
+    """The padded motion tables (:func:`jaxdem.motion.pad_tables`) of the boundaries
+    (``wall_time`` [B, K], ``wall_table`` [B, K, 3]; a constant velocity between
+    ``motion_start`` and ``motion_end`` as a table too; empty where no boundary has a
+    table), of the constrained groups (``group_time``, ``group_velocity``: a clamp's
+    velocity 0, a free component's 0 under a mask) and the groups' forces
+    ``group_force`` [G, 3] (0 where none)."""
+    B = scene.boundaries
+    if any(b.motion is not None for b in B):
+        wt, wv = pad_tables([b.motion if b.motion is not None else
+                             constant_table(b.velocity, b.motion_start, b.motion_end) for b in B])
+    else:
+        wt, wv = np.zeros((len(B), 0)), np.zeros((len(B), 0, 3))
+    C = [g for g in scene.groups if g.constrained]
+    if C:
+        gt, gv = pad_tables([g.table() for g in C])
+        gv = np.nan_to_num(gv, nan=0.0)
+    else:
+        gt, gv = np.zeros((0, 0)), np.zeros((0, 0, 3))
+    gf = _stack([np.zeros(3) if g.force is None else np.asarray(g.force, float) for g in scene.groups], (0, 3))
+    return dict(wall_time=wt, wall_table=wv, group_time=gt, group_velocity=gv, group_force=gf)
 
 
 def features(scene: Scene, a: dict, mt: dict) -> Features:
@@ -233,7 +286,19 @@ def features(scene: Scene, a: dict, mt: dict) -> Features:
                                                       or any(b.friction > 0 for b in B)),
         rotations=bool(run.rotations),
         rolling=bool(run.rotations) and bool(np.any(mt["rolling_friction"] > 0)),
+        constraints=any(g.constrained for g in scene.groups),
+        group_loads=any(g.force is not None for g in scene.groups),
+        wall_tables=any(b.motion is not None for b in B),
     )
+
+
+def fastest_velocity(b) -> np.ndarray:
+    """A boundary's fastest velocity [m/s]: its ``velocity``, or its motion table's
+    fastest row (the table is linear between rows: its speed peaks at a row)."""
+    if b.motion is None:
+        return np.asarray(b.velocity, float)
+    v = np.asarray(b.motion, float)[:, 1:]
+    return v[int(np.argmax(np.linalg.norm(v, axis=1)))]
 
 
 def time_step(scene: Scene, a: dict, mt: dict, feats: Features) -> tuple[dict, float]:
@@ -264,7 +329,7 @@ def time_step(scene: Scene, a: dict, mt: dict, feats: Features) -> tuple[dict, f
     # working precision (jaxdem/extremes.py)
     check_scales(scene, a["radius"], mass, a["body"], mt, run.precision)
     imp = impact_limit(mass, a["radius"], a["material"], a["velocity"], mt,
-                       [{"young": b.young, "velocity": np.asarray(b.velocity, float)} for b in B],
+                       [{"young": b.young, "velocity": fastest_velocity(b)} for b in B],
                        mt["penetration_fraction"])
     info["impact"], info["impact_energy_ratio"] = imp["dt"], imp["energy_ratio"]
     if imp["energy_ratio"] >= 1.0 and not run.force_dt:
@@ -277,7 +342,8 @@ def time_step(scene: Scene, a: dict, mt: dict, feats: Features) -> tuple[dict, f
     # a constant force the barrier cannot hold (loads and gravity), as impacts above
     walls_e = [{"young": b.young} for b in B]
     ld = check_loads(scene, mass, a["radius"], a["material"], a["body"], a["load_body"],
-                     a["params"]["load_force"], run.gravity, mt, walls_e, mt["penetration_fraction"])
+                     a["params"]["load_force"], run.gravity, mt, walls_e, mt["penetration_fraction"],
+                     a["group_share"], a["params"]["group_force"])
     info["load_ratio"] = ld["ratio"]
     if imp["dt"] < info["limit"]:
         info["limit"], info["limited_by"] = imp["dt"], "impact"

@@ -8,6 +8,7 @@ Layout of a scene file (all SI)::
     [[bodies]]                 # jaxdem.scene.Body fields
     [[boundaries]]             # type = "plane" | "box", then Plane / Box fields
     [[loads]]                  # jaxdem.scene.Load fields
+    [[groups]]                 # jaxdem.scene.Group fields (constraints, loads on particles)
 
 ``run.dt = "auto"`` (or no dt) asks for dt_safety x the estimated stability limit.
 """
@@ -22,9 +23,9 @@ import numpy as np
 import tomli_w
 
 from .errors import SceneError
-from .scene import Body, Box, Load, Material, Plane, Run, Scene
+from .scene import Body, Box, Group, Load, Material, Plane, Run, Scene
 
-_TOP = ("name", "run", "materials", "bodies", "boundaries", "loads")
+_TOP = ("name", "run", "materials", "bodies", "boundaries", "loads", "groups")
 _BOUNDARY = {"plane": Plane, "box": Box}
 
 
@@ -84,11 +85,12 @@ def scene_from_dict(d: dict) -> Scene:
             raise SceneError(f"{path}.type", kind, "'plane' or 'box'")
         boundaries.append(_BOUNDARY[kind](**_make(_BOUNDARY[kind], t, path)))
     loads = [Load(**_make(Load, t, f"loads[{k}]")) for k, t in enumerate(_list(d, "loads"))]
+    groups = [Group(**_make(Group, t, f"groups[{k}]")) for k, t in enumerate(_list(d, "groups"))]
     name = d.get("name", "scene")
     if not isinstance(name, str):
         raise SceneError("name", name, "a string")
     scene = Scene(materials=materials, bodies=bodies, boundaries=boundaries, loads=loads,
-                  run=run, name=name)
+                  run=run, name=name, groups=groups)
     scene.validate()
     return scene
 
@@ -216,6 +218,8 @@ def scene_to_dict(scene: Scene) -> dict:
         d["boundaries"] = [{"type": b.kind, **clean(b)} for b in scene.boundaries]
     if scene.loads:
         d["loads"] = [clean(ld) for ld in scene.loads]
+    if scene.groups:
+        d["groups"] = [clean(g) for g in scene.groups]
     return d
 
 

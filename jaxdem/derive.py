@@ -29,7 +29,10 @@ class Topology:
     """The scene's arrays that the step reads and never changes: material index, radius
     [m] and volume [m^3] of every particle; with loads the body of each particle and of
     each load; with bonds the bond pairs (n_b, 2), their material pair m_i M + m_j, their
-    host-side rest lengths and the initial positions they were found at."""
+    host-side rest lengths and the initial positions they were found at; with group
+    loads each group's share of its force on every particle [G, N]; with constraints
+    each particle's constrained group (their count: none) and the components it holds
+    (:func:`jaxdem.build.groups`)."""
 
     material: Any
     radius: Any
@@ -40,6 +43,9 @@ class Topology:
     bond_type: Any = None
     r_e: Any = None
     position: Any = None
+    group_share: Any = None
+    constraint_group: Any = None
+    constraint_mask: Any = None
 
 
 @pytree_dataclass
@@ -97,7 +103,9 @@ class Derived:
     """Per-particle quantities (mass, 1/m, radius, material index, volume), the pair
     coefficient tables, the load share f_load and the whole external force f_ext
     (loads and gravity, Eq. 10's F_e) [N]; with rotations 1/I; with bonds their
-    constants; with the multibody term its constants (:func:`jaxdem.multibody.setup`)."""
+    constants; with the multibody term its constants (:func:`jaxdem.multibody.setup`);
+    with constraints each particle's constrained group and held components
+    (:class:`Topology`)."""
 
     mass: Any
     inv_mass: Any
@@ -110,6 +118,8 @@ class Derived:
     inv_inertia: Any = None
     bond: BondData | None = None
     multibody: MB.Constants | None = None
+    constraint_group: Any = None
+    constraint_mask: Any = None
 
 
 def pair_coefficients(params, features) -> PairCoefficients:
@@ -123,14 +133,16 @@ def pair_coefficients(params, features) -> PairCoefficients:
 
 
 def external_force(params, topo: Topology, features, mass, n, dtype):
-    """(f_load, f_ext): each load spread over its body in proportion to mass, and
-    f_ext = f_load + m g."""
+    """(f_load, f_ext): each load spread over its body in proportion to mass, each
+    group's force shared equally among its particles, and f_ext = f_load + m g."""
     f_load = jnp.zeros((n, 3), dtype)
     if features.loads:
         member = topo.body[None, :] == topo.load_body[:, None]  # [L, N]
         share = jnp.where(member, mass[None, :], 0.0)
         share = share / jnp.sum(share, axis=1, keepdims=True)
         f_load = jnp.einsum("ln,lk->nk", share, params.load_force)
+    if features.group_loads:
+        f_load = f_load + jnp.einsum("gn,gk->nk", topo.group_share, params.group_force)
     f_ext = f_load + mass[:, None] * params.gravity if features.gravity else f_load
     return f_load, f_ext
 
@@ -168,7 +180,8 @@ def derive(params, topo: Topology, features, n: int, n_materials: int, dtype, na
     pair = pair_coefficients(params, features)
     f_load, f_ext = external_force(params, topo, features, mass, n, dtype)
     d = Derived(mass=mass, inv_mass=1.0 / mass, radius=R, material=mat, volume=vol, pair=pair,
-                f_load=f_load, f_ext=f_ext)
+                f_load=f_load, f_ext=f_ext, constraint_group=topo.constraint_group,
+                constraint_mask=topo.constraint_mask)
     if features.rotations:   # a solid sphere of the particle's mass: I = 2/5 m R^2
         d = dataclasses.replace(d, inv_inertia=1.0 / (0.4 * mass * R * R))
     if features.bonds:

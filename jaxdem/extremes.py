@@ -75,11 +75,12 @@ def load_limit(R, alpha, ae) -> float:
 
 
 def check_loads(scene, mass, radius, material, body, load_body, load_force, gravity,
-                mat_table, walls, alpha) -> dict:
-    """Refuse (:class:`SceneError` on ``loads[k].force``) a load whose share on a
-    particle, with the particle's weight, exceeds :func:`load_limit` against a particle
-    of its own material and against every boundary. Returns {"ratio": the largest
-    share / limit, "load": its load's index or None}."""
+                mat_table, walls, alpha, group_share=None, group_force=None) -> dict:
+    """Refuse (:class:`SceneError` on ``loads[k].force`` or ``groups[k].force``) a load
+    whose share on a particle, with the particle's weight, exceeds :func:`load_limit`
+    against a particle of its own material and against every boundary. ``group_share``
+    [G, N], ``group_force`` [G, 3]: the groups' loads, shared equally. Returns
+    {"ratio": the largest share / limit, "load": its load's index or None}."""
     m = np.asarray(mass, np.float64)
     R = np.asarray(radius, np.float64)
     mat = np.asarray(material)
@@ -89,6 +90,9 @@ def check_loads(scene, mass, radius, material, body, load_body, load_force, grav
     for k, b in enumerate(np.asarray(load_body, int)):
         member = body == b
         f[member] += lf[k][None, :] * (m[member] / m[member].sum())[:, None]
+    gs = None if group_share is None else np.asarray(group_share, np.float64).reshape(-1, len(m))
+    if gs is not None and len(gs):
+        f += gs.T @ np.asarray(group_force, np.float64).reshape(-1, 3)
     f += m[:, None] * np.asarray(gravity, np.float64)[None, :]
     share = np.linalg.norm(f, axis=1)
     out = {"ratio": 0.0, "load": None}
@@ -115,6 +119,10 @@ def check_loads(scene, mass, radius, material, body, load_body, load_force, grav
         b = int(body[i])
         where = (f"loads[{out['load']}].force", list(scene.loads[out["load"]].force)) \
             if out["load"] is not None else ("run.gravity", list(scene.run.gravity))
+        gf = np.zeros((0, 3)) if gs is None else np.asarray(group_force, np.float64).reshape(-1, 3)
+        on = [k for k in range(len(gf)) if gs[k, i] > 0 and np.any(gf[k] != 0)]
+        if on:   # a group's load on this particle (concentrated: the likelier cause)
+            where = (f"groups[{on[0]}].force", list(scene.groups[on[0]].force))
         raise SceneError(where[0], where[1],
                          f"a force the no-penetration barrier can hold: particle {i} (of body "
                          f"{scene.bodies[b].name!r}, radius {R[i]:.4g} m, mass {m[i]:.4g} kg) carries "

@@ -81,6 +81,16 @@ def _box_distance(x, center, half):
     return np.where(np.any(q > 0, axis=-1), out, np.max(q, axis=-1))
 
 
+def _table_shift(table, t) -> np.ndarray:
+    """The displacement [len(t), 3] of a motion table at times ``t`` (the step's law,
+    :func:`jaxdem.motion.table_motion`, evaluated on the host)."""
+    import jax
+    from .motion import pad_tables, table_motion
+    times, vel = pad_tables([table])
+    f = jax.vmap(lambda s: table_motion(times[0], vel[0], s)[1])
+    return np.asarray(f(np.asarray(t, np.float64)), np.float64)
+
+
 def _vec(a) -> str:
     return "[" + ", ".join(f"{c:.4g}" for c in a) + "]"
 
@@ -162,17 +172,35 @@ class HealthMonitor:
             if b.kind == "plane":
                 w["shape"] = w["shape"] / np.linalg.norm(w["shape"])
             walls.append(w)
-            t0, t1 = w["motion"]
-            travel = w["velocity"] * max(0.0, min(t_end, t1) - t0)
-            wall_speed = max(wall_speed, float(np.linalg.norm(w["velocity"])))
+            if getattr(b, "motion", None) is not None:   # a motion table (jaxdem.motion)
+                tab = np.asarray(b.motion, np.float64).reshape(-1, 4)
+                w["table"] = tab
+                knots = np.concatenate([[0.0, t_end], tab[:, 0]])
+                travels = list(_table_shift(tab, np.clip(knots, 0.0, t_end)))
+                wall_speed = max(wall_speed, float(np.linalg.norm(tab[:, 1:], axis=1).max()))
+            else:
+                t0, t1 = w["motion"]
+                travels = [w["velocity"] * max(0.0, min(t_end, t1) - t0)]
+                wall_speed = max(wall_speed, float(np.linalg.norm(w["velocity"])))
             if b.kind == "box":
-                for c in (w["origin"], w["origin"] + travel):
+                for c in [w["origin"]] + [w["origin"] + d for d in travels]:
                     lo, hi = np.minimum(lo, c - w["shape"]), np.maximum(hi, c + w["shape"])
+        for g in getattr(scene, "groups", []):   # driven groups move as fast as their tables
+            if g.constrained:
+                v = np.nan_to_num(g.table()[:, 1:], nan=0.0)
+                wall_speed = max(wall_speed, float(np.linalg.norm(v, axis=1).max()))
         body = np.asarray(a["body"])
         acc = float(np.linalg.norm(p["gravity"]))
         for k, bi in enumerate(np.asarray(a.get("load_body", np.zeros(0, int)), int)):
             M = float(mass[body == bi].sum())
             acc += float(np.linalg.norm(p["load_force"][k])) / M   # summed: conservative
+        loaded = [g for g in getattr(scene, "groups", []) if g.force is not None]
+        if loaded:   # a group's force on its particles (their smallest mass: conservative)
+            from .build import groups as group_arrays
+            members = group_arrays(scene, {"radius": R})["group_members"]
+            for g, idx in zip(scene.groups, members):
+                if g.force is not None:
+                    acc += float(np.linalg.norm(g.force)) / (len(idx) * float(mass[idx].min()))
         v0 = float(np.linalg.norm(np.asarray(a["velocity"], np.float64), axis=1).max()) if len(R) else 0.0
         reach = (v0 + wall_speed) * t_end + 0.5 * acc * t_end ** 2
         margin = float(np.max(hi - lo)) + 2.0 * reach
@@ -238,8 +266,11 @@ class HealthMonitor:
         best = None   # (frame, wall, particle, h)
         worst = -math.inf
         for w in self.walls:
-            t0, t1 = w["motion"]
-            shift = w["velocity"][None, :] * (np.clip(t, t0, t1) - t0)[:, None]
+            if "table" in w:
+                shift = _table_shift(w["table"], t)
+            else:
+                t0, t1 = w["motion"]
+                shift = w["velocity"][None, :] * (np.clip(t, t0, t1) - t0)[:, None]
             rel = x - (w["origin"][None, :] + shift)[:, None, :]
             h = rel @ w["shape"] if w["kind"] == "plane" else _box_distance(rel, 0.0, w["shape"])
             depth = 1.0 - h / h0[None, :]   # 0 at the barrier's minimum distance, 1 at the wall

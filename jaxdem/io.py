@@ -6,6 +6,7 @@ Layout: root attributes ``jaxdem_version``, ``format_version``, ``scene`` (TOML)
 ``/frames/{time,position,velocity,displacement,stress,broken_bonds,bond_intact}``
 (stress: the per-particle virial stress of Eq. 9 [Pa], (frames, N, 3, 3)), ``/boundaries/<name>/{time,force}``
 (the reaction the boundary takes, averaged over each reaction interval),
+``/groups/<name>/{time,force}`` (the support reaction of each constrained group, alike),
 ``/energy/{time,kinetic,kinetic_leapfrog,elastic,gravity,dissipated,boundary_work,
 external_work,fracture}``; ``total_energy`` below gives their balance.
 Frame datasets grow along their first axis and the file is flushed after every
@@ -45,6 +46,12 @@ def total_energy(e: dict):
     dissipated + fracture - boundary work - external work [J]."""
     return (e["kinetic_leapfrog"] + e["elastic"] + e["gravity"] + e["dissipated"] + e["fracture"]
             - e["boundary_work"] - e["external_work"])
+
+
+def reaction_paths(boundary_names, group_names=()) -> list[str]:
+    """Where each column of the recorded reactions goes: ``boundaries/<name>`` for each
+    boundary, then ``groups/<name>`` for each constrained group (its support reaction)."""
+    return [f"boundaries/{n}" for n in boundary_names] + [f"groups/{n}" for n in group_names]
 
 
 def lock_path(out) -> Path:
@@ -105,7 +112,7 @@ def holding(out):
 class ResultWriter:
     """Append-only writer of one run's HDF5 file."""
 
-    def __init__(self, path, *, attrs: dict, particles: dict, bonds: dict, boundary_names):
+    def __init__(self, path, *, attrs: dict, particles: dict, bonds: dict, boundary_names, group_names=()):
         self.path = Path(path)
         self.f = h5py.File(self.path, "w")
         for k, v in attrs.items():
@@ -119,11 +126,14 @@ class ResultWriter:
         for k, v in bonds.items():
             g.create_dataset(k, data=v)
         self.boundary_names = list(boundary_names)
+        self.reaction_paths = reaction_paths(boundary_names, group_names)
         self.f.create_group("frames")
         self.f.create_group("energy")
         self.f.create_group("boundaries")
-        for name in self.boundary_names:
-            self.f["boundaries"].create_group(name)
+        if group_names:
+            self.f.create_group("groups")
+        for path in self.reaction_paths:
+            self.f.create_group(path)
         self.f.flush()
 
     def _append(self, group, name, data):
@@ -140,8 +150,9 @@ class ResultWriter:
             ds[n:] = data
 
     def append(self, frames: dict, reaction_time, reactions):
-        """Append frames (dict of arrays with a leading frame axis) and boundary
-        reaction samples ([k, B, 3]) and flush to disk."""
+        """Append frames (dict of arrays with a leading frame axis) and reaction
+        samples ([k, B + Gc, 3]: the boundaries', then the constrained groups') and
+        flush to disk."""
         start = self.f["frames/time"].shape[0] if "time" in self.f["frames"] else 0
         for k in FRAME_KEYS:
             if k in frames:
@@ -150,9 +161,9 @@ class ResultWriter:
         self._append("energy", "time", frames["time"])
         for k in ENERGY_KEYS:
             self._append("energy", k, frames[k])
-        for b, name in enumerate(self.boundary_names):
-            self._append(f"boundaries/{name}", "time", reaction_time)
-            self._append(f"boundaries/{name}", "force", reactions[:, b, :])
+        for b, path in enumerate(self.reaction_paths):
+            self._append(path, "time", reaction_time)
+            self._append(path, "force", reactions[:, b, :])
         if stop > start:
             add_frame_views(self.f, start, stop)
         self.f.flush()
@@ -160,19 +171,20 @@ class ResultWriter:
             write_xdmf(self.f, self.path)
 
     @classmethod
-    def reopen(cls, path, n_frames: int, n_reactions: int, boundary_names) -> "ResultWriter":
+    def reopen(cls, path, n_frames: int, n_reactions: int, boundary_names, group_names=()) -> "ResultWriter":
         """Open an interrupted result to append to, cut back to ``n_frames`` frames and
         ``n_reactions`` reaction samples (what its checkpoint had written)."""
         self = cls.__new__(cls)
         self.path = Path(path)
         self.f = h5py.File(self.path, "r+")
         self.boundary_names = list(boundary_names)
+        self.reaction_paths = reaction_paths(boundary_names, group_names)
         for group, count in (("frames", n_frames), ("energy", n_frames)):
             for name in list(self.f[group]):
                 if self.f[group][name].shape[0] > count:
                     self.f[group][name].resize(count, axis=0)
-        for name in self.boundary_names:
-            g = self.f[f"boundaries/{name}"]
+        for path in self.reaction_paths:
+            g = self.f[path]
             for k in list(g):
                 if g[k].shape[0] > n_reactions:
                     g[k].resize(n_reactions, axis=0)

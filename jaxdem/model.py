@@ -29,15 +29,19 @@ from .coefficients import MATERIAL_PARAMS
 from .contacts import relative_position
 from .derive import Derived, Topology, derive, pytree_dataclass
 from .errors import SceneError
+from .motion import tables_motion
 
 #: per-boundary parameters [B] (wall_velocity, wall_origin, wall_shape: [B, 3];
 #: wall_motion: [B, 2]) and the global ones
 BOUNDARY_PARAMS = ("wall_young", "wall_friction", "wall_damping", "wall_viscosity", "wall_velocity",
-                   "wall_origin", "wall_shape", "wall_motion")
+                   "wall_origin", "wall_shape", "wall_motion", "wall_time", "wall_table")
+#: per group: the force [G, 3]; per constrained group its motion table [Gc, K], [Gc, K, 3]
+GROUP_PARAMS = ("group_force", "group_time", "group_velocity")
 GLOBAL_PARAMS = ("gravity", "global_damping", "load_force", "dt")
 
 Params = jax.tree_util.register_dataclass(dataclasses.make_dataclass(
-    "Params", [(p.name, Any) for p in MATERIAL_PARAMS] + [(k, Any) for k in BOUNDARY_PARAMS + GLOBAL_PARAMS],
+    "Params", [(p.name, Any) for p in MATERIAL_PARAMS]
+    + [(k, Any) for k in BOUNDARY_PARAMS + GROUP_PARAMS + GLOBAL_PARAMS],
     namespace={"__module__": __name__}))
 Params.__doc__ = """Every continuous parameter of a run, as arrays: gradients and vmap reach them.
 
@@ -46,7 +50,11 @@ the :class:`jaxdem.scene.Material` attributes they come from (e_prime is E').
 Per boundary [B]: wall_young, wall_friction, wall_damping and wall_viscosity (negative:
 the particle material's value), wall_velocity [B, 3], wall_origin [B, 3] (plane point
 or box centre at t = 0), wall_shape [B, 3] (plane normal or box half size), wall_motion
-[B, 2] (start and end time of the motion). Global: gravity [3], global_damping,
+[B, 2] (start and end time of the motion), and where a boundary has a motion table
+every boundary's motion as a table (wall_time [B, K], wall_table [B, K, 3],
+:mod:`jaxdem.motion`; [B, 0] otherwise). Per group (:class:`jaxdem.scene.Group`):
+group_force [G, 3]; per constrained group its motion table group_time [Gc, K] and
+group_velocity [Gc, K, 3]. Global: gravity [3], global_damping,
 load_force [L, 3], and dt, the time step: the one source of the step's dt, of the step
 count of a run and of its times."""
 
@@ -110,11 +118,15 @@ class StepOutput(NamedTuple):
     intact: Any
     fracture: Any
     left_rates: tuple
+    group_reaction: Any = None
 
     @property
     def reaction(self):
-        """Boundary reactions (B, 3) [N] at x_n."""
-        return self.totals.reaction
+        """Boundary reactions (B, 3) [N] at x_n, followed by the constrained groups'
+        support reactions (Gc, 3) where the scene has them (:attr:`Model.reaction_names`)."""
+        if self.group_reaction is None:
+            return self.totals.reaction
+        return jnp.concatenate([self.totals.reaction, self.group_reaction])
 
 
 class Slots(NamedTuple):
@@ -153,12 +165,20 @@ class Model:
         self.n_bonds = len(arrays["pairs"])
         self.boundary_kinds = tuple(b.kind for b in scene.boundaries)
         self.boundary_names = tuple(b.name for b in scene.boundaries)
+        #: the constrained groups, whose support reactions follow the boundaries'
+        self.group_names = tuple(arrays.get("group_names", ()))
         self.precision = scene.run.precision
         # one material and one particle size: the contact law's coefficients are
         # scalars (the material's index), else None (static, decides what compiles)
         mat, rad, vol = arrays["material"], arrays["radius"], arrays["volume"]
         same = self.n > 0 and np.all(mat == mat[0]) and np.all(rad == rad[0]) and np.all(vol == vol[0])
         self.uniform = int(mat[0]) if same else None
+
+    @property
+    def reaction_names(self) -> tuple:
+        """The columns of the reactions a chunk records: the boundaries, then the
+        constrained groups."""
+        return self.boundary_names + self.group_names
 
     # ---------------------------------------------------------------- set-up
     @property
@@ -222,6 +242,11 @@ class Model:
                      volume=jnp.asarray(a["volume"], dt_))
         if self.features.loads:
             t = dataclasses.replace(t, body=jnp.asarray(a["body"]), load_body=jnp.asarray(a["load_body"]))
+        if self.features.group_loads:
+            t = dataclasses.replace(t, group_share=jnp.asarray(a["group_share"], dt_))
+        if self.features.constraints:
+            t = dataclasses.replace(t, constraint_group=jnp.asarray(a["constraint_group"]),
+                                    constraint_mask=jnp.asarray(a["constraint_mask"]))
         if self.features.bonds:
             t = dataclasses.replace(t, pairs=jnp.asarray(a["pairs"]), r_e=jnp.asarray(a["r_e"], dt_),
                                     position=jnp.asarray(a["position"], dt_),
@@ -287,8 +312,9 @@ class Model:
 
     def wall_kinematics(self, params: Params, b: int, t):
         """Velocity and reference point of boundary b at time t: it moves with
-        wall_velocity while wall_motion[0] <= t < wall_motion[1]."""
-        vel, shift = T.wall_motion(params, b, t)
+        wall_velocity while wall_motion[0] <= t < wall_motion[1], or by its motion
+        table (:mod:`jaxdem.motion`)."""
+        vel, shift = T.wall_motion(params, b, t, self.features.wall_tables)
         return vel, params.wall_origin[b] + shift
 
     def slot_bonds(self, idx, pairs=None):
@@ -336,16 +362,21 @@ class Model:
         if ft.multibody:
             fr = fr + fracture.released_multibody(self, params, d, st, intact, tot)
         v_half = st.v + dt * F * d.inv_mass[:, None]
+        u_new = st.u + dt * v_half
+        held_force = group_reaction = None
+        if ft.constraints:
+            v_half, u_new, held_force, group_reaction = self._constrain(params, d, st, F, v_half, u_new)
         w_half = w_mid = None
         if ft.rotations:   # Eq. 11 for the spins: w_{n+1/2} = w_{n-1/2} + dt T_n / I
             w_half = st.omega + dt * tot.torque * d.inv_inertia[:, None]
             w_mid = 0.5 * (st.omega + w_half)
-        full = self._work_rates(d, tot, 0.5 * (st.v + v_half), w_mid)
+        full = self._work_rates(d, tot, 0.5 * (st.v + v_half), w_mid, held_force)
         out = StepOutput(totals=tot, v_half=v_half, w_half=w_half, intact=intact, fracture=fr,
-                         left_rates=self._work_rates(d, tot, st.v, st.omega))
+                         left_rates=self._work_rates(d, tot, st.v, st.omega, held_force),
+                         group_reaction=group_reaction)
         slots = slots._replace(**{k: getattr(tot.springs, k) for k in ("contact_tangential", "contact_rolling")
                                   if getattr(slots, k) is not None})
-        new = State(x0=st.x0, u=st.u + dt * v_half, v=v_half, t=(st.step + 1) * dt,
+        new = State(x0=st.x0, u=u_new, v=v_half, t=(st.step + 1) * dt,
                     step=st.step + 1, intact=intact,
                     dissipated=st.dissipated + dt * full[0],
                     boundary_work=st.boundary_work + dt * full[1],
@@ -353,6 +384,31 @@ class Model:
                     omega=w_half, wall_tangential=tot.springs.wall_tangential,
                     wall_rolling=tot.springs.wall_rolling, topology=st.topology, **slots._asdict())
         return new, out
+
+    def prescribed(self, params: Params, d: Derived, t):
+        """The constrained groups' prescribed displacement D(t) = int_0^t v on every
+        particle (N, 3) [m] (zero off the groups; :mod:`jaxdem.motion`)."""
+        _, D = tables_motion(params.group_time, params.group_velocity, t)
+        D = jnp.concatenate([D, jnp.zeros((1, 3), D.dtype)])
+        return D[d.constraint_group]
+
+    def _constrain(self, params: Params, d: Derived, st: State, F, v_half, u_new):
+        """The constraints of the groups in the leapfrog (Eq. 11): a held component gets
+        u_{n+1} = D(t_{n+1}) exactly and v_{n+1/2} = (D(t_{n+1}) - D(t_n)) / dt, the
+        prescribed motion (a clamp: D = 0, the particle stays exactly put). Returns
+        (v_{n+1/2}, u_{n+1}, the constraint's force on the particles m (v_{n+1/2} -
+        v_{n-1/2}) / dt - F_n on the held components (N, 3), the support reaction of each
+        constrained group: minus its sum (Gc, 3), the force the particles put on the
+        support, as a boundary's reaction)."""
+        dt, held = params.dt, d.constraint_mask
+        t0 = st.step.astype(v_half.dtype) * dt
+        D0, D1 = self.prescribed(params, d, t0), self.prescribed(params, d, t0 + dt)
+        v_half = jnp.where(held, (D1 - D0) / dt, v_half)
+        u_new = jnp.where(held, D1, u_new)
+        force = jnp.where(held, d.mass[:, None] * (v_half - st.v) / dt - F, 0.0)
+        Gc = len(self.group_names)
+        reaction = -jax.ops.segment_sum(force, d.constraint_group, num_segments=Gc + 1)[:Gc]
+        return v_half, u_new, force, reaction
 
     def _carry_slots(self, old_idx, new_idx, slots: Slots, pairs=None) -> Slots:
         """The per-slot arrays for the list ``new_idx``: a pair kept from ``old_idx``
@@ -373,15 +429,21 @@ class Model:
             slots = _carry_jit(self, st.nbrs.idx, nbrs.idx, slots, pairs)
         return dataclasses.replace(st, nbrs=nbrs, **{k: v for k, v in slots._asdict().items() if v is not None})
 
-    def _work_rates(self, d: Derived, tot: T.Totals, v, w=None):
+    def _work_rates(self, d: Derived, tot: T.Totals, v, w=None, held_force=None):
         """(dissipation, boundary, external) power with particle velocities ``v`` (and
         angular velocities ``w``: every torque is booked as dissipative, the springs'
-        stored part is moved to the elastic energy by :meth:`observe`)."""
+        stored part is moved to the elastic energy by :meth:`observe`). The boundary
+        power includes the constraints' (``held_force``, :meth:`_constrain`): a driven
+        group does work as a moving boundary does, a clamp none."""
         diss = tot.boundary_dissipation - jnp.sum(tot.dissipative * v)
         if w is not None:
             diss = diss - jnp.sum(tot.torque * w)
-        ext = jnp.sum(d.f_load * v) if self.features.loads else jnp.zeros((), v.dtype)
-        return diss, tot.boundary_power, ext
+        loaded = self.features.loads or self.features.group_loads
+        ext = jnp.sum(d.f_load * v) if loaded else jnp.zeros((), v.dtype)
+        power = tot.boundary_power
+        if held_force is not None:
+            power = power + jnp.sum(held_force * v)
+        return diss, power, ext
 
     def observe(self, params: Params, d: Derived, st: State) -> dict:
         """Frame data at step n: x_n, v_n = (v_{n-1/2} + v_{n+1/2}) / 2, the displacement
@@ -528,6 +590,9 @@ def _start(model: Model, params: Params, st: State) -> State:
     _, out = model.step(params, d, st)
     # step() gave v_{+1/2} from v_0 passed as v_{-1/2}: dt F_0 / m = v_half - v_0
     st = dataclasses.replace(st, v=st.v - 0.5 * (out.v_half - st.v))
+    if model.features.constraints:   # held components: v_{-1/2} = (D(0) - D(-dt)) / dt
+        D = model.prescribed(params, d, -params.dt)
+        st = dataclasses.replace(st, v=jnp.where(d.constraint_mask, -D / params.dt, st.v))
     if model.features.rotations:   # w_{-1/2} = w_0 - dt/2 T_0 / I likewise
         st = dataclasses.replace(st, omega=st.omega - 0.5 * (out.w_half - st.omega))
     # work accumulators start at -dt/2 F_0 . v_{-1/2}, so that they read 0 at step 0

@@ -61,7 +61,8 @@ def _open(path, tries: int = 10) -> h5py.File:
 
 def load(path) -> dict:
     """The whole result as NumPy arrays: attrs, particles, bonds, frames, energy,
-    boundaries (name -> {time, force}). A file a run is writing (it holds the file's
+    boundaries (name -> {time, force}), groups (the constrained groups' support
+    reactions, alike). A file a run is writing (it holds the file's
     lock, :func:`jaxdem.io.lock_holder`) is read as of its last checkpoint, a
     consistent snapshot: the frames and reactions written before it (``live`` True)."""
     live = lock_holder(path) is not None
@@ -76,6 +77,8 @@ def load(path) -> dict:
             out[g] = {k: f[g][k][:nf] for k in f[g]} if g in f else {}
         out["boundaries"] = {name: {k: f["boundaries"][name][k][:nr] for k in f["boundaries"][name]}
                              for name in f["boundaries"]}
+        out["groups"] = {name: {k: f["groups"][name][k][:nr] for k in f["groups"][name]}
+                         for name in f.get("groups", {})}
         if "parameters" in f:   # a sweep file (jaxdem.sweep): the swept values [S] or [S, 3]
             g = f["parameters"]
             out["parameters"] = {str(n): g[str(n)][()] for n in g.attrs["names"]}
@@ -143,11 +146,12 @@ def summary(res: dict) -> str:
     if nb and "bond_intact" in fr and len(fr["bond_intact"]):
         broken = int(nb - fr["bond_intact"][-1].sum())
         lines.append(f"broken bonds: {broken} of {nb} ({100 * broken / nb:.1f} %)")
-    for name, b in res["boundaries"].items():
+    for kind, name, b in [("boundary", n, b) for n, b in res["boundaries"].items()] \
+            + [("group", n, b) for n, b in res.get("groups", {}).items()]:
         if len(b.get("force", [])):
             mag = np.linalg.norm(b["force"], axis=1)
             k = int(np.argmax(mag))
-            lines.append(f"boundary {name}: peak reaction {mag[k]:.4g} N at t = {b['time'][k]:.4g} s "
+            lines.append(f"{kind} {name}: peak reaction {mag[k]:.4g} N at t = {b['time'][k]:.4g} s "
                          f"(F = [{', '.join(f'{c:.4g}' for c in b['force'][k])}] N)")
     return "\n".join(lines)
 

@@ -26,7 +26,8 @@ from .cache import use_compilation_cache
 from .checks import check_memory
 from .config import scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
-from .io import ENERGY_KEYS, FRAME_KEYS, ResultWriter, holding, lock_holder, lock_path, read_checkpoint
+from .io import (ENERGY_KEYS, FRAME_KEYS, ResultWriter, holding, lock_holder, lock_path, reaction_paths,
+                 read_checkpoint)
 from .build import build
 from .health import HealthMonitor, describe as describe_violation
 from .model import Model, State
@@ -233,7 +234,8 @@ def _first_difference(a, b, path=""):
             if d:
                 return d
         return None
-    return None if a == b else (path, a, b)
+    nan = isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b)
+    return None if a == b or nan else (path, a, b)
 
 
 def _held_error(out, holder: dict) -> SceneError:
@@ -331,15 +333,15 @@ def _restore_state(model: Model, arrays: dict, meta: dict) -> State:
     return State(nbrs=nbrs, topology=model.topology(), **kw)
 
 
-def _read_frames(path: Path, n_frames: int, n_reac: int, boundary_names) -> tuple:
+def _read_frames(path: Path, n_frames: int, n_reac: int, paths) -> tuple:
     with h5py.File(path, "r") as f:
         frames = {k: f["frames"][k][:n_frames] for k in FRAME_KEYS if k in f["frames"]}
         frames.update({k: f["energy"][k][:n_frames] for k in ENERGY_KEYS if k in f["energy"]})
-        nb = len(boundary_names)
+        nb = len(paths)
         reac = np.zeros((n_reac, nb, 3), np.float64)
         reac_t = np.zeros(n_reac)
-        for b, name in enumerate(boundary_names):
-            g = f[f"boundaries/{name}"]
+        for b, name in enumerate(paths):
+            g = f[name]
             if "force" in g:
                 reac = reac.astype(g["force"].dtype)
                 reac[:, b] = g["force"][:n_reac]
@@ -420,16 +422,17 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
         state = _restore_state(model, ck["arrays"], meta)
         done, reallocs = int(meta["blocks_done"]), int(meta["reallocations"])
         n_fr, n_re = int(meta["n_frames"]), int(meta["n_reactions"])
-        old = _read_frames(out, n_fr, n_re, model.boundary_names)
+        old = _read_frames(out, n_fr, n_re, reaction_paths(model.boundary_names, model.group_names))
         frames_all, reac_all, reac_t_all = [old[0]], [old[1]], [old[2]]
         resumed_from = n_fr
-        writer = _open_writer(out, lambda: ResultWriter.reopen(out, n_fr, n_re, model.boundary_names))
+        writer = _open_writer(out, lambda: ResultWriter.reopen(out, n_fr, n_re, model.boundary_names,
+                                                                      model.group_names))
     else:
         if out is not None:
             writer = _open_writer(out, lambda: ResultWriter(
                 out, attrs=_attrs(model), particles=_particles(model, params),
                 bonds={"pairs": model.a["pairs"], "r_e": model.a["r_e"]},
-                boundary_names=model.boundary_names))
+                boundary_names=model.boundary_names, group_names=model.group_names))
         if capacity is None and model.features.contacts:
             capacity = max(model.n, int(model.contact_list.count_pairs(model.a["position"])
                                         * model.contact_list.capacity_multiplier))
@@ -548,7 +551,7 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                 v = health.check(last)
                 if v is not None and health.mode == "stop":
                     stop_health(v, None, None, None)
-                nb = len(model.boundary_names)
+                nb = len(model.reaction_names)
                 _store(writer, frames_all, reac_all, reac_t_all, last, np.zeros((0, nb, 3)), np.zeros(0))
                 thermo.log(last, health.energy_error)
             complete = True
@@ -570,9 +573,9 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                                       "are kept") from None
     keys = [k for k in frames_all[0] if all(k in f for f in frames_all)]
     frames = {k: np.concatenate([f[k] for f in frames_all]) for k in keys}
-    reac = np.concatenate(reac_all) if reac_all else np.zeros((0, len(model.boundary_names), 3))
+    reac = np.concatenate(reac_all) if reac_all else np.zeros((0, len(model.reaction_names), 3))
     reac_t = np.concatenate(reac_t_all) if reac_t_all else np.zeros(0)
-    reactions = {name: {"time": reac_t, "force": reac[:, b]} for b, name in enumerate(model.boundary_names)}
+    reactions = {name: {"time": reac_t, "force": reac[:, b]} for b, name in enumerate(model.reaction_names)}
     return Result(model=model, frames=frames, reactions=reactions, state=state,
                   path=out, n_steps=plan["n_steps"],
                   wall_time=time.perf_counter() - t0, first_chunk_time=first_chunk,
@@ -645,7 +648,8 @@ def _attrs(model: Model) -> dict:
             "dt_limited_by": info["limited_by"],
             "material_names": [m.name for m in model.scene.materials],
             "body_names": [b.name for b in model.scene.bodies],
-            "boundary_names": list(model.boundary_names) or [""]}
+            "boundary_names": list(model.boundary_names) or [""],
+            **({"group_names": list(model.group_names)} if model.group_names else {})}
 
 
 def _particles(model: Model, params) -> dict:

@@ -75,6 +75,34 @@ def _name(path, v):
     return v
 
 
+def motion_table(path, v, *, free=False):
+    """A motion table ``[[t, vx, vy, vz], ...]`` (:mod:`jaxdem.motion`) as an (K, 4)
+    float64 array: at least one row of 4 finite numbers, times strictly increasing.
+    ``free``: a velocity column may be NaN (None in Python), in every row alike (that
+    component is not prescribed)."""
+    a = _array(path, v, "a table [[t, vx, vy, vz], ...] of numbers [s, m/s]")
+    if a.ndim != 2 or a.shape[1] != 4 or a.shape[0] == 0:
+        raise SceneError(path, v, "a table [[t, vx, vy, vz], ...]: one or more rows of 4 numbers")
+    for i in range(a.shape[0]):
+        for k in range(4):
+            x = a[i, k]
+            if math.isinf(x) or (math.isnan(x) and not (free and k > 0)):
+                raise SceneError(f"{path}[{i}][{k}]", float(x), "a finite number"
+                                 + (" (or nan in every row: a free component)" if free and k else ""))
+    if free:
+        nan = np.isnan(a[:, 1:])
+        for k in range(3):
+            if nan[:, k].any() and not nan[:, k].all():
+                i = int(np.argmin(nan[:, k]) if nan[0, k] else np.argmax(nan[:, k]))
+                raise SceneError(f"{path}[{i}][{k + 1}]", float(a[i, k + 1]),
+                                 "nan in every row or in none (a component is free for the whole run)")
+    for i in range(1, a.shape[0]):
+        if not a[i, 0] > a[i - 1, 0]:
+            raise SceneError(f"{path}[{i}][0]", float(a[i, 0]),
+                             f"a time > the previous row's {a[i - 1, 0]:g} s (times strictly increasing)")
+    return a
+
+
 # ---------------------------------------------------------------------------------
 
 @dataclass
@@ -270,6 +298,11 @@ class _Boundary:
     the pair values for particle-boundary contacts (default: the particle material's).
     velocity: constant velocity [m/s] from ``motion_start`` to ``motion_end`` [s]
     (default: from 0, for ever); the boundary rests otherwise.
+    motion: a prescribed velocity history instead, a table ``[[t, vx, vy, vz], ...]``
+    [s, m/s] of strictly increasing times: the velocity is linear between rows, the
+    first row's before its time and the last row's after (:mod:`jaxdem.motion`; the
+    displacement is its exact integral). With a table, ``velocity``, ``motion_start``
+    and ``motion_end`` keep their defaults.
     """
 
     name: str
@@ -281,6 +314,7 @@ class _Boundary:
     velocity: Any = (0.0, 0.0, 0.0)
     motion_start: float = 0.0
     motion_end: float | None = None
+    motion: Any = None
 
     def validate(self, path):
         _name(f"{path}.name", self.name)
@@ -294,6 +328,15 @@ class _Boundary:
         t0 = _num(f"{path}.motion_start", self.motion_start, lo=0)
         if self.motion_end is not None:
             _num(f"{path}.motion_end", self.motion_end, lo=t0, lo_open=True)
+        if self.motion is not None:
+            motion_table(f"{path}.motion", self.motion)
+            for k, default in (("velocity", None), ("motion_start", 0.0), ("motion_end", None)):
+                v = getattr(self, k)
+                moved = np.any(np.asarray(v, float) != 0) if k == "velocity" else v != default
+                if moved:
+                    raise SceneError(f"{path}.{k}", list(v) if k == "velocity" else v,
+                                     f"its default with a motion table ({path}.motion gives the "
+                                     "whole velocity history)")
 
 
 @dataclass
@@ -342,6 +385,186 @@ class Load:
         if self.body not in bodies:
             raise SceneError(f"{path}.body", self.body, "the name of a body: " + ", ".join(bodies))
         _vec3(f"{path}.force", self.force)
+
+
+@dataclass
+class Group:
+    """A set of particles with a constraint and/or a load (LAMMPS ``group`` + ``fix``,
+    YADE's blocked DOFs), chosen by a box region or an index list.
+
+    Selection (one of the two): ``region = {lo = [..], hi = [..]}`` [m], the particles
+    whose centre lies in the box (its faces included, to 1e-6 of the smallest radius),
+    of ``body`` only if given; ``indices = [..]``, particle numbers: with ``body`` the
+    rows of that body's input (its ``positions`` rows, or its lattice's rows: z, then y,
+    then x), without it the scene's particle numbers (bodies in order, as in the result
+    file's ``/particles``).
+
+    Constraint (none, or one of): ``fix = "clamped"``: every component held, the
+    particles stay exactly where they started (v = 0); ``velocity = [vx, vy, vz]``
+    [m/s]: a constant prescribed velocity, a component given as nan (None in Python)
+    left free; ``motion``: a table ``[[t, vx, vy, vz], ...]`` as a boundary's
+    (:mod:`jaxdem.motion`, nan columns free). A held component's velocity is set in the
+    leapfrog (Eq. 11) and its displacement is the exact integral of the prescribed
+    velocity; its body's initial ``velocity`` is overridden. The force the constraint
+    takes (the support reaction: the particles' force on the support, sum of F_i - m_i
+    a_i over the held components, as a boundary's reaction) is recorded under
+    ``/groups/<name>``. A particle is in one constrained group at most.
+
+    Load: ``force = [fx, fy, fz]`` [N], the total force on the group, shared equally
+    among its particles (LAMMPS ``fix addforce`` is per particle: multiply by the
+    count), constant in time, booked as external work. It may act only on free
+    components (a held one would pass it straight to the support reaction).
+    """
+
+    name: str
+    body: str | None = None
+    region: Any = None
+    indices: Any = None
+    fix: str = "free"
+    velocity: Any = None
+    motion: Any = None
+    force: Any = None
+
+    @property
+    def constrained(self) -> bool:
+        return self.fix == "clamped" or self.velocity is not None or self.motion is not None
+
+    def table(self) -> np.ndarray:
+        """The prescribed motion as a table (K, 4), nan in the free components; zeros
+        for a clamp."""
+        if self.fix == "clamped":
+            return np.zeros((1, 4))
+        if self.motion is not None:
+            return np.asarray(np.asarray(self.motion, dtype=np.float64), np.float64).reshape(-1, 4)
+        return np.asarray([[0.0, *np.asarray(self.velocity, dtype=np.float64)]])
+
+    def held(self) -> np.ndarray:
+        """Which components (x, y, z) the constraint holds."""
+        if not self.constrained:
+            return np.zeros(3, bool)
+        return ~np.isnan(self.table()[0, 1:])
+
+    def validate(self, path, bodies) -> None:
+        _name(f"{path}.name", self.name)
+        if self.body is not None and self.body not in bodies:
+            raise SceneError(f"{path}.body", self.body, "the name of a body: " + ", ".join(bodies))
+        if (self.region is None) == (self.indices is None):
+            raise SceneError(f"{path}.region", self.region, "a selection: either region = {lo = [x, y, z], "
+                             "hi = [x, y, z]} or indices = [...] (one of the two)")
+        if self.region is not None:
+            r = self.region
+            if not isinstance(r, dict) or set(r) != {"lo", "hi"}:
+                raise SceneError(f"{path}.region", r, "a table {lo = [x, y, z], hi = [x, y, z]} [m]")
+            lo, hi = _vec3(f"{path}.region.lo", r["lo"]), _vec3(f"{path}.region.hi", r["hi"])
+            for k in range(3):
+                if hi[k] < lo[k]:
+                    raise SceneError(f"{path}.region.hi[{k}]", float(hi[k]), f"at least region.lo[{k}] = {lo[k]:g}")
+        else:
+            v = self.indices
+            bad = isinstance(v, (str, bytes, dict, bool)) or not hasattr(v, "__len__") or len(v) == 0
+            if bad:
+                raise SceneError(f"{path}.indices", v, "a non-empty list of particle numbers (integers >= 0)")
+            seen = set()
+            for k, i in enumerate(v):
+                if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or i < 0:
+                    raise SceneError(f"{path}.indices[{k}]", i, "a particle number (an integer >= 0)")
+                if int(i) in seen:
+                    raise SceneError(f"{path}.indices[{k}]", i, "a particle listed once")
+                seen.add(int(i))
+        _choice(f"{path}.fix", self.fix, ("free", "clamped"))
+        given = [k for k in ("velocity", "motion") if getattr(self, k) is not None]
+        if self.fix == "clamped" and given:
+            raise SceneError(f"{path}.{given[0]}", getattr(self, given[0]),
+                             "no prescribed velocity on a clamped group (fix = \"clamped\" holds it at rest)")
+        if len(given) == 2:
+            raise SceneError(f"{path}.motion", self.motion, "no motion table with a velocity (one of the two)")
+        if self.velocity is not None:
+            a = _array(f"{path}.velocity", self.velocity, "a list of 3 numbers (nan: a free component)")
+            if a.shape != (3,):
+                raise SceneError(f"{path}.velocity", self.velocity, "a list of 3 numbers (nan: a free component)")
+            for k in range(3):
+                if math.isinf(a[k]):
+                    raise SceneError(f"{path}.velocity[{k}]", float(a[k]), "a finite number or nan (free)")
+            if np.isnan(a).all():
+                raise SceneError(f"{path}.velocity", self.velocity, "at least one component that is not nan")
+        if self.motion is not None:
+            a = motion_table(f"{path}.motion", self.motion, free=True)
+            if np.isnan(a[0, 1:]).all():
+                raise SceneError(f"{path}.motion", self.motion, "at least one velocity column that is not nan")
+        if self.force is not None:
+            f = _vec3(f"{path}.force", self.force)
+            held = self.held()
+            for k in range(3):
+                if held[k] and f[k] != 0:
+                    what = "a clamped group" if self.fix == "clamped" else f"component {k}, which the constraint holds"
+                    raise SceneError(f"{path}.force[{k}]", float(f[k]),
+                                     f"0 on {what}: the support would take the load (load a free "
+                                     "component, or another group)")
+        if not self.constrained and self.force is None:
+            raise SceneError(f"{path}.fix", self.fix, "a group that does something: fix = \"clamped\", "
+                             "a velocity, a motion table or a force")
+
+    def select(self, path, bodies, parts, offsets, tol) -> np.ndarray:
+        """The scene's numbers of the particles this group selects (sorted), from every
+        body's particles ``parts`` (:meth:`Body.particles`) and the number of each
+        body's first particle ``offsets``; an empty selection is a SceneError."""
+        names = [b.name for b in bodies]
+        if self.indices is not None:
+            idx = np.asarray([int(i) for i in self.indices])
+            if self.body is not None:
+                b = names.index(self.body)
+                src = parts[b]["source_index"]
+                n = len(src)
+                if idx.max() >= n:
+                    k = int(np.argmax(idx >= n))
+                    raise SceneError(f"{path}.indices[{k}]", int(idx[k]),
+                                     f"a particle of body {self.body!r}: 0 to {n - 1}")
+                where = np.empty(n, int)
+                where[src] = np.arange(n)
+                return np.sort(offsets[b] + where[idx])
+            n = offsets[-1]
+            if idx.max() >= n:
+                k = int(np.argmax(idx >= n))
+                raise SceneError(f"{path}.indices[{k}]", int(idx[k]), f"a particle of the scene: 0 to {n - 1}")
+            return np.sort(idx)
+        lo = np.asarray(self.region["lo"], np.float64) - tol
+        hi = np.asarray(self.region["hi"], np.float64) + tol
+        out = []
+        for b, p in enumerate(parts):
+            if self.body is not None and names[b] != self.body:
+                continue
+            x = p["position"]
+            inside = np.all((x >= lo) & (x <= hi), axis=1)
+            out.append(offsets[b] + np.flatnonzero(inside))
+        sel = np.concatenate(out) if out else np.zeros(0, int)
+        if not len(sel):
+            where = f" of body {self.body!r}" if self.body is not None else ""
+            raise SceneError(f"{path}.region", self.region, f"a box that holds the centre of at least one "
+                             f"particle{where}")
+        return np.sort(sel)
+
+
+def select_groups(scene, parts) -> list[np.ndarray]:
+    """Every group's particles (scene numbers, :meth:`Group.select`); a particle in two
+    constrained groups is a SceneError."""
+    offsets = np.concatenate([[0], np.cumsum([len(p["radius"]) for p in parts])]).astype(int)
+    rmin = min(float(np.min(p["radius"])) for p in parts if len(p["radius"]))
+    owner = np.full(int(offsets[-1]), -1)
+    out = []
+    for k, g in enumerate(scene.groups):
+        path = f"groups[{k}]"
+        sel = g.select(path, scene.bodies, parts, offsets, 1e-6 * rmin)
+        if g.constrained:
+            taken = owner[sel] >= 0
+            if taken.any():
+                i = int(sel[np.argmax(taken)])
+                key = "region" if g.region is not None else "indices"
+                raise SceneError(f"{path}.{key}", getattr(g, key),
+                                 f"particles of no other constrained group: particle {i} is in "
+                                 f"{scene.groups[owner[i]].name!r} too (one constraint per particle)")
+            owner[sel] = k
+        out.append(sel)
+    return out
 
 
 @dataclass
@@ -455,6 +678,7 @@ class Scene:
     loads: list[Load] = field(default_factory=list)
     run: Run = field(default_factory=Run)
     name: str = "scene"
+    groups: list = field(default_factory=list)
 
     def material_map(self) -> dict[str, Material]:
         return {m.name: m for m in self.materials}
@@ -500,6 +724,14 @@ class Scene:
         body_names = [b.name for b in self.bodies]
         for k, ld in enumerate(self.loads):
             ld.validate(f"loads[{k}]", body_names)
+        if not isinstance(self.groups, list) or not all(isinstance(g, Group) for g in self.groups):
+            raise SceneError("groups", self.groups, "a list of Group")
+        for k, g in enumerate(self.groups):
+            g.validate(f"groups[{k}]", body_names)
+            if g.name in names:
+                raise SceneError(f"groups[{k}].name", g.name,
+                                 "a name used once (bodies, boundaries and groups share names)")
+            names.add(g.name)
         self.run.validate()
         if not self.run.rotations:
             for m in self.materials:
@@ -521,7 +753,10 @@ class Scene:
             if counts[k] == 0:
                 raise SceneError(f"bodies[{k}]", b.name, "a body with at least one particle")
         check_memory(self, counts, n_frames=1, frames_per_chunk=1)   # frames: after build
-        check_geometry(self, [b.particles(mats[b.material]) for b in self.bodies])
+        parts = [b.particles(mats[b.material]) for b in self.bodies]
+        check_geometry(self, parts)
+        if self.groups:
+            select_groups(self, parts)
 
     def replace(self, **kw) -> "Scene":
         return dataclasses.replace(self, **kw)

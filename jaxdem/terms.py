@@ -32,6 +32,7 @@ from . import multibody as MB
 from . import native as NV
 from .bonds import break_bonds
 from .boundaries import wall_forces, wall_geometry
+from .motion import table_motion, tables_motion
 from .potential import strain_of_stretch
 from .derive import CONTACT_TABLE, pytree_dataclass
 
@@ -425,9 +426,14 @@ def contacts_granular(model, inp: Inputs) -> Contribution:
 
 
 # -------------------------------------------------------------- boundaries
-def wall_motion(params, b, t):
+def wall_motion(params, b, t, table: bool = False):
     """(velocity, displacement) of boundary b at time t ([3] each; b a slice: [B, 3]):
-    it moves with wall_velocity while wall_motion[0] <= t < wall_motion[1]."""
+    it moves with wall_velocity while wall_motion[0] <= t < wall_motion[1], or, with
+    ``table`` (a scene with a motion table: every boundary's motion is one), by its
+    table wall_time, wall_table (:func:`jaxdem.motion.table_motion`)."""
+    if table:
+        return tables_motion(params.wall_time[b], params.wall_table[b], t) if isinstance(b, slice) \
+            else table_motion(params.wall_time[b], params.wall_table[b], t)
     t0, t1 = params.wall_motion[b, 0], params.wall_motion[b, 1]
     moving = (t >= t0) & (t < t1)
     vel = jnp.where(moving[..., None], params.wall_velocity[b], 0.0)
@@ -453,7 +459,7 @@ class WallLaw(NamedTuple):
 def wall_law(model, inp: Inputs, b: int, kind: str) -> WallLaw:
     p, d = inp.params, inp.d
     mat, R = d.material, d.radius
-    vel, shift = wall_motion(p, b, inp.t)
+    vel, shift = wall_motion(p, b, inp.t, model.features.wall_tables)
     rel = (inp.x0 - p.wall_origin[b]) + (inp.u - shift)   # centre relative to the boundary
     h, nrm = wall_geometry(kind, rel, p.wall_shape[b])
     ae, lam, zt = K.wall_coefficients(p.e_prime[mat], p.contact_area_factor[mat], p.damping_ratio[mat],
@@ -536,7 +542,7 @@ def walls_kernel(model, inp: Inputs) -> Contribution:
     (:func:`jaxdem.native.walls`)."""
     ft, p, d = model.features, inp.params, inp.d
     # the motion of every boundary at once: a few ops per step whatever their number
-    vel, shift = wall_motion(p, slice(None), inp.t)
+    vel, shift = wall_motion(p, slice(None), inp.t, model.features.wall_tables)
     plane = jnp.asarray([k == "plane" for k in model.boundary_kinds])[:, None]
     shape = jnp.where(plane, p.wall_shape / jnp.linalg.norm(p.wall_shape, axis=1, keepdims=True),
                       p.wall_shape)

@@ -47,7 +47,7 @@ WALL_TOL32 = 3e-4
 # law, each given the same Inputs (the model a stand-in with the flags' features).
 def _model(n, **features):
     ft = dict(pair_damping=False, pair_friction=False, exclusive=False, granular_terms=False,
-              damage_band=False, rotations=False)
+              damage_band=False, rotations=False, wall_tables=False)
     ft.update(features)
     return types.SimpleNamespace(n=n, uniform=None, features=types.SimpleNamespace(**ft), native=True)
 

@@ -10,7 +10,8 @@ import jaxdem.scene as S
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "scene.md"
 SECTIONS = {"[run]": [S.Run], "[materials.<name>]": [S.Material], "[[bodies]]": [S.Body],
-            "[[boundaries]]": [S.Plane, S.Box], "[[loads]]": [S.Load]}
+            "[[boundaries]]": [S.Plane, S.Box], "[[loads]]": [S.Load],
+            "[[groups]]": [S.Group]}
 
 
 def _tables():

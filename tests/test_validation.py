@@ -89,3 +89,117 @@ def test_missing_required_key(no_compile):
     with pytest.raises(jd.SceneError) as e:
         scene_from_dict(d)
     assert e.value.field == "bodies[0].material"
+
+
+def bar_scene(groups=(), boundaries=()):
+    """A bonded 4 x 2 x 2 bar (particle centres at x = 0.005 ... 0.035 m)."""
+    mat = jd.Material("steel", density=7800.0, young=2e8, tensile_strength=1e12, r_infl=4.0)
+    body = jd.Body("bar", "steel", lattice="cubic", lo=(0, 0, 0), hi=(0.04, 0.02, 0.02), radius=0.005)
+    return jd.Scene([mat], [body], list(boundaries), groups=list(groups))
+
+
+CLAMP = dict(name="clamp", region={"lo": [0, 0, 0], "hi": [0.01, 0.02, 0.02]}, fix="clamped")
+
+
+@pytest.mark.parametrize("groups,field,text", [
+    # a box around no particle centre
+    ([dict(name="g", region={"lo": [1, 1, 1], "hi": [2, 2, 2]}, fix="clamped")], "groups[0].region",
+     "at least one particle"),
+    ([dict(name="g", region={"lo": [0, 0, 0], "hi": [-1, 1, 1]}, fix="clamped")], "groups[0].region.hi[0]", "-1"),
+    ([dict(name="g", region={"lo": [0, 0, 0]}, fix="clamped")], "groups[0].region", "hi"),
+    ([dict(name="g", indices=[0, 16], fix="clamped")], "groups[0].indices[1]", "0 to 15"),
+    ([dict(name="g", indices=[3, 3], fix="clamped")], "groups[0].indices[1]", "once"),
+    ([dict(name="g", indices=[-1], fix="clamped")], "groups[0].indices[0]", "integer >= 0"),
+    ([dict(name="g", body="bar", indices=[20], fix="clamped")], "groups[0].indices[0]", "body 'bar'"),
+    ([dict(name="g", fix="clamped")], "groups[0].region", "one of the two"),
+    ([dict(name="g", indices=[0], region=CLAMP["region"], fix="clamped")], "groups[0].region", "one of the two"),
+    ([dict(name="g", body="beam", indices=[0], fix="clamped")], "groups[0].body", "bar"),
+    ([dict(name="g", indices=[0], fix="pinned")], "groups[0].fix", "'clamped'"),
+    ([dict(name="g", indices=[0])], "groups[0].fix", "does something"),
+    ([dict(name="g", indices=[0], fix="clamped", velocity=[0, 0, 1])], "groups[0].velocity", "clamped"),
+    ([dict(name="g", indices=[0], velocity=[0, 0, 1], motion=[[0, 0, 0, 1]])], "groups[0].motion", "one of the two"),
+    ([dict(name="g", indices=[0], fix="clamped", force=[0, 0, 1])], "groups[0].force[2]", "clamped"),
+    # a load on a held component; one on a free component is fine (below)
+    ([dict(name="g", indices=[0], velocity=[0, np.nan, np.nan], force=[1, 0, 0])], "groups[0].force[0]",
+     "holds"),
+    ([dict(name="g", indices=[0], velocity=[np.nan] * 3)], "groups[0].velocity", "not nan"),
+    ([dict(name="g", indices=[0], velocity=[0, np.inf, 0])], "groups[0].velocity[1]", "inf"),
+    ([dict(name="g", indices=[0], motion=[[0, 0, 0, 0], [0, 0, 0, 1]])], "groups[0].motion[1][0]",
+     "strictly increasing"),
+    ([dict(name="g", indices=[0], motion=[[0, 0, np.nan, 0], [1, 0, 0, 1]])], "groups[0].motion[1][2]",
+     "every row or in none"),
+    ([dict(name="g", indices=[0], motion=[[0, 0, 0]])], "groups[0].motion", "rows of 4"),
+    ([dict(name="g", indices=[0], force=[0, 0])], "groups[0].force", "3 numbers"),
+    ([dict(name="bar", indices=[0], fix="clamped")], "groups[0].name", "used once"),
+    # one constraint per particle (particle 0 is in both)
+    ([CLAMP, dict(name="g", indices=[0], velocity=[0, 0, 0])], "groups[1].indices", "'clamp' too"),
+])
+def test_bad_groups(no_compile, groups, field, text):
+    expect(bar_scene([jd.Group(**g) for g in groups]), field, text)
+
+
+def test_group_load_on_a_free_component_and_overlapping_loads_are_valid(no_compile):
+    """A roller (x held) loaded in z, and a load overlapping a clamp: both accepted."""
+    sc = bar_scene([jd.Group(**CLAMP), jd.Group("roll", indices=[15], velocity=[0, None, None], force=[0, 0, -1]),
+                    jd.Group("all", region={"lo": [0, 0, 0], "hi": [1, 1, 1]}, force=[0, 0, -1])])
+    sc.validate()
+    assert list(sc.groups[1].held()) == [True, False, False]
+
+
+@pytest.mark.parametrize("kw,field,text", [
+    (dict(motion=[[0, 0, 0, 0], [0.1, 0, 0, 1], [0.05, 0, 0, 0]]), "boundaries[0].motion[2][0]", "strictly"),
+    (dict(motion=[[0, 0, 0, np.nan]]), "boundaries[0].motion[0][3]", "finite"),
+    (dict(motion=[]), "boundaries[0].motion", "rows of 4"),
+    (dict(motion="fast"), "boundaries[0].motion", "table"),
+    (dict(motion=[[0, 0, 0, 1]], velocity=(0, 0, 1)), "boundaries[0].velocity", "motion table"),
+    (dict(motion=[[0, 0, 0, 1]], motion_end=2.0), "boundaries[0].motion_end", "motion table"),
+])
+def test_bad_boundary_motion_tables(no_compile, kw, field, text):
+    floor = jd.Plane("floor", young=1e8, point=(0, 0, -0.01), normal=(0, 0, 1), **kw)
+    expect(bar_scene(boundaries=[floor]), field, text)
+
+
+def test_groups_and_motion_tables_from_toml(no_compile):
+    """The TOML reader takes [[groups]] (nan: a free component) and a boundary's
+    motion table, and refuses an unknown group key naming the keys it knows."""
+    import tomllib
+    d = tomllib.loads('''
+        [materials.steel]
+        density = 7800.0
+        young = 2e8
+        tensile_strength = 1e12
+        r_infl = 4.0
+        [[bodies]]
+        name = "bar"
+        material = "steel"
+        lo = [0, 0, 0]
+        hi = [0.04, 0.02, 0.02]
+        radius = 0.005
+        [[boundaries]]
+        type = "plane"
+        name = "floor"
+        young = 1e8
+        point = [0, 0, -0.01]
+        normal = [0, 0, 1]
+        motion = [[0, 0, 0, 0], [0.1, 0, 0, 0.2]]
+        [[groups]]
+        name = "clamp"
+        region = { lo = [0, 0, 0], hi = [0.01, 0.02, 0.02] }
+        fix = "clamped"
+        [[groups]]
+        name = "roller"
+        body = "bar"
+        indices = [15]
+        velocity = [0.0, nan, nan]
+        force = [0.0, 0.0, -1.0]
+    ''')
+    sc = scene_from_dict(d)
+    assert [g.name for g in sc.groups] == ["clamp", "roller"]
+    assert np.isnan(sc.groups[1].velocity[1])
+    assert sc.boundaries[0].motion[1] == [0.1, 0, 0, 0.2]
+    again = scene_from_dict(tomllib.loads(jd.scene_to_toml(sc)))   # written and read back
+    assert np.isnan(again.groups[1].velocity[2]) and again.groups[0].region == sc.groups[0].region
+    d["groups"][0]["select"] = "all"
+    with pytest.raises(jd.SceneError) as e:
+        scene_from_dict(d)
+    assert e.value.field == "groups[0].select" and "region" in str(e.value)
