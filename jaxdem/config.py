@@ -136,10 +136,12 @@ def load_scene(source: str | Path, overrides: list[str] | tuple = ()) -> Scene:
 
 def apply_override(d: dict, item: str) -> str:
     """Apply one ``--set key=value`` to a scene dict in place; returns the key in full
-    (``run.<f>``, ``materials.<m>.<f>``, ``bodies.<b>.<f>`` or ``boundaries.<b>.<f>``).
+    (``run.<f>``, ``materials.<m>.<f>``, ``bodies.<b>.<f>``, ``boundaries.<b>.<f>`` or
+    ``groups.<g>.<f>``).
 
     Keys: ``run.t_end``, ``materials.<m>.<field>``, ``bodies.<name>.<field>``,
-    ``boundaries.<name>.<field>``, or ``<body or boundary name>.<field>``. The value
+    ``boundaries.<name>.<field>``, ``groups.<name>.<field>``, or ``<body, boundary or
+    group name>.<field>``. The value
     is read as TOML (``4``, ``[0, 0, -9.81]``, ``"fcc"``, ``true``). A number given for
     a vector field (e.g. ``hammer.velocity=4``) is a magnitude >= 0 along the vector's
     current direction; a negative number is refused (it would reverse the direction:
@@ -167,16 +169,16 @@ def apply_override(d: dict, item: str) -> str:
         parts = parts[1:]
         full = key
     else:
-        if head in ("bodies", "boundaries") and len(parts) == 3:
+        if head in ("bodies", "boundaries", "groups") and len(parts) == 3:
             groups, parts = [head], parts[1:]
         elif len(parts) == 2:
-            groups = ["bodies", "boundaries"]
+            groups = ["bodies", "boundaries", "groups"]
         else:
             raise SceneError("--set", key, "run.<field>, materials.<m>.<field>, or <name>.<field>")
         hits = [(g, t) for g in groups for t in d.get(g, []) if isinstance(t, dict) and t.get("name") == parts[0]]
         if not hits:
             names = [t.get("name") for g in groups for t in d.get(g, []) if isinstance(t, dict)]
-            raise SceneError("--set", key, "a body or boundary name: " + ", ".join(map(str, names)))
+            raise SceneError("--set", key, "a body, boundary or group name: " + ", ".join(map(str, names)))
         group, table = hits[0]
         full = f"{group}.{parts[0]}.{parts[-1]}"
     field = parts[-1]
