@@ -145,3 +145,6 @@ def test_boundary_motion_table(x64):
         assert float(v1[2]) == (0.5 if 0.01 <= t < 0.02 else 0.0)
         assert float(x1[2]) == pytest.approx(0.5 * (np.clip(t, 0.01, 0.02) - 0.01), abs=1e-15)
     np.testing.assert_array_equal(constant_table((1, 2, 3), 0.5)[:, 0], [0.5, 0.5, 1.5])
+    # a run: the health checks follow the table's boundary (jaxdem.health) and pass
+    res = jd.simulate(dataclasses.replace(sc, run=dataclasses.replace(sc.run, t_end=0.005, contact_steps=0)))
+    assert res.health["health"] == "ok" and res.complete
