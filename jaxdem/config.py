@@ -220,8 +220,9 @@ def scene_to_dict(scene: Scene) -> dict:
         d["boundaries"] = [{"type": b.kind, **clean(b)} for b in scene.boundaries]
     if scene.loads:
         d["loads"] = [clean(ld) for ld in scene.loads]
-    if scene.groups:
-        d["groups"] = [clean(g) for g in scene.groups]
+    if scene.groups:   # a free component given as None in Python is nan in TOML
+        d["groups"] = [{k: (np.asarray(v, dtype=np.float64).tolist() if k in ("velocity", "motion") else v)
+                        for k, v in clean(g).items()} for g in scene.groups]
     return d
 
 

@@ -84,11 +84,9 @@ def _box_distance(x, center, half):
 def _table_shift(table, t) -> np.ndarray:
     """The displacement [len(t), 3] of a motion table at times ``t`` (the step's law,
     :func:`jaxdem.motion.table_motion`, evaluated on the host)."""
-    import jax
-    from .motion import pad_tables, table_motion
+    from .motion import displacements, pad_tables
     times, vel = pad_tables([table])
-    f = jax.vmap(lambda s: table_motion(times[0], vel[0], s)[1])
-    return np.asarray(f(np.asarray(t, np.float64)), np.float64)
+    return np.asarray(displacements(times[0], vel[0], np.asarray(t, np.float64)), np.float64)
 
 
 def _vec(a) -> str:

@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 
+import jax
 import jax.numpy as jnp
 
 
@@ -26,6 +27,7 @@ def table_motion(times, vel, t):
     [K, 3] [m/s], ``t`` a scalar [s]. Between rows v is linear; before the first time
     and after the last it is the end row's; D(t) = int_0^t v (exact). A pair of rows of
     equal time is a jump of the velocity (the later row holds from that time on)."""
+    times, vel = jnp.asarray(times), jnp.asarray(vel)
     K = times.shape[0]
     dt_seg = times[1:] - times[:-1]                              # [K-1]
     area = 0.5 * (vel[1:] + vel[:-1]) * dt_seg[:, None]          # int over each segment
@@ -52,8 +54,14 @@ def table_motion(times, vel, t):
 def tables_motion(times, vel, t):
     """:func:`table_motion` of B tables at once: ``times`` [B, K], ``vel`` [B, K, 3];
     returns ([B, 3], [B, 3])."""
-    import jax
     return jax.vmap(table_motion, in_axes=(0, 0, None))(times, vel, t)
+
+
+@jax.jit
+def displacements(times, vel, t):
+    """D(t) [len(t), 3] of one table at the times ``t`` [len(t)] (compiled once per
+    shape: the host's evaluation of the step's law, e.g. for jaxdem.health)."""
+    return jax.vmap(lambda s: table_motion(times, vel, s)[1])(t)
 
 
 def constant_table(velocity, start: float = 0.0, end: float | None = None) -> np.ndarray:

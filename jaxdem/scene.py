@@ -435,7 +435,7 @@ class Group:
         if self.fix == "clamped":
             return np.zeros((1, 4))
         if self.motion is not None:
-            return np.asarray(np.asarray(self.motion, dtype=np.float64), np.float64).reshape(-1, 4)
+            return np.asarray(self.motion, dtype=np.float64).reshape(-1, 4)
         return np.asarray([[0.0, *np.asarray(self.velocity, dtype=np.float64)]])
 
     def held(self) -> np.ndarray:

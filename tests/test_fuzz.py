@@ -272,3 +272,49 @@ def test_fuzz_python_constructors(no_compile, tmp_path):
     case()
     rec = tally.report(tmp_path, "python")
     assert rec["errors"] > 0.5 * rec["cases"]
+
+
+# the demo with groups (a clamp, a driven and loaded set) and a boundary motion table:
+# their keys mutated as above
+GROUPS_BASE = copy.deepcopy(BASE)
+GROUPS_BASE["groups"] = [
+    {"name": "hold", "body": "bed", "region": {"lo": [0.0, 0.0, 0.0], "hi": [0.16, 0.06, 0.01]},
+     "fix": "clamped"},
+    {"name": "push", "body": "block", "indices": [0, 1, 2], "velocity": [0.0, math.nan, math.nan],
+     "force": [0.0, 1.0, 0.0]}]
+GROUPS_BASE["boundaries"][0]["motion"] = [[0.0, 0.0, 0.0, 0.0], [0.1, 0.0, 0.0, -0.01]]
+GROUP_PATHS = [p for p in leaf_paths(GROUPS_BASE) if p[0] == "groups" or (p[0] == "boundaries" and "motion" in p)]
+GROUP_TABLES = [p for p in GROUP_PATHS if isinstance(get(GROUPS_BASE, p), dict)] + [("groups", 0), ("groups", 1)]
+
+
+@st.composite
+def group_mutation(draw):
+    kind = draw(st.sampled_from(["set", "set", "set", "drop", "unknown"]))
+    if kind == "set":
+        return ("set", draw(st.sampled_from(GROUP_PATHS)), draw(values))
+    if kind == "drop":
+        return ("drop", draw(st.sampled_from(GROUP_PATHS)))
+    return ("unknown", draw(st.sampled_from(GROUP_TABLES)), draw(st.text(min_size=1, max_size=8)), draw(values))
+
+
+def test_fuzz_groups_and_motion_tables(no_compile, tmp_path):
+    """Groups and motion tables: every mutation gives a valid scene or a SceneError
+    naming the field and the value, before compiling."""
+    tally = Tally()
+    up_to_compile(scene_from_dict(copy.deepcopy(GROUPS_BASE)))   # the base is valid
+
+    @settings(max_examples=150, deadline=None, database=None, derandomize=True,
+              suppress_health_check=list(HealthCheck))
+    @given(st.lists(group_mutation(), min_size=1, max_size=2))
+    def case(muts):
+        d = copy.deepcopy(GROUPS_BASE)
+        for m in muts:
+            try:
+                apply(d, m)
+            except (KeyError, IndexError, TypeError, AttributeError):
+                pass
+        tally.check(lambda: scene_from_dict(d))
+
+    case()
+    rec = tally.report(tmp_path, "groups")
+    assert rec["errors"] > 0.5 * rec["cases"] and rec["distinct_fields"] >= 15
