@@ -1,6 +1,7 @@
 """Standard figures of any result (``jaxdem plot FILE.h5``) and animations.
 
-Figures: energies against time, the reaction of every boundary against time,
+Figures: energies against time, the reaction of every boundary (and the support
+reaction of every constrained group) against time,
 snapshots of the particles (projected on the plane of the two largest extents)
 coloured by a chosen field, and the broken-bond fraction against time.
 """
@@ -112,9 +113,10 @@ def standard_figures(res: dict, out_dir: Path, field: str = "displacement_x") ->
     ax.set_ylabel("energy [J]")
     ax.legend(fontsize=8)
     paths.append(_save(fig, out_dir / f"{stem}_energy.png"))
-    if res["boundaries"]:
+    supports = {**res["boundaries"], **res.get("groups", {})}   # boundaries and constrained groups
+    if supports:
         fig, ax = plt.subplots(figsize=(7, 4))
-        for name, bd in res["boundaries"].items():
+        for name, bd in supports.items():
             if len(bd["force"]):
                 ax.plot(bd["time"], np.linalg.norm(bd["force"], axis=1), label=name)
         ax.set_xlabel("t [s]")
