@@ -76,7 +76,9 @@ def _run(args) -> int:
     for name, r in res.reactions.items():
         if len(r["force"]):
             mag = (r["force"] ** 2).sum(-1) ** 0.5
-            print(f"boundary {name}: peak reaction {mag.max():.4g} N")
+            kind = "group" if name in m.group_names else "boundary"
+            last = ", ".join(f"{c:.4g}" for c in r["force"][-1])
+            print(f"{kind} {name}: peak reaction {mag.max():.4g} N, last [{last}] N")
     h = res.health or {}
     print(f"health: {h.get('health', '?')}" + (f"; first violation {h['health_message']}"
                                                  if "health_message" in h else ""))

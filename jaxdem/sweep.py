@@ -218,7 +218,8 @@ class BatchContactList(ContactList):
 
 def _structure(m: Model) -> dict:
     a = m.a
-    out = {k: a[k] for k in ("position", "radius", "volume", "material", "body", "pairs", "r_e", "load_body")}
+    out = {k: a[k] for k in ("position", "radius", "volume", "material", "body", "pairs", "r_e", "load_body",
+                             "group_share", "constraint_mask")}
     if m.contact_list is not None:
         cl = m.contact_list
         out["contact_list"] = np.array([cl.cutoff, cl.skin, *cl.origin, *cl.box])
