@@ -26,7 +26,8 @@ from .cache import use_compilation_cache
 from .checks import check_memory
 from .config import scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
-from .io import ENERGY_KEYS, FRAME_KEYS, ResultWriter, holding, lock_holder, lock_path, read_checkpoint
+from .io import (ENERGY_KEYS, FRAME_KEYS, ResultWriter, holding, lock_holder, lock_path, reaction_paths,
+                 read_checkpoint)
 from .build import build
 from .health import HealthMonitor, describe as describe_violation
 from .model import Model, State
@@ -233,7 +234,8 @@ def _first_difference(a, b, path=""):
             if d:
                 return d
         return None
-    return None if a == b else (path, a, b)
+    nan = isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b)
+    return None if a == b or nan else (path, a, b)
 
 
 def _held_error(out, holder: dict) -> SceneError:
@@ -331,15 +333,15 @@ def _restore_state(model: Model, arrays: dict, meta: dict) -> State:
     return State(nbrs=nbrs, topology=model.topology(), **kw)
 
 
-def _read_frames(path: Path, n_frames: int, n_reac: int, boundary_names) -> tuple:
+def _read_frames(path: Path, n_frames: int, n_reac: int, paths) -> tuple:
     with h5py.File(path, "r") as f:
         frames = {k: f["frames"][k][:n_frames] for k in FRAME_KEYS if k in f["frames"]}
         frames.update({k: f["energy"][k][:n_frames] for k in ENERGY_KEYS if k in f["energy"]})
-        nb = len(boundary_names)
+        nb = len(paths)
         reac = np.zeros((n_reac, nb, 3), np.float64)
         reac_t = np.zeros(n_reac)
-        for b, name in enumerate(boundary_names):
-            g = f[f"boundaries/{name}"]
+        for b, name in enumerate(paths):
+            g = f[name]
             if "force" in g:
                 reac = reac.astype(g["force"].dtype)
                 reac[:, b] = g["force"][:n_reac]
@@ -484,13 +486,15 @@ class OneRun:
         m = self.model
         return ResultWriter(self.out, attrs=_attrs(m), particles=_particles(m, self.params),
                             bonds={"pairs": m.a["pairs"], "r_e": m.a["r_e"]},
-                            boundary_names=m.boundary_names)
+                            boundary_names=m.boundary_names, group_names=m.group_names)
 
     def reopen(self, n_fr: int, n_re: int):
-        return ResultWriter.reopen(self.out, n_fr, n_re, self.model.boundary_names)
+        m = self.model
+        return ResultWriter.reopen(self.out, n_fr, n_re, m.boundary_names, m.group_names)
 
     def read_frames(self, n_fr: int, n_re: int):
-        return _read_frames(self.out, n_fr, n_re, self.model.boundary_names)
+        m = self.model
+        return _read_frames(self.out, n_fr, n_re, reaction_paths(m.boundary_names, m.group_names))
 
 
 @dataclass
@@ -728,7 +732,7 @@ class _Loop:
         if self.counts()[0] < self.plan["n_blocks"] + 1:
             last = _cut(self.run.host(self.run.chunk(self.state, 0)[1])[0], 1)
             self.check_health(last, None, None)
-            none = self.run.no_reactions(len(self.model.boundary_names))
+            none = self.run.no_reactions(len(self.model.reaction_names))
             self.store(last, none, np.zeros(0))
             self.thermo.log(self.run.stored(last, none)[0], self.monitors[0].energy_error)
         self.complete = True
@@ -789,10 +793,10 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
     d = drive(run, progress=progress, max_reallocations=max_reallocations, capacity=capacity,
               resume=resume, max_chunks=max_chunks, clock=clock)
     frames = run.joined(d.frames)
-    nb = len(model.boundary_names)
+    nb = len(model.reaction_names)
     reac = np.concatenate(d.reactions) if d.reactions else np.zeros((0, nb, 3))
     reac_t = np.concatenate(d.reaction_times) if d.reaction_times else np.zeros(0)
-    reactions = {name: {"time": reac_t, "force": reac[:, b]} for b, name in enumerate(model.boundary_names)}
+    reactions = {name: {"time": reac_t, "force": reac[:, b]} for b, name in enumerate(model.reaction_names)}
     return Result(model=model, frames=frames, reactions=reactions, state=d.state,
                   path=out, n_steps=plan["n_steps"],
                   wall_time=time.perf_counter() - t0, first_chunk_time=d.first_chunk_time,
@@ -856,7 +860,8 @@ def _attrs(model: Model) -> dict:
             "dt_limited_by": info["limited_by"],
             "material_names": [m.name for m in model.scene.materials],
             "body_names": [b.name for b in model.scene.bodies],
-            "boundary_names": list(model.boundary_names) or [""]}
+            "boundary_names": list(model.boundary_names) or [""],
+            **({"group_names": list(model.group_names)} if model.group_names else {})}
 
 
 def _particles(model: Model, params) -> dict:

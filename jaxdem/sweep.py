@@ -64,7 +64,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from .cache import use_compilation_cache
 from .config import apply_override, scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
-from .io import ENERGY_KEYS, FORMAT_VERSION, FRAME_KEYS, ResultWriter
+from .io import ENERGY_KEYS, FORMAT_VERSION, FRAME_KEYS, ResultWriter, reaction_paths
 from .build import Features, build, model_of
 from .coefficients import MATERIAL_PARAMS
 from .model import Model, State
@@ -219,7 +219,8 @@ class BatchContactList(ContactList):
 
 def _structure(m: Model) -> dict:
     a = m.a
-    out = {k: a[k] for k in ("position", "radius", "volume", "material", "body", "pairs", "r_e", "load_body")}
+    out = {k: a[k] for k in ("position", "radius", "volume", "material", "body", "pairs", "r_e", "load_body",
+                             "group_share", "constraint_mask")}
     if m.contact_list is not None:
         cl = m.contact_list
         out["contact_list"] = np.array([cl.cutoff, cl.skin, *cl.origin, *cl.box])
@@ -320,7 +321,8 @@ class SweepWriter(ResultWriter):
     grows along axis 1 and the file is flushed after every chunk. Checkpoints
     (:meth:`ResultWriter.write_checkpoint`) hold the members' states stacked."""
 
-    def __init__(self, path, *, attrs, names, values, scenes, particles, bonds, boundary_names):
+    def __init__(self, path, *, attrs, names, values, scenes, particles, bonds, boundary_names,
+                 group_names=()):
         self.path = Path(path)
         self.f = h5py.File(self.path, "w")
         for k, v in attrs.items():
@@ -341,10 +343,11 @@ class SweepWriter(ResultWriter):
             for k, v in data.items():
                 h.create_dataset(k, data=v)
         self.boundary_names = list(boundary_names)
-        for grp in ("frames", "energy", "boundaries"):
+        self.reaction_paths = reaction_paths(boundary_names, group_names)
+        for grp in ("frames", "energy", "boundaries") + (("groups",) if group_names else ()):
             self.f.create_group(grp)
-        for name in self.boundary_names:
-            self.f["boundaries"].create_group(name)
+        for path in self.reaction_paths:
+            self.f.create_group(path)
         self.f.flush()
 
     def _append(self, group, name, data, axis):
@@ -373,21 +376,22 @@ class SweepWriter(ResultWriter):
                 self._append("frames", k, frames[k], 1)
         for k in ENERGY_KEYS:
             self._append("energy", k, frames[k], 1)
-        for b, name in enumerate(self.boundary_names):
-            self._append(f"boundaries/{name}", "time", reaction_time, 0)
-            self._append(f"boundaries/{name}", "force", reactions[:, :, b, :], 1)
+        for b, path in enumerate(self.reaction_paths):
+            self._append(path, "time", reaction_time, 0)
+            self._append(path, "force", reactions[:, :, b, :], 1)
         self.f.flush()
 
     @classmethod
-    def reopen(cls, path, n_frames: int, n_reactions: int, boundary_names) -> "SweepWriter":
+    def reopen(cls, path, n_frames: int, n_reactions: int, boundary_names, group_names=()) -> "SweepWriter":
         """Open an interrupted sweep to append to, cut back to ``n_frames`` frames and
         ``n_reactions`` reaction samples (time along axis 0, the rest along axis 1)."""
         self = cls.__new__(cls)
         self.path = Path(path)
         self.f = h5py.File(self.path, "r+")
         self.boundary_names = list(boundary_names)
+        self.reaction_paths = reaction_paths(boundary_names, group_names)
         groups = [("frames", n_frames), ("energy", n_frames)]
-        groups += [(f"boundaries/{name}", n_reactions) for name in self.boundary_names]
+        groups += [(path, n_reactions) for path in self.reaction_paths]
         for group, count in groups:
             for name, ds in self.f[group].items():
                 axis = 0 if name == "time" else 1
@@ -567,20 +571,20 @@ class Members:
                                       "initial_position": m.a["position"],
                                       "source_index": m.a["source_index"]},
                            bonds={"pairs": m.a["pairs"], "r_e": m.a["r_e"]},
-                           boundary_names=m.boundary_names)
+                           boundary_names=m.boundary_names, group_names=m.group_names)
 
     def reopen(self, n_fr: int, n_re: int):
-        return SweepWriter.reopen(self.out, n_fr, n_re, self.model.boundary_names)
+        return SweepWriter.reopen(self.out, n_fr, n_re, self.model.boundary_names, self.model.group_names)
 
     def read_frames(self, n_fr: int, n_re: int):
         with h5py.File(self.out, "r") as f:
             fr = {k: (f["frames"][k][:n_fr] if k == "time" else f["frames"][k][:, :n_fr])
                   for k in FRAME_KEYS if k in f["frames"]}
             fr.update({k: f["energy"][k][:, :n_fr] for k in ENERGY_KEYS if k in f["energy"]})
-            nb = len(self.model.boundary_names)
-            reac, reac_t = np.zeros((self.S, n_re, nb, 3)), np.zeros(n_re)
-            for b, name in enumerate(self.model.boundary_names):
-                g = f[f"boundaries/{name}"]
+            paths = reaction_paths(self.model.boundary_names, self.model.group_names)
+            reac, reac_t = np.zeros((self.S, n_re, len(paths), 3)), np.zeros(n_re)
+            for b, path in enumerate(paths):
+                g = f[path]
                 if "force" in g:
                     reac = reac.astype(g["force"].dtype)
                     reac[:, :, b] = g["force"][:, :n_re]
@@ -637,7 +641,7 @@ def sweep(scene: Scene, grid, out: str | Path | None = None, *, precision: str |
     frames = run.joined(d.frames)
     reac = np.concatenate(d.reactions, axis=1)
     reac_t = np.concatenate(d.reaction_times)
-    reactions = {name: {"time": reac_t, "force": reac[:, :, b]} for b, name in enumerate(model.boundary_names)}
+    reactions = {name: {"time": reac_t, "force": reac[:, :, b]} for b, name in enumerate(model.reaction_names)}
     return SweepResult(model=model, names=keys, values=combos, scenes=scenes, frames=frames,
                        reactions=reactions, state=d.state, path=run.out,
                        n_steps=plan["n_steps"], wall_time=time.perf_counter() - t0,
