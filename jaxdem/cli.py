@@ -157,10 +157,10 @@ def _bench(args) -> int:
     ns = [int(float(v)) for v in args.n.split(",")] if args.n else \
         ([1000, 10000] if args.quick else [1000, 10000, 100000])
     precisions = ("float32", "float64") if args.precision == "both" else (args.precision,)
-    suites = tuple(args.suite.split(",")) if args.suite else \
+    suites = () if args.suite == "none" else tuple(args.suite.split(",")) if args.suite else \
         (("granular", "bonded") if args.quick else ("granular", "bonded", "cutting", "beam"))
     bench(suites=suites, ns=ns, precisions=precisions, quick=args.quick, repeats=args.repeats,
-          peer=args.peer, out=args.out, markdown_path=args.markdown, terms=not args.no_terms,
+          peer=args.peer, out=args.out, markdown_path=args.markdown, terms=not args.no_terms and bool(suites),
           log=lambda s: print(s, flush=True), kernels=args.kernels)
     return 0
 
@@ -241,11 +241,13 @@ def main(argv=None) -> int:
     bn.add_argument("--n", help="comma-separated particle counts (default 1e3,1e4,1e5; quick: 1e3,1e4)")
     bn.add_argument("--precision", choices=("float32", "float64", "both"), default="both")
     bn.add_argument("--suite", help="comma-separated: granular,bonded,cutting,beam (default: all; quick: "
-                    "granular,bonded)")
+                    "granular,bonded); none: only the peer run of --peer")
     bn.add_argument("--quick", action="store_true", help="fewer steps and cases (about a minute)")
     bn.add_argument("--repeats", type=int, default=5,
                     help="timed runs of the same block per case (the best is kept)")
-    bn.add_argument("--peer", choices=("lammps",), help="also run the granular and bonded cases in LAMMPS")
+    bn.add_argument("--peer", choices=("lammps",),
+                    help="also run the peer cases (settled bed, squeezed bonded block) in jaxdem and LAMMPS "
+                         "on one core each, at every --n")
     bn.add_argument("--no-terms", action="store_true", help="skip the unused-terms cases of the beam scene")
     bn.add_argument("--kernels", choices=("auto", "jax", "both"), default="auto",
                     help="the fused CPU pair kernels where they apply (auto), pure JAX, or both "

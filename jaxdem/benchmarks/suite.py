@@ -23,9 +23,11 @@ bonds x steps / s), contact pairs, compile time, peak resident memory (ru_maxrss
 the case's process), neighbour-list rebuilds in the timed block. The growth of the
 cost with N is fitted as time/step ~ N^k.
 
-``--peer lammps`` runs the same granular and bonded systems in LAMMPS (the PyPI wheel,
-``pip install "jaxdem[peer]"``) in the same command on the same cores
-(:mod:`jaxdem.benchmarks.peer`) and prints the ratio jaxdem / LAMMPS.
+``--peer lammps`` runs the peer cases (a settled granular bed, with Eq. 5 and with the
+tangential history and rotations, and a bonded block squeezed at a constant rate) in
+jaxdem, float64 and float32, and in LAMMPS (the PyPI wheel, ``pip install
+"jaxdem[peer]"``) in the same command on the same core (:mod:`jaxdem.benchmarks.peer`)
+and prints the ratios jaxdem / LAMMPS with what each code's timed block contained.
 """
 from __future__ import annotations
 
@@ -72,10 +74,15 @@ def granular_layout(n: int, seed: int = 0):
     return pos, vel, lo, hi
 
 
-def granular_scene(n: int, precision: str = "float32", *, friction=True, gravity=True):
+def granular_scene(n: int, precision: str = "float32", *, friction=True, gravity=True, layout=None,
+                   tangential="eq5", rotations=False, global_damping=0.0):
+    """The granular benchmark's spheres, material and box of five planes. ``layout``:
+    (positions, velocities, lo, hi) in place of :func:`granular_layout`'s (the settled
+    bed of the LAMMPS peer run, :mod:`jaxdem.benchmarks.peer`); ``tangential``,
+    ``rotations``, ``global_damping``: the :class:`jaxdem.Run` settings."""
     import jaxdem as jd
     g = granular_params()
-    pos, vel, lo, hi = granular_layout(n)
+    pos, vel, lo, hi = granular_layout(n) if layout is None else layout
     mu = g["friction"] if friction else 0.0
     mat = jd.Material("grain", density=g["density"], young=g["young"],
                       contact_area_factor=g["contact_area_factor"], damping_ratio=g["damping_ratio"],
@@ -90,8 +97,8 @@ def granular_scene(n: int, precision: str = "float32", *, friction=True, gravity
     # the stability rule alone (contact_steps = 0): the benchmark times a step, and its
     # timed block keeps the state (contacts formed) of the recorded runs and of the peers
     run = jd.Run(t_end=1.0, gravity=(0.0, 0.0, -g["gravity"] if gravity else 0.0), precision=precision,
-                 contact_steps=0)
-    scene = jd.Scene([mat], [body], walls, run=run, name=f"bench-granular-{n}")
+                 contact_steps=0, tangential=tangential, rotations=rotations, global_damping=global_damping)
+    scene = jd.Scene([mat], [body], walls, run=run, name=f"bench-granular-{len(pos)}")
     return scene, vel
 
 
@@ -358,12 +365,11 @@ def markdown(res: dict) -> str:
             lines.append(f"| {r['suite'].split(':', 1)[1]} | {r['time_per_step_s'] * 1e3:.3f} | "
                          f"{r['cpu_s_per_step'] * 1e3:.3f} | {r['compile_s']:.1f} |")
     if res.get("peer"):
-        lines += ["", "Peer run (same machine, same command, the same steps; LAMMPS on one MPI rank, the "
-                  "jaxdem process held to one CPU):", "",
-                  "| benchmark | N | jaxdem particle-steps/s | LAMMPS particle-steps/s | jaxdem / LAMMPS |",
-                  "|---|---:|---:|---:|---:|"]
-        for p in res["peer"]:
-            lines.append(f"| {p['suite']} | {p['n']} | {p['jaxdem']:.3g} | {p['lammps']:.3g} | {p['ratio']:.2f} |")
+        from .peer import markdown_rows
+        p0 = res["peer"][0]
+        lines += ["", f"Peer run (jaxdem/benchmarks/peer.py: the same systems, steps and core in both codes; "
+                  f"{p0['placement']}; particle-steps/s, best of the repeats; counts per particle at the start "
+                  "→ end of the timed block; ratio = jaxdem / LAMMPS):", ""] + markdown_rows(res["peer"])
     return "\n".join(lines) + "\n"
 
 
@@ -410,7 +416,7 @@ def bench(suites=("granular", "bonded", "cutting", "beam"), ns=(1000, 10000, 100
         log(f"scaling {k}: time/step ~ N^{v['exponent']:.2f}")
     if peer == "lammps":
         from .peer import peer_compare
-        res["peer"] = peer_compare([n for n in ns if n <= 100000], quick=quick, log=log)
+        res["peer"] = peer_compare(ns, quick=quick, repeats=repeats, log=log)
     if out:
         Path(out).write_text(json.dumps(res, indent=1))
         log(f"wrote {out}")
