@@ -441,12 +441,14 @@ def run_lammps(inp: Path, place: dict, timeout: float = 3600) -> dict:
         raise RuntimeError(f"LAMMPS failed ({p.returncode}):\n{(out + p.stderr)[-3000:]}")
     t, procs, steps, atoms = loops[-1]
     builds = re.findall(r"Neighbor list builds\s*=\s*(\d+)", out)
+    share = re.findall(r"([0-9.]+)% CPU use", out)
     dangerous = re.findall(r"Dangerous builds\s*=\s*(\d+)", out)
     last = out[:out.rindex("Loop time of")]
     last = last[last.rindex("Step"):].splitlines()
     head = last[0].split()
     rows = [r.split() for r in last[1:] if r.split() and r.split()[0].isdigit()]
     res = dict(loop_s=float(t), procs=int(procs), steps=int(steps), atoms=int(atoms),
+               cpu_s=float(t) * float(share[-1]) / 100.0 if share else float(t),
                neighbor_builds=int(builds[-1]) if builds else None,
                dangerous_builds=int(dangerous[-1]) if dangerous else None,
                start=_read_dump(inp.parent / "start.dump"), end=_read_dump(inp.parent / "end.dump"))
@@ -532,8 +534,9 @@ def jaxdem_case(case: str, n: int, precision: str, steps: int, repeats: int, bed
             np.savez(out, start=xs, end=xe)
         best = min(times)
     return dict(case=case, n=model.n, precision=precision, steps=steps, repeats=repeats,
-                times_s=times, best_s=best, cpu_s=cpu[times.index(best)],
+                times_s=times, best_s=best, cpu_times_s=cpu, cpu_s=min(cpu),
                 particle_steps_per_s=model.n * steps / best,
+                particle_steps_per_cpu_s=model.n * steps / max(min(cpu), 1e-12),
                 spread=max(times) / best - 1.0, bonds=model.n_bonds,
                 contacts_start=2 * c_start / model.n, contacts_end=2 * c_end / model.n,
                 bonds_start=2 * b_start / model.n, bonds_end=2 * b_end / model.n,
@@ -588,8 +591,10 @@ def peer_compare(ns=(1000, 10000, 100000), quick=False, procs=1, repeats=3, case
                     import jaxdem as jd
                     exclude = np.asarray(jd.build(squeeze_scene(n, "float64")[0]).a["pairs"])
                 natoms = lb["atoms"]
+                cpu = min(r["cpu_s"] for r in lr)
                 lam = dict(particle_steps_per_s=natoms * steps / lb["loop_s"], best_s=lb["loop_s"],
                            times_s=times, spread=max(times) / min(times) - 1.0,
+                           cpu_s=cpu, particle_steps_per_cpu_s=natoms * steps / cpu,
                            contacts_start=2 * touching(lb["start"], R, exclude) / natoms,
                            contacts_end=2 * touching(lb["end"], R, exclude) / natoms,
                            bonds_start=2 * lb.get("bonds_start", 0) / natoms,
@@ -607,6 +612,7 @@ def peer_compare(ns=(1000, 10000, 100000), quick=False, procs=1, repeats=3, case
                     z = np.load(npz)
                     d = 2 * R
                     jx["ratio"] = jx["particle_steps_per_s"] / lam["particle_steps_per_s"]
+                    jx["ratio_cpu"] = jx["particle_steps_per_cpu_s"] / lam["particle_steps_per_cpu_s"]
                     jx["max_diff_end_d"] = float(np.abs(z["end"] - lb["end"]).max() / d)
                     jx["max_diff_start_d"] = float(np.abs(z["start"] - lb["start"]).max() / d)
                     jx["moved_d"] = float(np.abs(z["end"] - z["start"]).max() / d)
@@ -624,7 +630,8 @@ def _line(row) -> str:
          f"(contacts {lam['contacts_start']:.2f}->{lam['contacts_end']:.2f}, bonds {lam['bonds_start']:.2f}->"
          f"{lam['bonds_end']:.2f}, builds {lam['rebuilds']}, spread {100 * lam['spread']:.0f}%)")
     for prec, jx in row["jaxdem"].items():
-        s += (f"; jaxdem {prec} {jx['particle_steps_per_s']:.3g} = {jx['ratio']:.2f}x (contacts "
+        s += (f"; jaxdem {prec} {jx['particle_steps_per_s']:.3g} = {jx['ratio']:.2f}x, per CPU-s "
+              f"{jx['ratio_cpu']:.2f}x (contacts "
               f"{jx['contacts_start']:.2f}->{jx['contacts_end']:.2f}, bonds {jx['bonds_start']:.2f}->"
               f"{jx['bonds_end']:.2f}, rebuilds {jx['rebuilds']}, spread {100 * jx['spread']:.0f}%, "
               f"|dx| end {jx['max_diff_end_d']:.1e} d)")
@@ -635,19 +642,20 @@ def markdown_rows(rows) -> list[str]:
     """The peer table of docs/performance.md (particle-steps/s; counts per particle at
     the start -> end of the timed block)."""
     lines = ["| case | N | steps | LAMMPS (double) | jaxdem float64 | ratio f64 | jaxdem float32 | ratio f32 | "
-             "contacts/particle L / f64 | bonds/particle L / f64 | list builds L / f64 | max |x_jaxdem - x_LAMMPS| (f64) | "
-             "moved in the block |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---|---|---|---:|---:|"]
+             "ratio per CPU-s f64 / f32 | contacts/particle L / f64 | bonds/particle L / f64 | list builds L / f64 | "
+             "max \\|x_jaxdem − x_LAMMPS\\| (f64) | moved in the block |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---|---|---|---|---:|---:|"]
     for r in rows:
         lam, j64, j32 = r["lammps"], r["jaxdem"].get("float64"), r["jaxdem"].get("float32")
         f = lambda j, k: f"{j[k]:.3g}" if j else "–"
         ratio = lambda j: f"{j['ratio']:.2f}" if j else "–"
         agree = lambda j: f"{j['max_diff_end_d']:.1e} d" if j else "–"
+        cpu = lambda j: f"{j['ratio_cpu']:.2f}" if j else "–"
         cnt = lambda k: f"{lam[k + '_start']:.2f}→{lam[k + '_end']:.2f} / " + \
             (f"{j64[k + '_start']:.2f}→{j64[k + '_end']:.2f}" if j64 else "–")
         lines.append(f"| {r['case']} | {r['n']} | {r['steps']} | {lam['particle_steps_per_s']:.3g} | "
                      f"{f(j64, 'particle_steps_per_s')} | {ratio(j64)} | {f(j32, 'particle_steps_per_s')} | "
-                     f"{ratio(j32)} | {cnt('contacts')} | {cnt('bonds')} | {lam['rebuilds']} / "
+                     f"{ratio(j32)} | {cpu(j64)} / {cpu(j32)} | {cnt('contacts')} | {cnt('bonds')} | {lam['rebuilds']} / "
                      f"{j64['rebuilds'] if j64 else '–'} | "
                      f"{agree(j64)} | {lam['moved_d']:.1e} d |")
     return lines

@@ -366,8 +366,9 @@ def markdown(res: dict) -> str:
                          f"{r['cpu_s_per_step'] * 1e3:.3f} | {r['compile_s']:.1f} |")
     if res.get("peer"):
         from .peer import markdown_rows
-        p0 = res["peer"][0]
-        lines += ["", f"Peer run (jaxdem/benchmarks/peer.py: the same systems, steps and core in both codes; "
+        p0, run = res["peer"][0], res.get("peer_run", {})
+        when = f" {run['date']}, load {run['load_before'][0]:.1f} → {run['load_after'][0]:.1f};" if run else ""
+        lines += ["", f"Peer run (jaxdem/benchmarks/peer.py: the same systems, steps and core in both codes;{when} "
                   f"{p0['placement']}; particle-steps/s, best of the repeats; counts per particle at the start "
                   "→ end of the timed block; ratio = jaxdem / LAMMPS):", ""] + markdown_rows(res["peer"])
     return "\n".join(lines) + "\n"
@@ -416,7 +417,10 @@ def bench(suites=("granular", "bonded", "cutting", "beam"), ns=(1000, 10000, 100
         log(f"scaling {k}: time/step ~ N^{v['exponent']:.2f}")
     if peer == "lammps":
         from .peer import peer_compare
+        load0 = os.getloadavg()
         res["peer"] = peer_compare(ns, quick=quick, repeats=repeats, log=log)
+        res["peer_run"] = dict(date=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                               load_before=load0, load_after=os.getloadavg(), ns=list(ns), repeats=repeats)
     if out:
         Path(out).write_text(json.dumps(res, indent=1))
         log(f"wrote {out}")
