@@ -77,17 +77,18 @@ def test_gran_hooke_coefficients_give_jaxdems_contact_and_wall_forces(tmp_path):
     R = bench.RADIUS
     delta = 1e-3 * R
     x = np.array([[0.1, 0.1, 0.1], [0.1 + 2 * R - delta, 0.1, 0.1], [0.3, 0.1, R - delta]])
+    with jax.enable_x64(True):
+        scene, _ = bench.granular_scene(3, "float64", gravity=False,
+                                        layout=(x, np.zeros_like(x), np.zeros(3), np.array([0.4, 0.2, 0.4])))
+        m = jd.build(scene, native=False)
+        p = m.params()
+        st = m.init_state(p)
+        force = jax.jit(lambda v: m.forces(p, m.derived(p), st.x0, v, st.t, st.intact, st.nbrs, u=st.u)[0])
+    c = peer.granular_coefficients(m)
     for vt in (1e-4, 0.3):                                  # viscous and Coulomb branch of Eq. 5
         v = np.array([[0.0, 0.0, 0.0], [-1e-3, vt, 0.0], [vt, 0.0, -1e-3]])
         with jax.enable_x64(True):
-            scene, _ = bench.granular_scene(3, "float64", gravity=False,
-                                            layout=(x, v, np.zeros(3), np.array([0.4, 0.2, 0.4])))
-            m = jd.build(scene, native=False)
-            p = m.params()
-            st = m.init_state(p, velocity=v)
-            F = np.asarray(m.forces(p, m.derived(p), st.x0, jax.numpy.asarray(v), st.t, st.intact, st.nbrs,
-                                    u=st.u)[0])
-        c = peer.granular_coefficients(m)
+            F = np.asarray(force(jax.numpy.asarray(v)))
         meff = c["mass"] / 2
         # pair on particle 1 (n = +x from 0 to 1): normal pushes +x, tangential opposes +y slip
         fn = c["kn"] * delta - meff * c["gamma_n"] * (-1e-3)
