@@ -586,6 +586,7 @@ def peer_compare(ns=(1000, 10000, 100000), quick=False, procs=1, repeats=3, case
                 times = [r["loop_s"] for r in lr]
                 lb = lr[int(np.argmin(times))]
                 R = bonded_params()["radius"] if case == "squeeze" else granular_params()["radius"]
+                d = 2 * R
                 exclude = None
                 if case == "squeeze":
                     import jaxdem as jd
@@ -610,7 +611,6 @@ def peer_compare(ns=(1000, 10000, 100000), quick=False, procs=1, repeats=3, case
                     if jx["n"] != natoms:
                         raise RuntimeError(f"{case}: jaxdem has {jx['n']} particles, LAMMPS {natoms}")
                     z = np.load(npz)
-                    d = 2 * R
                     jx["ratio"] = jx["particle_steps_per_s"] / lam["particle_steps_per_s"]
                     jx["ratio_cpu"] = jx["particle_steps_per_cpu_s"] / lam["particle_steps_per_cpu_s"]
                     jx["max_diff_end_d"] = float(np.abs(z["end"] - lb["end"]).max() / d)
