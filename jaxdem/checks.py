@@ -54,6 +54,8 @@ def particle_counts(scene) -> list[int]:
     for b in scene.bodies:
         if b.lattice == "explicit":
             out.append(int(np.shape(b.positions)[0]))
+        elif b.lattice == "random":
+            out.append(b.random_count())
         else:
             out.append(lattice_count(b.lattice, b.lo, b.hi, 2.0 * float(b.radius)))
     return out
@@ -123,11 +125,7 @@ def estimate_memory(scene, counts=None, *, n_frames: int | None = None,
     for b, k in zip(scene.bodies, counts):
         if k == 0:
             continue
-        if b.lattice == "explicit":
-            rad = np.asarray(b.radii if b.radii is not None else b.radius, np.float64)
-            r_lo, r_hi = float(np.min(rad)), float(np.max(rad))
-        else:
-            r_lo = r_hi = float(b.radius)
+        r_lo, r_hi = b.radius_bounds()
         radii.append(r_hi)
         rmin = min(rmin, r_lo)
         m = mats[b.material]

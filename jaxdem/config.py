@@ -54,8 +54,10 @@ def _make(cls, table, path, skip=()):
     return table
 
 
-def scene_from_dict(d: dict) -> Scene:
-    """Build a :class:`Scene` from a parsed TOML document, checking every key."""
+def scene_from_dict(d: dict, base: str | Path | None = None) -> Scene:
+    """Build a :class:`Scene` from a parsed TOML document, checking every key. A body's
+    ``positions`` given as a file name is read relative to ``base`` (the scene file's
+    folder; default: the working directory)."""
     if not isinstance(d, dict):
         raise SceneError("scene", d, "a TOML table")
     for k in d:
@@ -72,7 +74,10 @@ def scene_from_dict(d: dict) -> Scene:
                  for name, t in mats_t.items()]
     bodies = []
     for k, t in enumerate(_list(d, "bodies")):
-        bodies.append(Body(**_make(Body, t, f"bodies[{k}]")))
+        t = dict(_make(Body, t, f"bodies[{k}]"))
+        if isinstance(t.get("positions"), str) and base is not None:
+            t["positions"] = str(Path(base) / t["positions"])   # an absolute name stays
+        bodies.append(Body(**t))
     boundaries = []
     for k, t in enumerate(_list(d, "boundaries")):
         path = f"boundaries[{k}]"
@@ -122,6 +127,8 @@ def load_scene(source: str | Path, overrides: list[str] | tuple = ()) -> Scene:
     given twice (also as ``hammer.velocity`` and ``bodies.hammer.velocity``) is refused
     with both values."""
     d = read_scene_dict(source)
+    p = Path(source)
+    base = p.parent if p.suffix == ".toml" and p.exists() else None
     seen = {}
     for item in overrides:
         key = apply_override(d, item)
@@ -129,7 +136,7 @@ def load_scene(source: str | Path, overrides: list[str] | tuple = ()) -> Scene:
             raise SceneError(f"--set {key}", [seen[key], item],
                              f"one value per key: {key} is set twice, by {seen[key]!r} and {item!r}")
         seen[key] = item
-    return scene_from_dict(d)
+    return scene_from_dict(d, base)
 
 
 def apply_override(d: dict, item: str) -> str:

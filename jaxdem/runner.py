@@ -412,6 +412,9 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
     if resume:
         with h5py.File(out, "r") as f:
             ck = read_checkpoint(f)
+            x0 = f["particles/initial_position"][...] if "particles/initial_position" in f else None
+        if x0 is not None:
+            _check_same_particles(out, x0, model.a["position"])
         meta = ck["meta"]
         for k in ("spf", "spr", "n_blocks"):
             if int(meta.get(k, -1)) != plan[k]:
@@ -646,6 +649,22 @@ def _attrs(model: Model) -> dict:
             "material_names": [m.name for m in model.scene.materials],
             "body_names": [b.name for b in model.scene.bodies],
             "boundary_names": list(model.boundary_names) or [""]}
+
+
+def _check_same_particles(out, stored, built) -> None:
+    """Refuse to resume a run whose particles the scene no longer makes (a random body's
+    insertion or a positions file that changed since): the stored scene names the
+    particles, not their coordinates."""
+    built = np.asarray(built, np.float64)
+    if stored.shape != built.shape:
+        raise SceneError("--resume", str(out), f"a result of these particles: {stored.shape[0]} in "
+                         f"the file, {built.shape[0]} made by the scene here")
+    bad = np.flatnonzero(np.any(stored != built, axis=1))
+    if len(bad):
+        i = int(bad[0])
+        raise SceneError("--resume", str(out), f"a result of these particles: particle {i} starts at "
+                         f"{stored[i].tolist()} in the file, {built[i].tolist()} as the scene makes it "
+                         "here (a random body's insertion or a positions file changed)")
 
 
 def _particles(model: Model, params) -> dict:

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import KW_ONLY, dataclass, field
 from typing import Any
 
 import numpy as np
 
 from .errors import SceneError
+from . import packing
 from .lattice import CELL_VOLUME, lattice_points, spatial_order
 
 # ---------------------------------------------------------------------------------
@@ -167,7 +169,21 @@ class Body:
     """A body made of particles of one material.
 
     lattice: "cubic" or "fcc" fill the box [lo, hi] with spheres of ``radius``;
-        "explicit" takes ``positions`` (n, 3) and ``radii`` (n,) or one radius.
+        "explicit" takes ``positions`` (n, 3) and ``radii`` (n,) or one radius;
+        "random" places ``count`` grains (or as many as fill the volume ``fraction`` of
+        the box) without overlap in [lo, hi] by seeded random sequential insertion
+        (:func:`jaxdem.packing.random_packing`), of one ``radius`` or of radii uniform
+        in ``radius = [r_min, r_max]``. A poured bed is a random body above a floor
+        that the run settles under gravity (docs/examples.md, "A poured bed").
+    positions: an (n, 3) array [m], or the path of a ``.csv`` or ``.npy`` file of
+        columns x, y, z and optionally the radius (:func:`jaxdem.packing.read_positions`;
+        in a scene file, relative to the file's folder). The file is read when the body
+        is made: the body, and the scene a result stores, hold the array.
+    count, fraction: the size of a random body, one of the two: a number of grains,
+        or a volume fraction of the box (at most :data:`jaxdem.packing.MAX_FRACTION`),
+        count = round(fraction V / <4/3 pi r^3>).
+    seed: the seed of a random body's insertion (NumPy's default_rng): the same seed
+        gives the same grains.
     mass_model: "cell" gives each particle the mass of its lattice cell (compact
         solids: the bulk density equals rho), "sphere" the mass of the sphere (grains);
         "auto" is "cell" for a bonded lattice body and "sphere" otherwise.
@@ -195,18 +211,110 @@ class Body:
     mass_model: str = "auto"
     angular_velocity: Any = (0.0, 0.0, 0.0)
     order: str = "given"
+    count: int | None = None
+    fraction: float | None = None
+    seed: int = 0
+
+    def __post_init__(self):
+        # a positions file is read now, so that the body (and a stored scene) holds the
+        # array; a file that cannot be read is reported by validate, naming the field
+        self._positions_error = None
+        if isinstance(self.positions, (str, os.PathLike)):
+            source = os.fspath(self.positions)
+            try:
+                pos, rad = packing.read_positions(source)
+            except packing.PositionsFileError as e:
+                self._positions_error = e.expected
+                return
+            if rad is not None and (self.radii is not None or self.radius is not None):
+                self._positions_error = (f"a file without a radius column, or no radius/radii: "
+                                         f"{source} has a radius column and the body sets "
+                                         f"{'radii' if self.radii is not None else 'radius'} too")
+                return
+            self.positions = pos
+            if rad is not None:
+                self.radii = rad
+
+    def radius_bounds(self) -> tuple[float, float]:
+        """(smallest, largest) radius of the body's particles [m] (fields valid)."""
+        if self.lattice == "explicit":
+            rad = np.asarray(self.radii if self.radii is not None else self.radius, np.float64)
+            return float(np.min(rad)), float(np.max(rad))
+        if self.lattice == "random" and np.ndim(self.radius) == 1:
+            return float(self.radius[0]), float(self.radius[1])
+        return float(self.radius), float(self.radius)
+
+    def random_count(self) -> int:
+        """Grains of a random body: ``count``, or the grains of ``fraction`` of the box."""
+        if self.count is not None:
+            return int(self.count)
+        return packing.count_for_fraction(self.lo, self.hi, *self.radius_bounds(), float(self.fraction))
+
+    def _validate_random(self, path: str) -> None:
+        r = self.radius
+        if isinstance(r, (list, tuple, np.ndarray)):
+            if len(r) != 2:
+                raise SceneError(f"{path}.radius", r, "a radius, or [r_min, r_max] of a random body")
+            r_lo = _num(f"{path}.radius[0]", r[0], lo=0, lo_open=True)
+            _num(f"{path}.radius[1]", r[1], lo=r_lo)
+        else:
+            _num(f"{path}.radius", r, lo=0, lo_open=True)
+        r_lo, r_hi = self.radius_bounds()
+        for k in ("positions", "radii"):
+            if getattr(self, k) is not None:
+                raise SceneError(f"{path}.{k}", getattr(self, k), "no value with lattice = "
+                                 "\"random\" (the insertion makes the grains; \"explicit\" takes them)")
+        if (self.count is None) == (self.fraction is None):
+            raise SceneError(f"{path}.count", self.count, "a number of grains, or a volume fraction "
+                             "(fraction), for a random body: one of the two")
+        if self.count is not None:
+            if isinstance(self.count, bool) or not isinstance(self.count, (int, np.integer)) \
+                    or not 1 <= self.count <= packing.MAX_GRAINS:
+                raise SceneError(f"{path}.count", self.count,
+                                 f"a whole number of grains in [1, {packing.MAX_GRAINS:.0e}]")
+        else:
+            _num(f"{path}.fraction", self.fraction, lo=0, lo_open=True, hi=packing.MAX_FRACTION)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise SceneError(f"{path}.seed", self.seed, "a whole number >= 0")
+        lo, hi = _vec3(f"{path}.lo", self.lo), _vec3(f"{path}.hi", self.hi)
+        for k in range(3):
+            if hi[k] - lo[k] < 2 * r_hi * (1 - 1e-9):
+                raise SceneError(f"{path}.hi[{k}]", float(hi[k]),
+                                 f"at least lo[{k}] + 2*radius = {lo[k] + 2 * r_hi:g} "
+                                 "so that the region holds one grain")
+        if self.count is not None:
+            n = int(self.count)
+            phi = n * packing.mean_sphere_volume(r_lo, r_hi) / float(np.prod(hi - lo))
+            if phi > packing.MAX_FRACTION:
+                raise SceneError(f"{path}.count", self.count,
+                                 f"at most the grains of a volume fraction {packing.MAX_FRACTION} of "
+                                 f"the box (random insertion jams near 0.38, less in a box): "
+                                 f"{n} grains fill {phi:.3g}")
+        else:
+            n = self.random_count()
+            if n > packing.MAX_GRAINS:
+                raise SceneError(f"{path}.fraction", self.fraction,
+                                 f"a fraction of at most {packing.MAX_GRAINS:.0e} grains ({n} here)")
 
     def validate(self, path: str, materials: dict[str, Material]) -> None:
         _name(f"{path}.name", self.name)
         if not isinstance(self.material, str) or self.material not in materials:
             raise SceneError(f"{path}.material", self.material,
                              "the name of a material in the scene: " + ", ".join(sorted(materials)))
-        _choice(f"{path}.lattice", self.lattice, ("cubic", "fcc", "explicit"))
+        _choice(f"{path}.lattice", self.lattice, ("cubic", "fcc", "explicit", "random"))
         _choice(f"{path}.mass_model", self.mass_model, ("auto", "cell", "sphere"))
         _choice(f"{path}.order", self.order, ("given", "spatial"))
         _vec3(f"{path}.velocity", self.velocity)
         _vec3(f"{path}.angular_velocity", self.angular_velocity)
-        if self.lattice == "explicit":
+        if getattr(self, "_positions_error", None) is not None:
+            raise SceneError(f"{path}.positions", self.positions, self._positions_error)
+        if self.lattice != "random":
+            for k in ("count", "fraction"):
+                if getattr(self, k) is not None:
+                    raise SceneError(f"{path}.{k}", getattr(self, k), "no value unless lattice = \"random\"")
+        if self.lattice == "random":
+            self._validate_random(path)
+        elif self.lattice == "explicit":
             if self.positions is None:
                 raise SceneError(f"{path}.positions", None, "an (n, 3) array of particle centres")
             pos = _array(f"{path}.positions", self.positions, "a non-empty (n, 3) array of numbers")
@@ -236,19 +344,30 @@ class Body:
                                      f"at least lo[{k}] + 2*radius = {lo[k] + 2 * self.radius:g} "
                                      "so that the region holds one particle")
 
-    def particles(self, material: Material) -> dict[str, np.ndarray]:
+    def particles(self, material: Material, path: str = "body") -> dict[str, np.ndarray]:
         """Centres, radii and mass volumes of this body's particles, in the body's
-        ``order``, and the row of each in the body's input (``source_index``)."""
+        ``order``, and the row of each in the body's input (``source_index``; a random
+        body's input is the insertion's packing, in rows). ``path`` names the body in
+        the error of a random body the insertion cannot fill."""
         if self.lattice == "explicit":
             pos = np.asarray(self.positions, dtype=np.float64)
             rad = self.radii if self.radii is not None else self.radius
             rad = np.broadcast_to(np.asarray(rad, dtype=np.float64), (len(pos),)).copy()
+        elif self.lattice == "random":
+            n = self.random_count()
+            try:
+                pos, rad = packing.random_packing(self.lo, self.hi, *self.radius_bounds(), n, int(self.seed))
+            except packing.PackingError as e:
+                key = "count" if self.count is not None else "fraction"
+                raise SceneError(f"{path}.{key}", getattr(self, key),
+                                 f"grains random sequential insertion can place in the box: it {e}; "
+                                 "ask for fewer grains or a larger box (or another seed)") from None
         else:
             pos = lattice_points(self.lattice, self.lo, self.hi, 2.0 * self.radius)
             rad = np.full(len(pos), float(self.radius))
         model = self.mass_model
         if model == "auto":
-            bonded = material.tensile_strength > 0 and self.lattice != "explicit"
+            bonded = material.tensile_strength > 0 and self.lattice in CELL_VOLUME
             model = "cell" if bonded else "sphere"
         if model == "cell":
             vol = CELL_VOLUME[self.lattice] * (2.0 * rad) ** 3
@@ -511,9 +630,9 @@ class Scene:
                     raise SceneError(f"bodies[{k}].angular_velocity", list(b.angular_velocity),
                                      "(0, 0, 0) unless run.rotations = true")
         for k, b in enumerate(self.bodies):
-            if b.lattice == "explicit" and b.mass_model == "cell":
+            if b.lattice in ("explicit", "random") and b.mass_model == "cell":
                 raise SceneError(f"bodies[{k}].mass_model", "cell",
-                                 "'sphere' or 'auto' for an explicit body (it has no lattice cell)")
+                                 f"'sphere' or 'auto' for an {b.lattice} body (it has no lattice cell)")
         # counted, not made: a scene too large for memory is refused before allocation
         from .checks import check_geometry, check_memory, particle_counts
         counts = particle_counts(self)
@@ -521,7 +640,8 @@ class Scene:
             if counts[k] == 0:
                 raise SceneError(f"bodies[{k}]", b.name, "a body with at least one particle")
         check_memory(self, counts, n_frames=1, frames_per_chunk=1)   # frames: after build
-        check_geometry(self, [b.particles(mats[b.material]) for b in self.bodies])
+        check_geometry(self, [b.particles(mats[b.material], f"bodies[{k}]")
+                              for k, b in enumerate(self.bodies)])
 
     def replace(self, **kw) -> "Scene":
         return dataclasses.replace(self, **kw)
