@@ -218,7 +218,7 @@ def read_positions(path) -> tuple[np.ndarray, np.ndarray | None]:
     if p.suffix.lower() not in (".csv", ".npy"):
         raise PositionsFileError("a .csv or .npy file of particle centres (or an (n, 3) array)")
     if not p.is_file():
-        raise PositionsFileError(f"a .csv or .npy file that exists ({p} does not)")
+        raise PositionsFileError(f"a .csv or .npy file that exists ({p} does not exist)")
     stat = p.stat()
     pos, rad = _read(str(p.resolve()), stat.st_mtime_ns, stat.st_size)
     return pos.copy(), None if rad is None else rad.copy()

@@ -89,3 +89,64 @@ def test_missing_required_key(no_compile):
     with pytest.raises(jd.SceneError) as e:
         scene_from_dict(d)
     assert e.value.field == "bodies[0].material"
+
+
+# positions files and random bodies: each refusal names the field, the value (the file,
+# the count) and what was expected, before anything is compiled
+
+@pytest.mark.parametrize("name,content,expected", [
+    ("missing.csv", None, "does not exist"),
+    ("grains.txt", "0,0,0\n", "a .csv or .npy file"),
+    ("two.csv", "0,0\n0.03,0\n", "3 columns x, y, z or 4 x, y, z, radius (its shape is (2, 2))"),
+    ("nan.csv", "0,0,0\n0.03,nan,0\n", "row 1 column y is nan"),
+    ("word.csv", "0,0,0\n0.03,zero,0\n", "numbers in every column"),
+    ("ragged.csv", "0,0,0\n0.03,0\n", "3 columns on every line (line 2 has 2)"),
+    ("header.csv", "a,b,c\n0,0,0\n", "a header naming the columns x, y, z"),
+    ("radius.csv", "0,0,0,0.01\n0.03,0,0,0.01\n", "has a radius column and the body sets radius"),
+    ("bad.npy", b"not an npy file", "a .npy file of numbers NumPy can read"),
+])
+def test_bad_positions_file(no_compile, tmp_path, name, content, expected):
+    f = tmp_path / name
+    if isinstance(content, bytes):
+        f.write_bytes(content)
+    elif content is not None:
+        f.write_text(content)
+    expect(grains(positions=str(f)), "bodies[0].positions", name)
+    with pytest.raises(jd.SceneError) as e:
+        jd.simulate(grains(positions=str(f)))
+    assert expected in str(e.value)
+
+
+def test_positions_file_of_a_scene_is_named_with_its_folder(no_compile, tmp_path):
+    """A relative file name in a scene file is looked for in the scene's folder, and
+    the refusal shows where."""
+    toml = tmp_path / "s.toml"
+    toml.write_text('[materials.sand]\ndensity = 1.0e3\nyoung = 1e7\n[[bodies]]\nname = "g"\n'
+                    'material = "sand"\nlattice = "explicit"\npositions = "bed.csv"\nradius = 0.01\n')
+    with pytest.raises(jd.SceneError) as e:
+        jd.load_scene(toml)
+    assert e.value.field == "bodies[0].positions" and e.value.value == str(tmp_path / "bed.csv")
+
+
+RANDOM = dict(lattice="random", positions=None, lo=(0, 0, 0), hi=(0.1, 0.1, 0.1), radius=0.01, count=20)
+
+
+@pytest.mark.parametrize("body,field,expected", [
+    (dict(fraction=0.2), "bodies[0].count", "one of the two"),
+    (dict(count=None), "bodies[0].count", "one of the two"),
+    (dict(count=None, fraction=0.5), "bodies[0].fraction", "<= 0.36"),
+    (dict(count=200), "bodies[0].count", "200 grains fill 0.838"),
+    (dict(count=2.5), "bodies[0].count", "a whole number of grains"),
+    (dict(radius=[0.01, 0.005]), "bodies[0].radius[1]", ">= 0.01"),
+    (dict(radius=[0.01, 0.02, 0.03]), "bodies[0].radius", "[r_min, r_max]"),
+    (dict(seed=-1), "bodies[0].seed", "a whole number >= 0"),
+    (dict(hi=(0.1, 0.1, 0.015)), "bodies[0].hi[2]", "holds one grain"),
+    (dict(radii=[0.01] * 20), "bodies[0].radii", "no value with lattice = \"random\""),
+    (dict(mass_model="cell"), "bodies[0].mass_model", "random body"),
+    (dict(lattice="cubic"), "bodies[0].count", "no value unless lattice = \"random\""),
+])
+def test_bad_random_body(no_compile, body, field, expected):
+    kw = dict(RANDOM)
+    kw.update(body)
+    msg = expect(grains(**kw), field, "")
+    assert expected in msg
