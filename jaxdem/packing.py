@@ -14,7 +14,7 @@ particle centres read from a file.
   centres; a request above :data:`MAX_FRACTION` is refused, one that the insertion
   does not reach within its attempts is refused with what it reached. This is a loose
   packing, every grain free of its neighbours: a *poured* bed is this packing placed
-  above a floor and settled under gravity by the run itself (docs/examples.md,
+  above a floor and settled under gravity by the run itself (docs/granular.md,
   "A poured bed").
 * :func:`read_positions`: an ``(n, 3)`` or ``(n, 4)`` array (x, y, z[, radius]) from a
   ``.csv`` (header optional) or ``.npy`` file, ``Body.positions = "file.csv"``.

@@ -174,7 +174,7 @@ class Body:
         the box) without overlap in [lo, hi] by seeded random sequential insertion
         (:func:`jaxdem.packing.random_packing`), of one ``radius`` or of radii uniform
         in ``radius = [r_min, r_max]``. A poured bed is a random body above a floor
-        that the run settles under gravity (docs/examples.md, "A poured bed").
+        that the run settles under gravity (docs/granular.md, "A poured bed").
     positions: an (n, 3) array [m], or the path of a ``.csv`` or ``.npy`` file of
         columns x, y, z and optionally the radius (:func:`jaxdem.packing.read_positions`;
         in a scene file, relative to the file's folder). The file is read when the body
@@ -308,6 +308,10 @@ class Body:
         _vec3(f"{path}.angular_velocity", self.angular_velocity)
         if getattr(self, "_positions_error", None) is not None:
             raise SceneError(f"{path}.positions", self.positions, self._positions_error)
+        if isinstance(self.positions, (str, os.PathLike)):
+            raise SceneError(f"{path}.positions", os.fspath(self.positions),
+                             "an (n, 3) array: a file name is read when the body is made "
+                             "(Body(positions=\"file.csv\") or a scene file), not when set later")
         if self.lattice != "random":
             for k in ("count", "fraction"):
                 if getattr(self, k) is not None:

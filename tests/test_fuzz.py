@@ -1,7 +1,8 @@
 """Input fuzzing: hypothesis mutates the built-in demo scene (as a
 TOML document, as a Python dict and as Python dataclasses) with wrong types, missing
 keys, unknown keys, negative, zero, NaN and infinite values, empty bodies, overlapping
-bodies, particles outside the walls and scenes too large for memory. Every input
+bodies, particles outside the walls, random bodies of any count, fraction, seed and
+radius range, and scenes too large for memory. Every input
 must give either a valid scene or a SceneError whose message names the field and
 the value, raised before anything is compiled, quickly (no hang).
 
@@ -95,7 +96,7 @@ values = st.one_of(
 @st.composite
 def mutation(draw):
     kind = draw(st.sampled_from(["set", "set", "set", "drop", "unknown", "empty", "overlap",
-                                 "outside", "huge", "explicit"]))
+                                 "outside", "huge", "explicit", "random"]))
     if kind == "set":
         return ("set", draw(st.sampled_from(PATHS)), draw(values))
     if kind == "drop":
@@ -113,6 +114,11 @@ def mutation(draw):
         return ("explicit", draw(st.integers(0, 1)), draw(st.one_of(st.lists(
             st.lists(st.floats(-0.05, 0.2, allow_nan=False), min_size=3, max_size=3), max_size=4), values)),
             draw(st.one_of(st.floats(-0.01, 0.02), st.lists(st.floats(0.0, 0.01), max_size=4), values)))
+    if kind == "random":
+        return ("random", draw(st.integers(0, 1)), draw(st.one_of(st.integers(0, 400), values)),
+                draw(st.one_of(st.none(), st.floats(0.0, 0.5), values)),
+                draw(st.one_of(st.none(), st.integers(0, 3), values)),
+                draw(st.one_of(st.none(), st.lists(st.floats(0.001, 0.01), min_size=2, max_size=2), values)))
     return (kind,)
 
 
@@ -149,6 +155,12 @@ def apply(d, m):
         b["lattice"], b["positions"] = "explicit", m[2]
         b.pop("radius", None)
         b["radii" if isinstance(m[3], list) else "radius"] = m[3]
+    elif kind == "random":      # a random body: its count, fraction, seed and radius range
+        b = d["bodies"][m[1]]
+        b["lattice"] = "random"
+        for k, v in zip(("count", "fraction", "seed", "radius"), m[2:]):
+            if v is not None:
+                b[k] = v
     return d
 
 
