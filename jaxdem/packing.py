@@ -6,7 +6,9 @@ particle centres read from a file.
   pending grain draws a uniform candidate centre in the box (its sphere inside the
   box); a candidate that overlaps a grain already placed, or an earlier candidate of
   the same round, is dropped and the grain draws again. Radii are uniform in
-  [r_min, r_max] (monodisperse when equal), drawn once and inserted largest first.
+  [r_min, r_max] (monodisperse when equal), drawn once and inserted largest first (a
+  round draws for the next 2048 grains waiting, so a small grain never takes the
+  room of a much larger one that waits).
   The result is deterministic for a seed (NumPy's ``default_rng(seed)``, PCG64) and
   returned in the lattices' row order (:func:`jaxdem.lattice.spatial_order`).
   RSA of equal spheres jams at a volume fraction of 0.384 in an unbounded space
@@ -40,8 +42,9 @@ MAX_FRACTION = 0.36
 MAX_GRAINS = 10 ** 7
 #: candidate centres drawn per grain, at most, before the insertion gives up
 ATTEMPTS_PER_GRAIN = 400
-#: candidate centres drawn per round of the insertion, once few grains remain
+#: candidate centres drawn per round of the insertion, and the grains that draw them
 ROUND = 8192
+WINDOW = 2048
 
 
 class PackingError(ValueError):
@@ -84,7 +87,7 @@ def random_packing(lo, hi, r_min: float, r_max: float, count: int, seed: int = 0
     return pos.copy(), rad.copy()
 
 
-@functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=4)
 def _insert(lo, hi, r_min, r_max, count, seed, attempts_per_grain):
     rng = np.random.default_rng(seed)
     lo, hi = np.array(lo), np.array(hi)
@@ -105,10 +108,12 @@ def _insert(lo, hi, r_min, r_max, count, seed, attempts_per_grain):
         if drawn >= budget:
             frac = float(np.sum(4.0 / 3.0 * np.pi * placed_r[:n_placed] ** 3) / np.prod(hi - lo))
             raise PackingError(n_placed, count, frac, drawn)
-        # a round: every pending grain draws candidate centres, uniform in the box
-        # shrunk by its radius (several each once few grains remain: ROUND in all)
-        per = max(1, min(ROUND // len(pending), 256))
-        grain = np.repeat(pending, per)
+        # a round: the next WINDOW pending grains (the largest: a smaller grain does
+        # not take the room of a larger one that waits) draw candidate centres, uniform
+        # in the box shrunk by the radius (several each once few remain: ROUND in all)
+        active = pending[:WINDOW]
+        per = max(1, min(ROUND // len(active), 256))
+        grain = np.repeat(active, per)
         r = radii[grain]
         x = rng.uniform(lo + r[:, None], hi - r[:, None])
         drawn += len(grain)
