@@ -7,8 +7,8 @@ particle centres read from a file.
   box); a candidate that overlaps a grain already placed, or an earlier candidate of
   the same round, is dropped and the grain draws again. Radii are uniform in
   [r_min, r_max] (monodisperse when equal), drawn once and inserted largest first (a
-  round draws for the next 2048 grains waiting, so a small grain never takes the
-  room of a much larger one that waits).
+  round draws for the next 2048 grains waiting only, so that grains far down the
+  order do not take the room of larger ones still waiting).
   The result is deterministic for a seed (NumPy's ``default_rng(seed)``, PCG64) and
   returned in the lattices' row order (:func:`jaxdem.lattice.spatial_order`).
   RSA of equal spheres jams at a volume fraction of 0.384 in an unbounded space

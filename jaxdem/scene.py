@@ -224,10 +224,10 @@ class Body:
             try:
                 pos, rad = packing.read_positions(source)
             except packing.PositionsFileError as e:
-                self._positions_error = e.expected
+                self._positions_error = (source, e.expected)
                 return
             if rad is not None and (self.radii is not None or self.radius is not None):
-                self._positions_error = (f"a file without a radius column, or no radius/radii: "
+                self._positions_error = (source, f"a file without a radius column, or no radius/radii: "
                                          f"{source} has a radius column and the body sets "
                                          f"{'radii' if self.radii is not None else 'radius'} too")
                 return
@@ -306,9 +306,10 @@ class Body:
         _choice(f"{path}.order", self.order, ("given", "spatial"))
         _vec3(f"{path}.velocity", self.velocity)
         _vec3(f"{path}.angular_velocity", self.angular_velocity)
-        if getattr(self, "_positions_error", None) is not None:
-            raise SceneError(f"{path}.positions", self.positions, self._positions_error)
         if isinstance(self.positions, (str, os.PathLike)):
+            err = getattr(self, "_positions_error", None)
+            if err is not None and err[0] == os.fspath(self.positions):
+                raise SceneError(f"{path}.positions", err[0], err[1])
             raise SceneError(f"{path}.positions", os.fspath(self.positions),
                              "an (n, 3) array: a file name is read when the body is made "
                              "(Body(positions=\"file.csv\") or a scene file), not when set later")
