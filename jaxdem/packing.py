@@ -7,8 +7,8 @@ particle centres read from a file.
   box); a candidate that overlaps a grain already placed, or an earlier candidate of
   the same round, is dropped and the grain draws again. Radii are uniform in
   [r_min, r_max] (monodisperse when equal), drawn once and inserted largest first (a
-  round draws for the next 2048 grains waiting only, so that grains far down the
-  order do not take the room of larger ones still waiting).
+  round draws for the next grains waiting only, 2048 or an eighth of them, so that
+  grains far down the order do not take the room of larger ones still waiting).
   The result is deterministic for a seed (NumPy's ``default_rng(seed)``, PCG64) and
   returned in the lattices' row order (:func:`jaxdem.lattice.spatial_order`).
   RSA of equal spheres jams at a volume fraction of 0.384 in an unbounded space
@@ -43,6 +43,7 @@ MAX_GRAINS = 10 ** 7
 #: candidate centres drawn per grain, at most, before the insertion gives up
 ATTEMPTS_PER_GRAIN = 400
 #: candidate centres drawn per round of the insertion, and the grains that draw them
+#: (at least; an eighth of those waiting if more)
 ROUND = 8192
 WINDOW = 2048
 
@@ -111,7 +112,7 @@ def _insert(lo, hi, r_min, r_max, count, seed, attempts_per_grain):
         # a round: the next WINDOW pending grains (the largest: a smaller grain does
         # not take the room of a larger one that waits) draw candidate centres, uniform
         # in the box shrunk by the radius (several each once few remain: ROUND in all)
-        active = pending[:WINDOW]
+        active = pending[:max(WINDOW, len(pending) // 8)]
         per = max(1, min(ROUND // len(active), 256))
         grain = np.repeat(active, per)
         r = radii[grain]
