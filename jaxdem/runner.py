@@ -572,6 +572,9 @@ class _Loop:
         run, plan, out = self.run, self.plan, self.out
         with h5py.File(out, "r") as f:
             ck = read_checkpoint(f)
+            x0 = f["particles/initial_position"][...] if "particles/initial_position" in f else None
+        if x0 is not None:
+            _check_same_particles(out, x0, self.model.a["position"])
         meta = ck["meta"]
         for key in ("spf", "spr", "n_blocks"):
             if int(meta.get(key, -1)) != plan[key]:
@@ -862,6 +865,22 @@ def _attrs(model: Model) -> dict:
             "body_names": [b.name for b in model.scene.bodies],
             "boundary_names": list(model.boundary_names) or [""],
             **({"group_names": list(model.group_names)} if model.group_names else {})}
+
+
+def _check_same_particles(out, stored, built) -> None:
+    """Refuse to resume a run whose particles the scene no longer makes (a random body's
+    insertion or a positions file that changed since): the stored scene names the
+    particles, not their coordinates."""
+    built = np.asarray(built, np.float64)
+    if stored.shape != built.shape:
+        raise SceneError("--resume", str(out), f"a result of these particles: {stored.shape[0]} in "
+                         f"the file, {built.shape[0]} made by the scene here")
+    bad = np.flatnonzero(np.any(stored != built, axis=1))
+    if len(bad):
+        i = int(bad[0])
+        raise SceneError("--resume", str(out), f"a result of these particles: particle {i} starts at "
+                         f"{stored[i].tolist()} in the file, {built[i].tolist()} as the scene makes it "
+                         "here (a random body's insertion or a positions file changed)")
 
 
 def _particles(model: Model, params) -> dict:
