@@ -19,6 +19,7 @@ def _run(args) -> int:
     _cache_switch(args)
     from .config import load_scene
     from .io import total_energy
+    from .interrupt import Interrupted
     from .runner import OutputError, SimulationError, simulate, stored_scene
     from .timing import line
     from .build import dt_report
@@ -54,8 +55,11 @@ def _run(args) -> int:
     except SimulationError as e:
         print(f"jaxdem: run stopped: {e}", file=sys.stderr)
         return 3
-    except KeyboardInterrupt:
-        print(f"jaxdem: interrupted; continue with `jaxdem run --resume {out}`", file=sys.stderr)
+    except Interrupted as e:
+        print(f"jaxdem: {e}", file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:   # a second Ctrl-C: at once, the file as of its last checkpoint
+        print(f"jaxdem: interrupted at once (second Ctrl-C); {_resumable(out)}", file=sys.stderr)
         return 130
     if not res.complete:
         print(f"jaxdem: stopped after {args.max_chunks} chunks ({len(res.frames['time'])} frames); "
@@ -83,6 +87,17 @@ def _run(args) -> int:
     print(f"wrote {out}")
     print(line(res.timings))
     return 0
+
+
+def _resumable(out) -> str:
+    """What an interrupted run's file offers: resuming, or starting again (its
+    checkpoint and frames read back as a resumed run reads them; reactions aside)."""
+    from .io import read_resumable
+    try:
+        read_resumable(out, ())
+    except SceneError as e:
+        return f"{out} cannot be resumed: {e.expected}"
+    return f"continue with `jaxdem run --resume {out}`"
 
 
 def _calibrate(args) -> int:
@@ -170,7 +185,7 @@ def _sweep(args) -> int:
     import numpy as np
 
     from .config import load_scene
-    from .runner import SimulationError
+    from .runner import OutputError, SimulationError
     from .sweep import parse_param, sweep
 
     scene = load_scene(args.scene, args.set or [])
@@ -187,6 +202,9 @@ def _sweep(args) -> int:
     try:
         res = sweep(scene, grid, out, precision=args.precision, progress=not args.quiet,
                     overwrite=args.overwrite)
+    except OutputError as e:
+        print(f"jaxdem: output error: {e}", file=sys.stderr)
+        return 4
     except SimulationError as e:
         print(f"jaxdem: sweep stopped: {e}", file=sys.stderr)
         return 3
@@ -300,6 +318,9 @@ def main(argv=None) -> int:
     except SceneError as e:
         print(f"jaxdem: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:   # before or after a run (importing, building, plotting)
+        print("jaxdem: interrupted", file=sys.stderr)
+        return 130
     return 1
 
 

@@ -18,6 +18,14 @@ set, with its sequence number, only after its data are flushed, so a kill at any
 moment leaves the previous checkpoint usable) and the root attribute ``complete``.
 ``jaxdem run --resume`` continues from it (:mod:`jaxdem.runner`). Format 1 files
 (no checkpoint) are read as they are and cannot be resumed.
+
+The root attribute ``writing`` is True from the file's creation (or its reopening by a
+resumed run) until a clean close, which sets it, and ``complete``, last, in a flush of
+its own. HDF5 updates its metadata in place, so a write that fails half way (a full
+disk) or a kill can leave metadata that points past the end of the file: a file still
+``writing`` is therefore never appended to again. A resumed run reads what the latest
+readable checkpoint covers (:func:`read_resumable`) and writes it to a new file that
+replaces the old one (:meth:`ResultWriter.rebuild`).
 """
 from __future__ import annotations
 
@@ -29,6 +37,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from .errors import SceneError
 from .xdmf import add_frame_views, write_xdmf
 
 FORMAT_VERSION = 2
@@ -36,6 +45,14 @@ READABLE_FORMATS = (1, 2)   # 1: the same layout without /checkpoint and `comple
 # angular_velocity: only in runs with run.rotations (a key a frame lacks is not written)
 FRAME_KEYS = ("time", "position", "velocity", "displacement", "stress", "broken_bonds", "bond_intact",
               "angular_velocity", "contacts")
+#: what h5py raises for a file it cannot read or write (a failed flush is a RuntimeError,
+#: a damaged link a KeyError, a damaged dataspace a ValueError)
+H5_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError)
+
+
+def oneline(e: Exception) -> str:
+    """An exception as one line: "Type: text" (HDF5's messages hold line breaks)."""
+    return f"{type(e).__name__}: {' '.join(str(e).split())}"
 ENERGY_KEYS = ("kinetic", "kinetic_leapfrog", "elastic", "gravity", "dissipated", "boundary_work",
                "external_work", "fracture")
 
@@ -102,29 +119,83 @@ def holding(out):
                 path.unlink()
 
 
-class ResultWriter:
-    """Append-only writer of one run's HDF5 file."""
+class Writer:
+    """What the writers of runs and sweeps share: a failed write (or any exception
+    inside :meth:`_writing`) abandons the file (:meth:`abandon`, ``failed``); it is
+    not written again."""
+
+    failed = False
+
+    @contextlib.contextmanager
+    def _writing(self):
+        """Abandon the file when the write inside fails (and re-raise)."""
+        if self.failed:
+            raise OSError(f"{self.path} was abandoned after a failed write")
+        try:
+            yield
+        except BaseException:
+            self.abandon()
+            raise
+
+    def _create(self, make) -> None:
+        """Open ``self.path`` anew and write its first objects (``make``); when that
+        fails the file, which holds no frame yet, is removed."""
+        self.f = h5py.File(self.path, "w")
+        try:
+            make()
+            self.f.flush()
+        except BaseException:
+            self.abandon()
+            with contextlib.suppress(OSError):
+                self.path.unlink()
+            raise
+
+    def abandon(self) -> None:
+        """Close after a failed write without writing anything more: HDF5 would
+        flush its metadata cache half way again (tested: that makes the file
+        unreadable), so its descriptor is first pointed at a read-only /dev/null."""
+        self.failed = True
+        try:
+            fd = self.f.id.get_vfd_handle()
+            nul = os.open(os.devnull, os.O_RDONLY)
+            os.dup2(nul, fd)
+            os.close(nul)
+        except Exception:  # noqa: BLE001 - best effort: the write error is reported anyway
+            pass
+        try:
+            self.f.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+class ResultWriter(Writer):
+    """Append-only writer of one run's HDF5 file. A write that fails abandons the
+    file (:class:`Writer`) and raises its error."""
+
+    xdmf = True   # rewrite the XDMF beside the file after each append
 
     def __init__(self, path, *, attrs: dict, particles: dict, bonds: dict, boundary_names):
         self.path = Path(path)
-        self.f = h5py.File(self.path, "w")
-        for k, v in attrs.items():
-            self.f.attrs[k] = v
-        self.f.attrs["format_version"] = FORMAT_VERSION
-        self.f.attrs["complete"] = False
-        g = self.f.create_group("particles")
-        for k, v in particles.items():
-            g.create_dataset(k, data=v)
-        g = self.f.create_group("bonds")
-        for k, v in bonds.items():
-            g.create_dataset(k, data=v)
         self.boundary_names = list(boundary_names)
-        self.f.create_group("frames")
-        self.f.create_group("energy")
-        self.f.create_group("boundaries")
-        for name in self.boundary_names:
-            self.f["boundaries"].create_group(name)
-        self.f.flush()
+
+        def make():
+            for k, v in attrs.items():
+                self.f.attrs[k] = v
+            self.f.attrs["format_version"] = FORMAT_VERSION
+            self.f.attrs["complete"] = False
+            self.f.attrs["writing"] = True
+            g = self.f.create_group("particles")
+            for k, v in particles.items():
+                g.create_dataset(k, data=v)
+            g = self.f.create_group("bonds")
+            for k, v in bonds.items():
+                g.create_dataset(k, data=v)
+            self.f.create_group("frames")
+            self.f.create_group("energy")
+            self.f.create_group("boundaries")
+            for name in self.boundary_names:
+                self.f["boundaries"].create_group(name)
+        self._create(make)
 
     def _append(self, group, name, data):
         data = np.asarray(data)
@@ -142,114 +213,239 @@ class ResultWriter:
     def append(self, frames: dict, reaction_time, reactions):
         """Append frames (dict of arrays with a leading frame axis) and boundary
         reaction samples ([k, B, 3]) and flush to disk."""
-        start = self.f["frames/time"].shape[0] if "time" in self.f["frames"] else 0
-        for k in FRAME_KEYS:
-            if k in frames:
-                self._append("frames", k, frames[k])
-        stop = self.f["frames/time"].shape[0]
-        self._append("energy", "time", frames["time"])
-        for k in ENERGY_KEYS:
-            self._append("energy", k, frames[k])
-        for b, name in enumerate(self.boundary_names):
-            self._append(f"boundaries/{name}", "time", reaction_time)
-            self._append(f"boundaries/{name}", "force", reactions[:, b, :])
-        if stop > start:
-            add_frame_views(self.f, start, stop)
-        self.f.flush()
-        if stop > start:
-            write_xdmf(self.f, self.path)
+        with self._writing():
+            start = self.f["frames/time"].shape[0] if "time" in self.f["frames"] else 0
+            for k in FRAME_KEYS:
+                if k in frames:
+                    self._append("frames", k, frames[k])
+            stop = self.f["frames/time"].shape[0]
+            self._append("energy", "time", frames["time"])
+            for k in ENERGY_KEYS:
+                self._append("energy", k, frames[k])
+            for b, name in enumerate(self.boundary_names):
+                self._append(f"boundaries/{name}", "time", reaction_time)
+                self._append(f"boundaries/{name}", "force", reactions[:, b, :])
+            if stop > start:
+                add_frame_views(self.f, start, stop)
+            self.f.flush()
+            if stop > start and self.xdmf:
+                write_xdmf(self.f, self.path)
 
     @classmethod
     def reopen(cls, path, n_frames: int, n_reactions: int, boundary_names) -> "ResultWriter":
-        """Open an interrupted result to append to, cut back to ``n_frames`` frames and
-        ``n_reactions`` reaction samples (what its checkpoint had written)."""
+        """Open an interrupted result that its writer closed cleanly (``writing`` is
+        False) to append to, cut back to ``n_frames`` frames and ``n_reactions``
+        reaction samples (what its checkpoint had written). ``writing`` is set, and
+        flushed, before anything else is changed."""
         self = cls.__new__(cls)
         self.path = Path(path)
         self.f = h5py.File(self.path, "r+")
         self.boundary_names = list(boundary_names)
-        for group, count in (("frames", n_frames), ("energy", n_frames)):
-            for name in list(self.f[group]):
-                if self.f[group][name].shape[0] > count:
-                    self.f[group][name].resize(count, axis=0)
-        for name in self.boundary_names:
-            g = self.f[f"boundaries/{name}"]
-            for k in list(g):
-                if g[k].shape[0] > n_reactions:
-                    g[k].resize(n_reactions, axis=0)
-        if "xdmf" in self.f:
-            for field in list(self.f["xdmf"]):
-                g = self.f["xdmf"][field]
-                if isinstance(g, h5py.Group):
-                    for k in [k for k in g if int(k) >= n_frames]:
-                        del g[k]
-        self.f.attrs["complete"] = False
-        self.f.flush()
-        if "time" in self.f["frames"]:
-            write_xdmf(self.f, self.path)
+        with self._writing():
+            self.f.attrs.modify("writing", True)
+            self.f.flush()
+            for group, count in (("frames", n_frames), ("energy", n_frames)):
+                for name in list(self.f[group]):
+                    if self.f[group][name].shape[0] > count:
+                        self.f[group][name].resize(count, axis=0)
+            for name in self.boundary_names:
+                g = self.f[f"boundaries/{name}"]
+                for k in list(g):
+                    if g[k].shape[0] > n_reactions:
+                        g[k].resize(n_reactions, axis=0)
+            if "xdmf" in self.f:
+                for field in list(self.f["xdmf"]):
+                    g = self.f["xdmf"][field]
+                    if isinstance(g, h5py.Group):
+                        for k in [k for k in g if int(k) >= n_frames]:
+                            del g[k]
+            self.f.attrs.modify("complete", False)
+            self.f.flush()
+            if "time" in self.f["frames"]:
+                write_xdmf(self.f, self.path)
         return self
+
+    @classmethod
+    def rebuild(cls, path, saved: dict) -> None:
+        """Replace ``path`` by a new file holding what ``saved`` (:func:`read_resumable`)
+        read from it: its attributes, particles and bonds, the frames, energies and
+        reactions its checkpoint covers, and that checkpoint. Written beside it and
+        moved over it (``os.replace``) once closed: the old file stays as it was until
+        the new one is complete."""
+        path = Path(path)
+        tmp = path.with_name(path.name + ".rebuild")
+        w = cls(tmp, attrs=saved["attrs"], particles=saved["particles"], bonds=saved["bonds"],
+                boundary_names=saved["boundary_names"])
+        w.xdmf = False   # the XDMF names the final file: written by reopen
+        try:
+            w.append(saved["frames"], saved["reaction_time"], saved["reactions"])
+            w.write_checkpoint(saved["checkpoint"]["arrays"], saved["checkpoint"]["meta"])
+            w.close()
+            os.replace(tmp, path)
+        except BaseException:
+            w.abandon()
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            raise
+
+    @classmethod
+    def resume(cls, path, saved: dict) -> "ResultWriter":
+        """The writer of a resumed run (``saved``: :func:`read_resumable`): the file
+        reopened in place when its last writer closed it, else (or when reopening it
+        fails) rebuilt from ``saved`` first."""
+        meta = saved["checkpoint"]["meta"]
+        args = (path, int(meta["n_frames"]), int(meta["n_reactions"]), saved["boundary_names"])
+        if saved["clean"]:
+            try:
+                return cls.reopen(*args)
+            except H5_ERRORS:
+                pass   # damaged after all: rebuilt from what was read
+        cls.rebuild(path, saved)
+        return cls.reopen(*args)
 
     def write_checkpoint(self, arrays: dict, meta: dict) -> None:
         """Store the state after a chunk in the slot not holding the latest checkpoint:
         clear its ``valid`` flag, write and flush the arrays, then set ``seq`` and
         ``valid``: a kill at any moment leaves one complete checkpoint."""
-        ck = self.f.require_group("checkpoint")
-        latest = read_checkpoint(self.f, arrays=False)
-        seq = 0 if latest is None else latest["meta"]["seq"] + 1
-        slot = "1" if latest is not None and latest["slot"] == "0" else "0"
-        g = ck.require_group(slot)
-        g.attrs["valid"] = False
-        self.f.flush()
-        for k, v in arrays.items():
-            v = np.asarray(v)
-            if k in g and (g[k].shape != v.shape or g[k].dtype != v.dtype):
-                del g[k]
-            if k in g:
-                g[k][...] = v
-            else:
-                g.create_dataset(k, data=v)
-        for k, v in meta.items():
-            g.attrs[k] = v
-        self.f.flush()
-        g.attrs["seq"] = seq
-        g.attrs["valid"] = True
-        self.f.flush()
+        with self._writing():
+            ck = self.f.require_group("checkpoint")
+            latest = read_checkpoint(self.f, arrays=False)
+            seq = 0 if latest is None else latest["meta"]["seq"] + 1
+            slot = "1" if latest is not None and latest["slot"] == "0" else "0"
+            g = ck.require_group(slot)
+            g.attrs["valid"] = False
+            self.f.flush()
+            for k, v in arrays.items():
+                v = np.asarray(v)
+                if k in g and (g[k].shape != v.shape or g[k].dtype != v.dtype):
+                    del g[k]
+                if k in g:
+                    g[k][...] = v
+                else:
+                    g.create_dataset(k, data=v)
+            for k, v in meta.items():
+                if k not in ("seq", "valid"):
+                    g.attrs[k] = v
+            self.f.flush()
+            g.attrs["seq"] = seq
+            g.attrs["valid"] = True
+            self.f.flush()
 
-    def abandon(self) -> None:
-        """Close after a failed write without writing anything more: HDF5 would
-        flush its metadata cache half way again (tested: that makes the file
-        unreadable), so its descriptor is first pointed at a read-only /dev/null."""
-        try:
-            fd = self.f.id.get_vfd_handle()
-            nul = os.open(os.devnull, os.O_RDONLY)
-            os.dup2(nul, fd)
-            os.close(nul)
-        except Exception:  # noqa: BLE001 - best effort: the write error is reported anyway
-            pass
-        try:
+    def close(self, complete: bool = False, **attrs):
+        """Write the closing attributes and flush; then set ``complete`` and clear
+        ``writing``, in place (same type and size), and close: only a file whose
+        every write reached the disk is marked closed."""
+        with self._writing():
+            for k, v in attrs.items():
+                self.f.attrs[k] = v
+            self.f.flush()
+            self.f.attrs.modify("complete", bool(complete))
+            self.f.attrs.modify("writing", False)
             self.f.close()
-        except Exception:  # noqa: BLE001
-            pass
-
-    def close(self, **attrs):
-        for k, v in attrs.items():
-            self.f.attrs[k] = v
-        self.f.close()
 
 
-def read_checkpoint(f: h5py.File, arrays: bool = True):
-    """The latest valid checkpoint of an open result, or None: {"slot", "meta",
-    "arrays"} (arrays as NumPy, bit for bit what was written)."""
-    best = None
+def read_frames(f: h5py.File, n_frames: int, n_reac: int, boundary_names) -> tuple:
+    """The first ``n_frames`` frames (with the energies) and ``n_reac`` reaction
+    samples of an open result: (frames, reactions [n, B, 3], reaction times [n])."""
+    frames = {k: f["frames"][k][:n_frames] for k in FRAME_KEYS if k in f["frames"]}
+    frames.update({k: f["energy"][k][:n_frames] for k in ENERGY_KEYS if k in f["energy"]})
+    for k, v in frames.items():
+        if len(v) != n_frames:
+            raise ValueError(f"/{'frames' if k in FRAME_KEYS else 'energy'}/{k} holds {len(v)} "
+                             f"frames, the checkpoint {n_frames}")
+    nb = len(boundary_names)
+    reac = np.zeros((n_reac, nb, 3), np.float64)
+    reac_t = np.zeros(n_reac)
+    for b, name in enumerate(boundary_names):
+        g = f[f"boundaries/{name}"]
+        if "force" in g:
+            reac = reac.astype(g["force"].dtype)
+            force = g["force"][:n_reac]
+            if len(force) != n_reac:
+                raise ValueError(f"/boundaries/{name}/force holds {len(force)} samples, "
+                                 f"the checkpoint {n_reac}")
+            reac[:, b] = force
+            reac_t = g["time"][:n_reac]
+    return frames, reac, reac_t
+
+
+def damaged(path, what: str, e: Exception) -> SceneError:
+    return SceneError("--resume", str(path), f"a result HDF5 can read up to a checkpoint; {what} "
+                      f"cannot be read ({oneline(e)}): the file was damaged (a failed "
+                      "write or a kill while HDF5 wrote it); run the scene again")
+
+
+def read_resumable(path, boundary_names) -> dict:
+    """What a resumed run needs from the interrupted result ``path``: the latest
+    checkpoint that reads back whole, and the frames, energies and reactions written
+    before it ("checkpoint", "frames", "reactions", "reaction_time"), the root
+    attributes, particles and bonds (what :meth:`ResultWriter.rebuild` copies), and
+    ``clean``: whether its last writer closed it (``writing`` False). An older slot
+    is used when the latest does not read back; a file with none is refused with a
+    :class:`SceneError` naming it and what could not be read."""
+    path = Path(path)
+    try:
+        f = h5py.File(path, "r")
+    except H5_ERRORS as e:
+        raise damaged(path, "the file", e) from None
+    with f:
+        try:
+            attrs = dict(f.attrs)
+            particles = {k: f["particles"][k][()] for k in f["particles"]}
+            bonds = {k: f["bonds"][k][()] for k in f["bonds"]}
+        except H5_ERRORS as e:
+            raise damaged(path, "its attributes, /particles or /bonds", e) from None
+        clean = not bool(attrs.get("writing", False))
+        error = None
+        try:
+            slots = _valid_slots(f)
+        except H5_ERRORS as e:
+            raise damaged(path, "/checkpoint", e) from None
+        for slot in slots:
+            try:
+                ck = _read_slot(f, slot)
+                meta = ck["meta"]
+                frames, reac, reac_t = read_frames(f, int(meta["n_frames"]), int(meta["n_reactions"]),
+                                                   boundary_names)
+            except H5_ERRORS as e:
+                error = (f"checkpoint {slot} or the frames before it", e)
+                clean = False   # a slot that does not read back: never append to this file
+                continue
+            return {"checkpoint": ck, "frames": frames, "reactions": reac, "reaction_time": reac_t,
+                    "attrs": attrs, "particles": particles, "bonds": bonds, "clean": clean,
+                    "boundary_names": list(boundary_names)}
+    if error is None:
+        raise SceneError("--resume", str(path), "a result with a checkpoint (the run stopped "
+                         "before its first chunk was written; start it again)")
+    raise damaged(path, *error)
+
+
+def _valid_slots(f: h5py.File) -> list:
+    """The checkpoint slots marked valid, latest first (a slot whose flags cannot be
+    read is left out; a /checkpoint that cannot be listed raises)."""
+    found = []
     ck = f.get("checkpoint")
-    for slot, g in (ck.items() if isinstance(ck, h5py.Group) else ()):
-        if isinstance(g, h5py.Group) and bool(g.attrs.get("valid", False)) and "seq" in g.attrs:
-            if best is None or int(g.attrs["seq"]) > int(best[1].attrs["seq"]):
-                best = (slot, g)
-    if best is None:
-        return None
-    slot, g = best
+    for slot in (list(ck) if isinstance(ck, h5py.Group) else ()):
+        try:
+            g = ck[slot]
+            if isinstance(g, h5py.Group) and bool(g.attrs.get("valid", False)) and "seq" in g.attrs:
+                found.append((int(g.attrs["seq"]), slot))
+        except H5_ERRORS:
+            continue
+    return [slot for _, slot in sorted(found, reverse=True)]
+
+
+def _read_slot(f: h5py.File, slot: str, arrays: bool = True) -> dict:
+    g = f["checkpoint"][slot]
     meta = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()}
     out = {"slot": slot, "meta": meta}
     if arrays:
         out["arrays"] = {k: g[k][()] for k in g}
     return out
+
+
+def read_checkpoint(f: h5py.File, arrays: bool = True):
+    """The latest valid checkpoint of an open result, or None: {"slot", "meta",
+    "arrays"} (arrays as NumPy, bit for bit what was written)."""
+    slots = _valid_slots(f)
+    return _read_slot(f, slots[0], arrays) if slots else None

@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 
-import h5py
 import jax
 import jax.numpy as jnp
 
@@ -26,9 +25,11 @@ from .cache import use_compilation_cache
 from .checks import check_memory
 from .config import scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
-from .io import ENERGY_KEYS, FRAME_KEYS, ResultWriter, holding, lock_holder, lock_path, read_checkpoint
+from .io import (ENERGY_KEYS, H5_ERRORS, ResultWriter, damaged, holding, lock_holder, lock_path,
+                 read_checkpoint, read_resumable)
 from .build import build
 from .health import HealthMonitor, describe as describe_violation
+from .interrupt import Interrupted, stop_on_interrupt
 from .model import Model, State
 from .scene import Scene
 from .thermo import Thermo
@@ -187,7 +188,7 @@ def simulate(scene: Scene, out: str | Path | None = None, *, precision: str | No
         _check_out(scene, Path(out), resume, overwrite)
     elif resume:
         raise SceneError("resume", True, "a result file to resume (out)")
-    with held(out), jax.enable_x64(scene.run.precision == "float64"):
+    with held(out), jax.enable_x64(scene.run.precision == "float64"), stop_on_interrupt() as stop:
         model = build(scene)
         clock.lap("build")
         if params is not None and float(params.dt) != model.dt:
@@ -203,7 +204,7 @@ def simulate(scene: Scene, out: str | Path | None = None, *, precision: str | No
         check_memory(scene, n_frames=plan["n_blocks"] + 1,
                      frames_per_chunk=min(plan["per_chunk"], plan["n_blocks"]))
         return _simulate(model, out, progress, params, max_reallocations, neighbor_capacity,
-                         resume, max_chunks, clock)
+                         resume, max_chunks, clock, stop)
 
 
 def resume(path, **kw) -> Result:
@@ -216,8 +217,12 @@ def stored_scene(path) -> Scene:
     """The scene a result file was written from."""
     from .results import open_result
     with open_result(path) as f:
-        text = f.attrs["scene"]
-    return scene_from_dict(tomllib.loads(text))
+        try:
+            text = f.attrs["scene"]
+            data = tomllib.loads(text)
+        except (*H5_ERRORS, tomllib.TOMLDecodeError) as e:
+            raise damaged(path, "its scene attribute", e) from None
+    return scene_from_dict(data)
 
 
 def _first_difference(a, b, path=""):
@@ -269,12 +274,18 @@ def _check_out(scene: Scene, out: Path, resume: bool, overwrite: bool) -> None:
             if version < 2:
                 raise SceneError("--resume", str(out), f"a result with a checkpoint (format 2 or "
                                  f"later); this one is format {version}, written before checkpoints")
-            if bool(f.attrs.get("complete", False)):
+            try:
+                # `complete` counts once the file was closed (`writing` cleared with it)
+                done = bool(f.attrs.get("complete", False)) and not bool(f.attrs.get("writing", False))
+                ck = read_checkpoint(f, arrays=False)
+                stored = tomllib.loads(f.attrs["scene"])
+            except (*H5_ERRORS, tomllib.TOMLDecodeError) as e:
+                raise damaged(out, "its attributes or checkpoint flags", e) from None
+            if done:
                 raise SceneError("--resume", str(out), "an interrupted run; this one is complete")
-            if read_checkpoint(f, arrays=False) is None:
+            if ck is None:
                 raise SceneError("--resume", str(out), "a result with a checkpoint (the run "
                                  "stopped before its first chunk was written; start it again)")
-            stored = tomllib.loads(f.attrs["scene"])
         # through the reader: a key added since (with its default) is not a difference
         diff = _first_difference(scene_to_dict(scene_from_dict(stored)), scene_to_dict(scene))
         if diff:
@@ -331,22 +342,6 @@ def _restore_state(model: Model, arrays: dict, meta: dict) -> State:
     return State(nbrs=nbrs, topology=model.topology(), **kw)
 
 
-def _read_frames(path: Path, n_frames: int, n_reac: int, boundary_names) -> tuple:
-    with h5py.File(path, "r") as f:
-        frames = {k: f["frames"][k][:n_frames] for k in FRAME_KEYS if k in f["frames"]}
-        frames.update({k: f["energy"][k][:n_frames] for k in ENERGY_KEYS if k in f["energy"]})
-        nb = len(boundary_names)
-        reac = np.zeros((n_reac, nb, 3), np.float64)
-        reac_t = np.zeros(n_reac)
-        for b, name in enumerate(boundary_names):
-            g = f[f"boundaries/{name}"]
-            if "force" in g:
-                reac = reac.astype(g["force"].dtype)
-                reac[:, b] = g["force"][:n_reac]
-                reac_t = g["time"][:n_reac]
-    return frames, reac, reac_t
-
-
 def _nonfinite(x, v):
     x, v = np.asarray(x), np.asarray(v)
     return ~(np.all(np.isfinite(x), axis=-1) & np.all(np.isfinite(v), axis=-1))
@@ -400,7 +395,7 @@ def _nonfinite_error(model, where, frames_kept, out, fallback_step, frame_step=N
 
 
 def _simulate(model: Model, out, progress, params, max_reallocations, capacity, resume=False,
-              max_chunks=None, clock=None) -> Result:
+              max_chunks=None, clock=None, stop=None) -> Result:
     t0 = time.perf_counter()
     clock = clock or PhaseClock()
     plan = _plan(model)
@@ -409,9 +404,9 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
     frames_all, reac_all, reac_t_all = [], [], []
     done, reallocs, first_chunk, resumed_from = 0, 0, 0.0, 0
     writer = None
-    if resume:
-        with h5py.File(out, "r") as f:
-            ck = read_checkpoint(f)
+    if resume:   # the latest checkpoint that reads back whole, and the frames before it
+        saved = read_resumable(out, model.boundary_names)
+        ck = saved["checkpoint"]
         meta = ck["meta"]
         for k in ("spf", "spr", "n_blocks"):
             if int(meta.get(k, -1)) != plan[k]:
@@ -420,10 +415,9 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
         state = _restore_state(model, ck["arrays"], meta)
         done, reallocs = int(meta["blocks_done"]), int(meta["reallocations"])
         n_fr, n_re = int(meta["n_frames"]), int(meta["n_reactions"])
-        old = _read_frames(out, n_fr, n_re, model.boundary_names)
-        frames_all, reac_all, reac_t_all = [old[0]], [old[1]], [old[2]]
+        frames_all, reac_all, reac_t_all = [saved["frames"]], [saved["reactions"]], [saved["reaction_time"]]
         resumed_from = n_fr
-        writer = _open_writer(out, lambda: ResultWriter.reopen(out, n_fr, n_re, model.boundary_names))
+        writer = _open_writer(out, lambda: ResultWriter.resume(out, saved), "--resume")
     else:
         if out is not None:
             writer = _open_writer(out, lambda: ResultWriter(
@@ -537,10 +531,12 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                 n_fr, n_re = counts()
                 meta.update(blocks_done=done, reallocations=reallocs, n_frames=n_fr, n_reactions=n_re,
                             spf=plan["spf"], spr=plan["spr"], n_blocks=plan["n_blocks"])
-                _guard(writer, n_fr, lambda: writer.write_checkpoint(arrays, meta))
+                _guard(writer, lambda: writer.write_checkpoint(arrays, meta))
             clock.lap("output", particle_steps=active * plan["spf"] * model.n)
             if bar is not None:
                 bar.update(active * plan["spf"])
+            if stop is not None and stop.requested and done < plan["n_blocks"]:
+                break   # Ctrl-C (jaxdem.interrupt): the chunk and its checkpoint are written
         if done >= plan["n_blocks"]:
             if counts()[0] < plan["n_blocks"] + 1:   # the last frame: a chunk of no steps
                 last = chunk_fn(params, state, 0)[1]
@@ -558,16 +554,18 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
         timings = clock.summary()
         if bar is not None:
             bar.close()
-        if writer is not None and getattr(writer, "failed", False):
-            writer.abandon()
-        elif writer is not None:
+        if writer is not None and not writer.failed:   # (a failed writer has abandoned its file)
             try:
                 writer.close(wall_time=time.perf_counter() - t0, reallocations=reallocs,
                              complete=complete, **timings, **health.attrs(stopped=health_stop))
-            except (OSError, RuntimeError):
+            except H5_ERRORS as e:
                 if finished:   # the file failed only now: report it (else the first error stands)
-                    raise OutputError(f"cannot finish writing {out}; its frames and checkpoint "
-                                      "are kept") from None
+                    raise _write_error(writer, e) from None
+    if not complete and stop is not None and stop.requested:
+        n = counts()[0]
+        where = f" in {out}: continue with `jaxdem run --resume {out}`" if out is not None else ""
+        raise Interrupted(f"interrupted (Ctrl-C) at step {done * plan['spf']} (t = "
+                          f"{done * plan['spf'] * model.dt:.6g} s); {n} frames kept{where}", frames_kept=n)
     keys = [k for k in frames_all[0] if all(k in f for f in frames_all)]
     frames = {k: np.concatenate([f[k] for f in frames_all]) for k in keys}
     reac = np.concatenate(reac_all) if reac_all else np.zeros((0, len(model.boundary_names), 3))
@@ -580,16 +578,16 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                   timings=timings, health=health.attrs())
 
 
-def _open_writer(out: Path, make):
+def _open_writer(out: Path, make, field: str = "out"):
     try:
         return make()
-    except OSError as e:
-        raise SceneError("out", str(out), f"a path jaxdem can write ({_reason(e)})") from None
+    except H5_ERRORS as e:
+        raise SceneError(field, str(out), f"a path jaxdem can write ({_reason(e)})") from None
 
 
 def _reason(e: Exception) -> str:
     """The operating system's words for a failed write (h5py wraps them in HDF5's)."""
-    text = getattr(e, "strerror", None) or str(e)
+    text = getattr(e, "strerror", None) or " ".join(str(e).split())
     m = re.search(r"errno = (\d+), error message = '([^']*)'", str(e))
     if m:
         return f"{m.group(2)} [errno {m.group(1)}]"
@@ -618,15 +616,26 @@ def _check_space(writer, n_frames, frames, reac, arrays) -> None:
                           f"`jaxdem run --resume {writer.path}`)")
 
 
-def _guard(writer, n, fn):
-    """Run a write; an OSError becomes an OutputError that says what is kept (n frames)."""
+def _write_error(writer, e) -> OutputError:
+    """The OutputError of a failed write (its writer has abandoned the file): what the
+    file keeps, read back as a resumed run reads it."""
+    path = writer.path
+    try:
+        n = int(read_resumable(path, writer.boundary_names)["checkpoint"]["meta"]["n_frames"])
+        kept = (f"the {n} frames up to its last checkpoint are kept in it (free space, then "
+                f"`jaxdem run --resume {path}`)")
+    except SceneError as err:
+        kept = f"it cannot be resumed: {err.expected}"
+    return OutputError(f"cannot write {path}: {_reason(e)}; {kept}")
+
+
+def _guard(writer, fn):
+    """Run a write; its failure (the writer abandons the file) becomes an OutputError
+    that says what the file keeps."""
     try:
         fn()
-    except (OSError, RuntimeError) as e:    # h5py raises RuntimeError when a flush fails
-        writer.failed = True     # closed without more writes (ResultWriter.abandon)
-        raise OutputError(f"cannot write {writer.path}: {_reason(e)}; the {n} frames and the "
-                          f"checkpoint written before are kept in it (free space, then "
-                          f"`jaxdem run --resume {writer.path}`)") from None
+    except H5_ERRORS as e:    # h5py raises RuntimeError when a flush fails
+        raise _write_error(writer, e) from None
 
 
 def _store(writer, frames_all, reac_all, reac_t_all, frames, reac, reac_t):
@@ -634,8 +643,7 @@ def _store(writer, frames_all, reac_all, reac_t_all, frames, reac, reac_t):
     reac_all.append(reac)
     reac_t_all.append(reac_t)
     if writer is not None:
-        n = sum(len(f["time"]) for f in frames_all[:-1])
-        _guard(writer, n, lambda: writer.append(frames, reac_t, reac))
+        _guard(writer, lambda: writer.append(frames, reac_t, reac))
 
 
 def _attrs(model: Model) -> dict:

@@ -64,12 +64,13 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from .cache import use_compilation_cache
 from .config import apply_override, scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
-from .io import ENERGY_KEYS, FORMAT_VERSION, FRAME_KEYS
+from .io import ENERGY_KEYS, FORMAT_VERSION, FRAME_KEYS, H5_ERRORS, Writer
 from .build import Features, build, model_of
 from .coefficients import MATERIAL_PARAMS
 from .model import Model
 from .neighbors import ContactList
-from .runner import RunRecord, SimulationError, _check_out, _plan, frame_count, frames_kept, held
+from .runner import (OutputError, RunRecord, SimulationError, _check_out, _open_writer, _plan, _reason,
+                     frame_count, frames_kept, held)
 from .runner import _attrs as _run_attrs
 from .scene import Scene
 
@@ -310,13 +311,17 @@ class SweepResult(RunRecord):
         return {"frames": fr, "reactions": re}
 
 
-class SweepWriter:
+class SweepWriter(Writer):
     """Writer of one sweep's HDF5 file (layout in the module docstring); frame data
-    grows along axis 1 and the file is flushed after every chunk."""
+    grows along axis 1 and the file is flushed after every chunk. A failed write
+    abandons the file (:class:`jaxdem.io.Writer`); sweeps keep no checkpoint."""
 
     def __init__(self, path, *, attrs, names, values, scenes, particles, bonds, boundary_names):
         self.path = Path(path)
-        self.f = h5py.File(self.path, "w")
+        self.boundary_names = list(boundary_names)
+        self._create(lambda: self._make(attrs, names, values, scenes, particles, bonds))
+
+    def _make(self, attrs, names, values, scenes, particles, bonds):
         for k, v in attrs.items():
             self.f.attrs[k] = v
         self.f.attrs["format_version"] = FORMAT_VERSION
@@ -333,12 +338,10 @@ class SweepWriter:
             h = self.f.create_group(grp)
             for k, v in data.items():
                 h.create_dataset(k, data=v)
-        self.boundary_names = list(boundary_names)
         for grp in ("frames", "energy", "boundaries"):
             self.f.create_group(grp)
         for name in self.boundary_names:
             self.f["boundaries"].create_group(name)
-        self.f.flush()
 
     def _append(self, group, name, data, axis):
         data = np.asarray(data)
@@ -359,22 +362,24 @@ class SweepWriter:
 
     def append(self, frames, reaction_time, reactions):
         """frames: {key: [S, k, ...]} with ``time`` [k]; reactions [S, k, B, 3]."""
-        self._append("frames", "time", frames["time"], 0)
-        self._append("energy", "time", frames["time"], 0)
-        for k in FRAME_KEYS[1:]:
-            if k in frames:
-                self._append("frames", k, frames[k], 1)
-        for k in ENERGY_KEYS:
-            self._append("energy", k, frames[k], 1)
-        for b, name in enumerate(self.boundary_names):
-            self._append(f"boundaries/{name}", "time", reaction_time, 0)
-            self._append(f"boundaries/{name}", "force", reactions[:, :, b, :], 1)
-        self.f.flush()
+        with self._writing():
+            self._append("frames", "time", frames["time"], 0)
+            self._append("energy", "time", frames["time"], 0)
+            for k in FRAME_KEYS[1:]:
+                if k in frames:
+                    self._append("frames", k, frames[k], 1)
+            for k in ENERGY_KEYS:
+                self._append("energy", k, frames[k], 1)
+            for b, name in enumerate(self.boundary_names):
+                self._append(f"boundaries/{name}", "time", reaction_time, 0)
+                self._append(f"boundaries/{name}", "force", reactions[:, :, b, :], 1)
+            self.f.flush()
 
     def close(self, **attrs):
-        for k, v in attrs.items():
-            self.f.attrs[k] = v
-        self.f.close()
+        with self._writing():
+            for k, v in attrs.items():
+                self.f.attrs[k] = v
+            self.f.close()
 
 
 def load_sweep(path) -> dict:
@@ -496,15 +501,16 @@ def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_real
     lead = jax.process_index() == 0
     masses = np.stack([model.mass(p) for p in params])   # the members share the topology
     if out is not None and lead:
-        writer = SweepWriter(out, attrs=_attrs(model, models), names=keys, values=combos,
-                             scenes=[scene_to_toml(s) for s in scenes],
-                             particles={"radius": model.a["radius"], "mass": masses,
-                                        "material": model.a["material"], "body": model.a["body"],
-                                        "initial_position": model.a["position"],
-                                        "source_index": model.a["source_index"]},
-                             bonds={"pairs": model.a["pairs"], "r_e": model.a["r_e"]},
-                             boundary_names=model.boundary_names)
+        writer = _open_writer(Path(out), lambda: SweepWriter(
+            out, attrs=_attrs(model, models), names=keys, values=combos,
+            scenes=[scene_to_toml(s) for s in scenes],
+            particles={"radius": model.a["radius"], "mass": masses, "material": model.a["material"],
+                       "body": model.a["body"], "initial_position": model.a["position"],
+                       "source_index": model.a["source_index"]},
+            bonds={"pairs": model.a["pairs"], "r_e": model.a["r_e"]},
+            boundary_names=model.boundary_names))
     frames_all, reac_all, reac_t_all = [], [], []
+    finished = False
     show = progress if progress is not None else (sys.stderr.isatty() and plan["n_steps"] >= 20000)
     show = show and lead
     bar = None
@@ -561,11 +567,16 @@ def _sweep(model, models, keys, combos, scenes, out, progress, devices, max_real
             last["time"] = last["time"][0]
             nb = len(model.boundary_names)
             _store(writer, frames_all, reac_all, reac_t_all, last, np.zeros((S, 0, nb, 3)), np.zeros(0))
+        finished = True
     finally:
         if bar is not None:
             bar.close()
-        if writer is not None:
-            writer.close(wall_time=time.perf_counter() - t0, reallocations=reallocs)
+        if writer is not None and not writer.failed:
+            try:
+                writer.close(wall_time=time.perf_counter() - t0, reallocations=reallocs)
+            except H5_ERRORS as e:
+                if finished:   # else the first error stands
+                    raise _write_error(writer, e) from None
     frames = {k: np.concatenate([f[k] for f in frames_all], axis=0 if k == "time" else 1)
               for k in frames_all[0] if all(k in f for f in frames_all)}   # the last frame: no probe
     reac = np.concatenate(reac_all, axis=1)
@@ -583,7 +594,15 @@ def _store(writer, frames_all, reac_all, reac_t_all, frames, reac, reac_t):
     reac_all.append(reac)
     reac_t_all.append(reac_t)
     if writer is not None:
-        writer.append(frames, reac_t, reac)
+        try:
+            writer.append(frames, reac_t, reac)
+        except H5_ERRORS as e:
+            raise _write_error(writer, e) from None
+
+
+def _write_error(writer, e) -> OutputError:
+    return OutputError(f"cannot write {writer.path}: {_reason(e)}; the sweep stopped (a sweep keeps "
+                       "no checkpoint: run it again once there is room)")
 
 
 def _grow(cl: ContactList, saved, growth: float = 2.0):

@@ -81,6 +81,10 @@ def write_xdmf(f: h5py.File, h5_path: Path) -> Path:
            + "\n".join(grids) + "\n</Grid></Domain></Xdmf>\n")
     out = h5_path.with_suffix(".xdmf")
     tmp = out.with_suffix(".xdmf.tmp")
-    tmp.write_text(xml)
-    tmp.replace(out)   # atomic: a reader never sees half a file
+    try:
+        tmp.write_text(xml)
+        tmp.replace(out)   # atomic: a reader never sees half a file
+    except BaseException:
+        tmp.unlink(missing_ok=True)   # (a full disk): the XDMF of the last good write stays
+        raise
     return out

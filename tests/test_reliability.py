@@ -330,18 +330,25 @@ def test_full_disk_stops_before_writing_keeps_frames_and_resumes(tmp_path, monke
 
 
 def test_failed_write_is_one_clear_error(tmp_path):
-    # RLIMIT_FSIZE makes writes past 60 kB fail with EFBIG, as a quota or a disk that
-    # fills under another program fails them (Python ignores SIGXFSZ)
-    out = tmp_path / "big.h5"
+    # RLIMIT_FSIZE makes writes past a size fail with EFBIG, as a quota or a disk that
+    # fills under another program fails them (Python ignores SIGXFSZ). Past 60 kB
+    # the first chunk's write fails (its datasets and views are made then): nothing
+    # to resume, and the message says so; past 200 kB a checkpoint is on disk, and
+    # the message's advice to resume holds (tests/test_faults.py tries every write)
     soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
-    resource.setrlimit(resource.RLIMIT_FSIZE, (60_000, hard))
-    try:
-        with pytest.raises(OutputError) as e:
-            jd.simulate(dropped(t_end=1.0), out)
-    finally:
-        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
-    msg = str(e.value)
-    assert msg.startswith(f"cannot write {out}: File too large [errno 27]; the ") and "--resume" in msg
+    for limit, kept in ((60_000, "it cannot be resumed: a result with a checkpoint (the run stopped "
+                                 "before its first chunk was written; start it again)"),
+                        (200_000, "frames up to its last checkpoint are kept in it (free space, then "
+                                  "`jaxdem run --resume ")):
+        out = tmp_path / f"big{limit}.h5"
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, hard))
+        try:
+            with pytest.raises(OutputError) as e:
+                jd.simulate(dropped(t_end=1.0), out)
+        finally:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        msg = str(e.value)
+        assert msg.startswith(f"cannot write {out}: File too large [errno 27]; ") and kept in msg, msg
 
 
 def test_format_version_is_checked(tmp_path, no_compile):

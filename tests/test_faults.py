@@ -1,0 +1,382 @@
+"""Faults while a run writes its file: a disk that fills at any write, and Ctrl-C.
+
+Disk full: every writing call a small run makes to its HDF5 file and XDMF sidecar
+(h5py's file opening for writing, attribute writes, group and dataset creation, link
+deletion, dataset resizes and writes, flushes; the XDMF text and its move) is counted
+with a pass-through wrapper; then, for every k, the k-th call and every one after it
+fail with ENOSPC (the disk stays full). Each time the run must end in a named error
+(OutputError, or a SceneError naming ``out`` when the file could not even be made)
+whose advice holds: once there is room, ``resume`` either finishes the run bit for
+bit as the uninterrupted one (float64, every dataset ``np.array_equal``) or, where
+the message said so, refuses with a SceneError naming the file, never another
+exception. A second sweep makes the failures real ones inside HDF5 (RLIMIT_FSIZE:
+writes past a size fail with EFBIG half way through a flush). One compilation serves
+every case: the scene's model and chunk program are built once (``cached``).
+
+Ctrl-C: the first SIGINT stops the run after its chunk (jaxdem.interrupt): in a
+subprocess ``jaxdem run``, interrupted at several moments, exits 130 with the resume
+advice and resumes bit for bit; in process, a SIGINT that lands in a finalizer (where
+Python's KeyboardInterrupt is dropped) still stops the run."""
+import errno
+import gc
+import os
+import resource
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+import jaxdem as jd
+import jaxdem.io
+import jaxdem.runner as runner
+from jaxdem.cli import main
+from jaxdem.interrupt import Interrupted
+from jaxdem.io import read_checkpoint
+from jaxdem.results import load
+
+from test_reliability import assert_same_result
+
+
+def tiny(t_end=3e-3):
+    """Two grains falling towards a floor (a boundary: reaction datasets too), three
+    frame intervals of one chunk each (the third checkpoint rewrites the first's slot)
+    and the last frame, float64."""
+    mat = jd.Material("g", density=2500.0, young=1e6)
+    body = jd.Body("grains", "g", lattice="explicit", positions=[[0, 0, 0.1], [0.05, 0, 0.1]], radius=0.005)
+    floor = jd.Plane("floor", point=(0, 0, 0), normal=(0, 0, 1), young=1e7)
+    run = jd.Run(t_end=t_end, dt=1e-4, frame_interval=1e-3, gravity=(0, 0, -9.81), chunk_steps=10,
+                 precision="float64")
+    return jd.Scene([mat], [body], [floor], run=run, name="tiny")
+
+
+@pytest.fixture(scope="module")
+def cached():
+    """One model per scene and one chunk program per model, across simulate calls
+    (of this module's tests)."""
+    models, programs = {}, {}
+    build, jit = runner.build, runner.jax.jit
+
+    def build_once(scene):
+        key = jd.scene_to_toml(scene)
+        if key not in models:
+            models[key] = build(scene)
+        return models[key]
+
+    def jit_once(fn, *a, **k):
+        if fn.__name__ != "run_chunk":
+            return jit(fn, *a, **k)
+        cells = dict(zip(fn.__code__.co_freevars, (c.cell_contents for c in fn.__closure__)))
+        key = (id(cells["model"]), cells["k"], cells["plan"]["spf"], cells["plan"]["spr"])
+        if key not in programs:
+            programs[key] = jit(fn, *a, **k)
+        return programs[key]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(runner, "build", build_once)
+        mp.setattr(runner.jax, "jit", jit_once)
+        yield programs
+
+
+WRITES = [(h5py.Group, "create_group"), (h5py.Group, "create_dataset"),
+          (h5py.Group, "create_virtual_dataset"), (h5py.Group, "__delitem__"),
+          (h5py.Dataset, "resize"), (h5py.Dataset, "__setitem__"),
+          (h5py.AttributeManager, "__setitem__"), (h5py.AttributeManager, "modify"),
+          (h5py.File, "flush"), (Path, "write_text"), (Path, "replace")]
+
+
+PACKAGE = str(Path(jaxdem.io.__file__).parent)
+
+
+class Disk:
+    """Wraps every writing call: counts them (``calls``: their names, ``sites``: the
+    line of jaxdem that made each), and from the ``full_at``-th on raises ENOSPC
+    instead of writing (None: never), or from the first after ``full_after_flushes``
+    flushes."""
+
+    def __init__(self, monkeypatch):
+        self.calls, self.sites, self.full_at, self.full_after_flushes = [], [], None, None
+        for cls, name in WRITES:
+            monkeypatch.setattr(cls, name, self._wrap(getattr(cls, name), f"{cls.__name__}.{name}"))
+        init = h5py.File.__init__
+
+        def opened(f, name, mode="r", *a, **k):
+            if mode != "r":
+                self._write("File(mode=%r)" % mode)
+            return init(f, name, mode, *a, **k)
+        monkeypatch.setattr(h5py.File, "__init__", opened)
+
+    def reset(self):
+        self.calls.clear()
+        self.sites.clear()
+
+    def _write(self, name):
+        self.calls.append(name)
+        f = sys._getframe(2)
+        while f is not None and not f.f_code.co_filename.startswith(PACKAGE):
+            f = f.f_back
+        self.sites.append(f"{Path(f.f_code.co_filename).name}:{f.f_lineno}" if f else "?")
+        if self.full_at is not None and len(self.calls) >= self.full_at:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        if name == "File.flush" and self.full_after_flushes == self.calls.count("File.flush"):
+            self.full_at = len(self.calls) + 1
+
+    def _wrap(self, fn, name):
+        def call(*a, **k):
+            self._write(name)
+            return fn(*a, **k)
+        return call
+
+
+def checkpoint_spans(disk, monkeypatch) -> list:
+    """Notes (first, last) write of every checkpoint in ``disk.calls``."""
+    spans = []
+    write_checkpoint = jaxdem.io.ResultWriter.write_checkpoint
+
+    def noted(self, *a):
+        first = len(disk.calls) + 1
+        write_checkpoint(self, *a)
+        spans.append((first, len(disk.calls)))
+    monkeypatch.setattr(jaxdem.io.ResultWriter, "write_checkpoint", noted)
+    return spans
+
+
+def outcome_after_resume(out, err, ref):
+    """Resume ``out`` (the disk has room again): "resumed" (bit for bit ``ref``) or
+    "refused" (a SceneError naming the file); the error's advice must hold."""
+    gc.collect()   # the abandoned file's last h5py objects
+    try:
+        res = runner.resume(out)
+    except jd.SceneError as e:
+        assert str(out) in str(e) and e.field in ("--resume", "result"), str(e)
+        assert "--resume" not in str(err) or isinstance(err, jd.SceneError), \
+            f"the error said to resume ({err}), the resume refused: {e}"
+        return "refused"
+    assert res.complete
+    assert_same_result(ref, out)
+    return "resumed"
+
+
+def every_site(disk) -> list:
+    """The writes to fail: the first call made by each line of jaxdem that writes
+    (each of the creation, the first and the later appends, the checkpoint's three
+    steps, a slot made and a slot rewritten, the XDMF, the close). The calls left out
+    repeat one of these lines later in the run (the next dataset of an append, the
+    next chunk); every call in turn (300-odd, 6 minutes) gave the same outcomes."""
+    first = {}
+    for k, site in enumerate(disk.sites, 1):
+        first.setdefault(site, k)
+    return sorted(first.values())
+
+
+def test_a_full_disk_at_every_write_site_leaves_a_file_that_resumes_or_is_refused_clearly(
+        tmp_path, monkeypatch, cached):
+    ref = tmp_path / "ref.h5"
+    jd.simulate(tiny(), ref)
+    disk = Disk(monkeypatch)
+    spans = checkpoint_spans(disk, monkeypatch)
+    jd.simulate(tiny(), tmp_path / "counted.h5")
+    n_writes, ck_done = len(disk.calls), spans[0][1]
+    assert len(spans) == 3
+    kinds = set(disk.calls)
+    assert {"File(mode='w')", "File.flush", "Dataset.resize", "Dataset.__setitem__",
+            "Group.create_virtual_dataset", "AttributeManager.modify", "Path.write_text",
+            "Path.replace"} <= kinds, kinds
+    chosen = every_site(disk)
+    assert set(disk.sites) == {disk.sites[k - 1] for k in chosen} and len(chosen) < n_writes / 4
+    seen = {}
+    for k in chosen:
+        out = tmp_path / f"full{k}.h5"
+        disk.reset()
+        disk.full_at = k
+        with pytest.raises((runner.OutputError, jd.SceneError)) as e:
+            jd.simulate(tiny(), out)
+        disk.full_at = None
+        err = e.value
+        if isinstance(err, jd.SceneError):      # the file could not be made
+            assert err.field == "out" and "No space left on device [errno 28]" in str(err), str(err)
+        else:
+            assert str(err).startswith(f"cannot write {out}: No space left on device [errno 28]; "), str(err)
+        result = outcome_after_resume(out, err, ref)
+        seen[k] = result
+        if k > ck_done:     # a checkpoint was on disk before the disk filled
+            assert result == "resumed", (k, disk.calls[k - 1], str(err))
+    assert "refused" in seen.values() and sum(r == "resumed" for r in seen.values()) == sum(k > ck_done for k in seen)
+
+
+def test_a_full_disk_inside_hdf5_writes(tmp_path, cached):
+    # RLIMIT_FSIZE fails every write past a size with EFBIG, in the middle of HDF5's
+    # flushes (metadata half written): the file is either resumed (from a checkpoint
+    # that reads back whole) or refused by name, and never raises anything else
+    ref = tmp_path / "ref.h5"
+    jd.simulate(tiny(), ref)
+    size = os.path.getsize(ref)
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    seen = []
+    for limit in np.linspace(0.3 * size, 0.95 * size, 8).astype(int):
+        out = tmp_path / f"limit{limit}.h5"
+        resource.setrlimit(resource.RLIMIT_FSIZE, (int(limit), hard))
+        try:
+            with pytest.raises((runner.OutputError, jd.SceneError)) as e:
+                jd.simulate(tiny(), out)
+        finally:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        assert "File too large [errno 27]" in str(e.value), str(e.value)
+        seen.append(outcome_after_resume(out, e.value, ref))
+    assert seen[-1] == "resumed" and "refused" in seen, seen   # the limit past the first checkpoint
+
+
+@pytest.mark.parametrize("where", ["creation", "first append", "checkpoint", "close"])
+def test_cli_full_disk_is_one_line_and_resume_advice_holds(where, tmp_path, monkeypatch, cached, capsys):
+    toml = tmp_path / "tiny.toml"
+    toml.write_text(jd.scene_to_toml(tiny()))
+    ref = tmp_path / "ref.h5"
+    jd.simulate(tiny(), ref)
+    disk = Disk(monkeypatch)
+    spans = checkpoint_spans(disk, monkeypatch)
+    jd.simulate(tiny(), tmp_path / "counted.h5")
+    calls = list(disk.calls)
+    k = {"creation": 1, "first append": calls.index("Group.create_virtual_dataset") + 1,
+         "checkpoint": spans[-1][0] + 3,   # inside the last one, its slot marked invalid
+         "close": len(calls)}[where]
+    out = tmp_path / "cli.h5"
+    disk.reset()
+    disk.full_at = k
+    capsys.readouterr()
+    code = main(["run", str(toml), "--out", str(out), "--quiet"])
+    disk.full_at = None
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "Exception ignored" not in err, err
+    if where == "creation":
+        assert code == 2 and f"jaxdem: error: out = '{out}': expected a path jaxdem can write (No space" in err
+        assert not out.exists()
+        return
+    assert code == 4 and f"jaxdem: output error: cannot write {out}: No space left on device" in err, err
+    gc.collect()
+    code = main(["run", "--resume", str(out), "--quiet"])
+    err2 = capsys.readouterr().err
+    assert "Traceback" not in err2, err2
+    if f"jaxdem run --resume {out}" in err:
+        assert code == 0, err2
+        assert_same_result(ref, out)
+    else:
+        assert code == 2 and str(out) in err2 and where == "first append", (err, err2)
+
+
+def test_cli_sweep_on_a_full_disk_is_one_line(tmp_path, monkeypatch, capsys):
+    # a sweep keeps no checkpoint: a failed write ends it with one line (exit 4, or 2
+    # when the file cannot be made, before anything is compiled); the half-made
+    # file is removed
+    toml = tmp_path / "tiny.toml"
+    toml.write_text(jd.scene_to_toml(tiny()))
+    out = tmp_path / "sweep.h5"
+    disk = Disk(monkeypatch)
+    argv = ["sweep", str(toml), "--param", "g.young=1e6,2e6", "--out", str(out), "--quiet"]
+    for k, flushes, code, line in (
+            (3, None, 2, f"jaxdem: error: out = '{out}': expected a path jaxdem can write (No space"),
+            (None, 1, 4, f"jaxdem: output error: cannot write {out}: No space left on device [errno 28]; "
+                         "the sweep stopped")):   # (the first append: after the creation's flush)
+        disk.reset()
+        disk.full_at, disk.full_after_flushes = k, flushes
+        capsys.readouterr()
+        assert main(argv) == code
+        disk.full_at = disk.full_after_flushes = None
+        err = capsys.readouterr().err
+        assert line in err and "Traceback" not in err and "Exception ignored" not in err, err
+        assert not out.exists() or k is None
+
+
+# ---------------------------------------------------------------------------- Ctrl-C
+
+def test_an_interrupt_that_lands_in_a_finalizer_still_stops_the_run(tmp_path, monkeypatch, cached):
+    # Python raises KeyboardInterrupt at the next bytecode the main thread runs: here
+    # inside a __del__, where it is printed and dropped (as it is in JAX's and h5py's
+    # finalizers). The request must not be lost: the run stops after that chunk.
+    ref = tmp_path / "ref.h5"
+    jd.simulate(tiny(), ref)
+
+    class Finalized:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGINT)
+            sum(range(10))   # bytecode: the handler runs here
+
+    append = jaxdem.io.ResultWriter.append
+    count = []
+
+    def append_then_finalize(self, *a):
+        append(self, *a)
+        count.append(1)
+        if len(count) == 2:
+            Finalized()   # made and dropped at once
+    monkeypatch.setattr(jaxdem.io.ResultWriter, "append", append_then_finalize)
+    out = tmp_path / "int.h5"
+    with pytest.raises(Interrupted) as e:
+        jd.simulate(tiny(), out)
+    assert e.value.frames_kept == 2 and f"continue with `jaxdem run --resume {out}`" in str(e.value)
+    with h5py.File(out) as f:
+        assert read_checkpoint(f, arrays=False)["meta"]["n_frames"] == 2 and not f.attrs["writing"]
+    monkeypatch.setattr(jaxdem.io.ResultWriter, "append", append)
+    res = runner.resume(out)
+    assert res.complete and res.resumed_from == 2
+    assert_same_result(ref, out)
+
+
+def dropped(t_end):
+    mat = jd.Material("g", density=2500.0, young=1e6)
+    body = jd.Body("grain", "g", lattice="explicit", positions=[[0, 0, 0.1]], radius=0.005)
+    return jd.Scene([mat], [body], run=jd.Run(t_end=t_end, dt=1e-4, frame_interval=1e-3,
+                                              gravity=(0, 0, -9.81), chunk_steps=20), name="dropped")
+
+
+# `jaxdem run` with Python's SIGINT handler whatever the test runner's (a shell's
+# background job inherits SIGINT ignored, which Python and jaxdem leave as it is)
+CLI = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+       "from jaxdem.cli import main; sys.exit(main())")
+
+
+def test_ctrl_c_stops_a_cli_run_within_a_chunk_and_resumes_bitwise(tmp_path, cached):
+    # the interrupted run is a reference's scene made 500 times longer (it cannot end
+    # first); SIGINT once its first checkpoint is on disk, then, in a second run, two
+    # SIGINTs (the second stops it at once, wherever it is)
+    ref_path = tmp_path / "ref.h5"
+    jd.simulate(dropped(0.1), ref_path)
+    ref = load(ref_path)
+    toml = tmp_path / "long.toml"
+    toml.write_text(jd.scene_to_toml(dropped(50.0)))
+    for trial, signals in enumerate([1, 2]):
+        out = tmp_path / f"int{trial}.h5"
+        p = subprocess.Popen([sys.executable, "-c", CLI, "run", str(toml), "--out", str(out), "--quiet"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        t0 = time.time()
+        try:
+            while p.poll() is None and time.time() - t0 < 120:
+                try:
+                    with h5py.File(out, "r", locking=False) as f:
+                        if read_checkpoint(f, arrays=False) is not None:
+                            break
+                except (OSError, KeyError, AttributeError, RuntimeError, ValueError):
+                    pass
+                time.sleep(0.005)
+            sent = time.time()
+            for _ in range(signals):
+                p.send_signal(signal.SIGINT)
+                time.sleep(0.002)
+            err = p.communicate(timeout=60)[1].decode()
+            took = time.time() - sent
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        assert p.returncode == 130 and took < 20, (p.returncode, took, err[-2000:])
+        assert "Traceback" not in err, err[-2000:]
+        assert f"continue with `jaxdem run --resume {out}`" in err, err[-2000:]
+        res = runner.resume(out, max_chunks=5)
+        m = res.resumed_from + 10
+        assert res.resumed_from >= 1 and len(res.frames["time"]) == m
+        got = load(out)
+        for g in ("frames", "energy"):
+            for key, v in got[g].items():
+                assert np.array_equal(v, ref[g][key][:m]), (trial, g, key)
