@@ -9,7 +9,12 @@ import h5py
 import numpy as np
 
 from .errors import SceneError
-from .io import ENERGY_KEYS, FORMAT_VERSION, READABLE_FORMATS, lock_holder, read_checkpoint, total_energy
+from .io import (ENERGY_KEYS, FORMAT_VERSION, H5_ERRORS, READABLE_FORMATS, lock_holder, oneline,
+                 read_checkpoint, total_energy)
+
+#: what every result (run or sweep) holds, besides jaxdem_version and format_version
+REQUIRED = ("@scene", "@dt", "@dt_limit", "@precision", "@units", "particles/radius", "frames", "energy",
+            "boundaries")
 
 
 def open_result(path) -> h5py.File:
@@ -17,10 +22,12 @@ def open_result(path) -> h5py.File:
     path = Path(path)
     if not path.exists():
         raise SceneError("result", str(path), "an existing jaxdem .h5 result file")
+    if path.is_dir():
+        raise SceneError("result", str(path), "a jaxdem .h5 result file, not a folder")
     try:
         f = _open(path)
     except OSError as e:
-        raise SceneError("result", str(path), f"an HDF5 file ({e})") from None
+        raise SceneError("result", str(path), f"an HDF5 file ({oneline(e)})") from None
     version = f.attrs.get("format_version")
     if "jaxdem_version" not in f.attrs or version is None:
         f.close()
@@ -66,20 +73,33 @@ def load(path) -> dict:
     consistent snapshot: the frames and reactions written before it (``live`` True)."""
     live = lock_holder(path) is not None
     with open_result(path) as f:
-        out = {"attrs": dict(f.attrs), "path": Path(path), "live": live}
-        ck = read_checkpoint(f, arrays=False) if live else None
-        nf = int(ck["meta"]["n_frames"]) if ck else None
-        nr = int(ck["meta"]["n_reactions"]) if ck else None
-        for g in ("particles", "bonds"):
-            out[g] = {k: f[g][k][()] for k in f[g]} if g in f else {}
-        for g in ("frames", "energy"):
-            out[g] = {k: f[g][k][:nf] for k in f[g]} if g in f else {}
-        out["boundaries"] = {name: {k: f["boundaries"][name][k][:nr] for k in f["boundaries"][name]}
-                             for name in f["boundaries"]}
-        if "parameters" in f:   # a sweep file (jaxdem.sweep): the swept values [S] or [S, 3]
-            g = f["parameters"]
-            out["parameters"] = {str(n): g[str(n)][()] for n in g.attrs["names"]}
-    out["scene"] = tomllib.loads(out["attrs"]["scene"])
+        try:
+            missing = [k for k in REQUIRED if (k[1:] not in f.attrs if k[0] == "@" else k not in f)]
+        except H5_ERRORS as e:
+            raise SceneError("result", str(path), f"a result HDF5 can read ({oneline(e)})") from None
+        if missing:
+            raise SceneError("result", str(path), "a complete jaxdem result: it has no "
+                             + ", ".join(f"attribute {k[1:]!r}" if k[0] == "@" else f"/{k}" for k in missing))
+        try:
+            out = {"attrs": dict(f.attrs), "path": Path(path), "live": live}
+            ck = read_checkpoint(f, arrays=False) if live else None
+            nf = int(ck["meta"]["n_frames"]) if ck else None
+            nr = int(ck["meta"]["n_reactions"]) if ck else None
+            for g in ("particles", "bonds"):
+                out[g] = {k: f[g][k][()] for k in f[g]} if g in f else {}
+            for g in ("frames", "energy"):
+                out[g] = {k: f[g][k][:nf] for k in f[g]}
+            out["boundaries"] = {name: {k: f["boundaries"][name][k][:nr] for k in f["boundaries"][name]}
+                                 for name in f["boundaries"]}
+            if "parameters" in f:   # a sweep file (jaxdem.sweep): the swept values [S] or [S, 3]
+                g = f["parameters"]
+                out["parameters"] = {str(n): g[str(n)][()] for n in g.attrs["names"]}
+        except H5_ERRORS as e:
+            raise SceneError("result", str(path), f"a result HDF5 can read ({oneline(e)})") from None
+    try:
+        out["scene"] = tomllib.loads(out["attrs"]["scene"])
+    except (tomllib.TOMLDecodeError, TypeError) as e:
+        raise SceneError("result.scene", str(path), f"the scene's TOML text ({oneline(e)})") from None
     return out
 
 
