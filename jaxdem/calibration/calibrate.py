@@ -62,6 +62,9 @@ def fit_strength(model, params, v_cell, target: float, *, margin=None, max_iter:
     return float(jnp.exp(theta)[0]), it, gradient_check(loss, theta * 1.01, h=1e-6), rec
 
 
+MAX_SPECIMEN = 2_000_000   # particles of the virtual-test specimen (the default, 8^3, has 512)
+
+
 def calibrate(lattice: str, r_infl: float, young: float, poisson: float | None = None,
               tensile_strength: float | None = None, *, name: str = "material",
               density: float | None = None, n: int = 8, n_z: int | None = None,
@@ -84,6 +87,9 @@ def calibrate(lattice: str, r_infl: float, young: float, poisson: float | None =
     t0 = time.perf_counter()
     say = (lambda line: log(f"{line} ({time.perf_counter() - t0:.0f} s)")) if log is not None else None
     n_z = n_z or (2 * n if tensile_strength else n)
+    if n * n * n_z > MAX_SPECIMEN:   # before its lattice is made (2**31 hung here)
+        raise SceneError("size", n, f"a specimen of at most {MAX_SPECIMEN} particles (the virtual "
+                         f"tests run it many times): {n} x {n} x {n_z} is {n * n * n_z}")
     packing = make_cell("random", n_random=n ** 3, seed=0) if lattice == "random" else None
     check_size(lattice, n, n_z, r_infl, cell=packing, tension=tensile_strength is not None)
     if cell is None and lattice == "random":   # the packing the specimen is cut from
