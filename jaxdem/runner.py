@@ -610,10 +610,11 @@ def _check_space(writer, n_frames, frames, reac, arrays) -> None:
     except OSError:
         return
     if free < need:
+        kept = (f"the {n_frames} frames and the checkpoint written before are kept in it (free "
+                f"space, then `jaxdem run --resume {writer.path}`)" if n_frames else
+                "nothing was written to it yet (free space, then run the scene again)")
         raise OutputError(f"cannot write {writer.path}: No space left on device ({free} bytes free, "
-                          f"the next chunk needs about {need}); the {n_frames} frames and the "
-                          f"checkpoint written before are kept in it (free space, then "
-                          f"`jaxdem run --resume {writer.path}`)")
+                          f"the next chunk needs about {need}); {kept}")
 
 
 def _write_error(writer, e) -> OutputError:
