@@ -120,9 +120,11 @@ def holding(out):
 
 
 class Writer:
-    """What the writers of runs and sweeps share: a failed write (or any exception
+    """What the writers of runs and sweeps share: a failed write (any exception
     inside :meth:`_writing`) abandons the file (:meth:`abandon`, ``failed``); it is
-    not written again."""
+    not written again. A KeyboardInterrupt (a second Ctrl-C) comes between two h5py
+    calls, which leaves HDF5's state whole: the file is left open for the run to
+    close as usual (its appends past the checkpoint are cut back on resume)."""
 
     failed = False
 
@@ -133,7 +135,7 @@ class Writer:
             raise OSError(f"{self.path} was abandoned after a failed write")
         try:
             yield
-        except BaseException:
+        except Exception:
             self.abandon()
             raise
 
@@ -144,8 +146,11 @@ class Writer:
         try:
             make()
             self.f.flush()
-        except BaseException:
-            self.abandon()
+        except BaseException as e:
+            if isinstance(e, Exception):
+                self.abandon()
+            else:
+                self.f.close()
             with contextlib.suppress(OSError):
                 self.path.unlink()
             raise
@@ -282,8 +287,11 @@ class ResultWriter(Writer):
             w.write_checkpoint(saved["checkpoint"]["arrays"], saved["checkpoint"]["meta"])
             w.close()
             os.replace(tmp, path)
-        except BaseException:
-            w.abandon()
+        except BaseException as e:
+            if isinstance(e, Exception):
+                w.abandon()
+            elif not w.failed:
+                w.f.close()
             with contextlib.suppress(OSError):
                 tmp.unlink()
             raise
