@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 
-import h5py
 import jax
 import jax.numpy as jnp
 
@@ -26,10 +25,11 @@ from .cache import use_compilation_cache
 from .checks import check_memory
 from .config import scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
-from .io import (ENERGY_KEYS, FRAME_KEYS, ResultWriter, holding, lock_holder, lock_path, reaction_paths,
-                 read_checkpoint)
+from .io import (ENERGY_KEYS, H5_ERRORS, ResultWriter, damaged, holding, lock_holder, lock_path, read_checkpoint,
+                 read_resumable)
 from .build import build
 from .health import HealthMonitor, describe as describe_violation
+from .interrupt import Interrupted, stop_on_interrupt
 from .model import Model, State
 from .scene import Scene
 from .thermo import Thermo
@@ -188,7 +188,7 @@ def simulate(scene: Scene, out: str | Path | None = None, *, precision: str | No
         _check_out(scene, Path(out), resume, overwrite)
     elif resume:
         raise SceneError("resume", True, "a result file to resume (out)")
-    with held(out), jax.enable_x64(scene.run.precision == "float64"):
+    with held(out), jax.enable_x64(scene.run.precision == "float64"), stop_on_interrupt() as stop:
         model = build(scene)
         clock.lap("build")
         if params is not None and float(params.dt) != model.dt:
@@ -204,7 +204,7 @@ def simulate(scene: Scene, out: str | Path | None = None, *, precision: str | No
         check_memory(scene, n_frames=plan["n_blocks"] + 1,
                      frames_per_chunk=min(plan["per_chunk"], plan["n_blocks"]))
         return _simulate(model, out, progress, params, max_reallocations, neighbor_capacity,
-                         resume, max_chunks, clock)
+                         resume, max_chunks, clock, stop)
 
 
 def resume(path, **kw) -> Result:
@@ -217,8 +217,12 @@ def stored_scene(path) -> Scene:
     """The scene a result file was written from."""
     from .results import open_result
     with open_result(path) as f:
-        text = f.attrs["scene"]
-    return scene_from_dict(tomllib.loads(text))
+        try:
+            text = f.attrs["scene"]
+            data = tomllib.loads(text)
+        except (*H5_ERRORS, tomllib.TOMLDecodeError) as e:
+            raise damaged(path, "its scene attribute", e) from None
+    return scene_from_dict(data)
 
 
 def _first_difference(a, b, path=""):
@@ -271,12 +275,18 @@ def _check_out(scene: Scene, out: Path, resume: bool, overwrite: bool) -> None:
             if version < 2:
                 raise SceneError("--resume", str(out), f"a result with a checkpoint (format 2 or "
                                  f"later); this one is format {version}, written before checkpoints")
-            if bool(f.attrs.get("complete", False)):
+            try:
+                # `complete` counts once the file was closed (`writing` cleared with it)
+                done = bool(f.attrs.get("complete", False)) and not bool(f.attrs.get("writing", False))
+                ck = read_checkpoint(f, arrays=False)
+                stored = tomllib.loads(f.attrs["scene"])
+            except (*H5_ERRORS, tomllib.TOMLDecodeError) as e:
+                raise damaged(out, "its attributes or checkpoint flags", e) from None
+            if done:
                 raise SceneError("--resume", str(out), "an interrupted run; this one is complete")
-            if read_checkpoint(f, arrays=False) is None:
+            if ck is None:
                 raise SceneError("--resume", str(out), "a result with a checkpoint (the run "
                                  "stopped before its first chunk was written; start it again)")
-            stored = tomllib.loads(f.attrs["scene"])
         # through the reader: a key added since (with its default) is not a difference
         diff = _first_difference(scene_to_dict(scene_from_dict(stored)), scene_to_dict(scene))
         if diff:
@@ -331,22 +341,6 @@ def _restore_state(model: Model, arrays: dict, meta: dict) -> State:
             cell_list_capacity=None if cap < 0 else cap,
             max_occupancy=int(meta["nbrs_max_occupancy"]))
     return State(nbrs=nbrs, topology=model.topology(), **kw)
-
-
-def _read_frames(path: Path, n_frames: int, n_reac: int, paths) -> tuple:
-    with h5py.File(path, "r") as f:
-        frames = {k: f["frames"][k][:n_frames] for k in FRAME_KEYS if k in f["frames"]}
-        frames.update({k: f["energy"][k][:n_frames] for k in ENERGY_KEYS if k in f["energy"]})
-        nb = len(paths)
-        reac = np.zeros((n_reac, nb, 3), np.float64)
-        reac_t = np.zeros(n_reac)
-        for b, name in enumerate(paths):
-            g = f[name]
-            if "force" in g:
-                reac = reac.astype(g["force"].dtype)
-                reac[:, b] = g["force"][:n_reac]
-                reac_t = g["time"][:n_reac]
-    return frames, reac, reac_t
 
 
 def _nonfinite(x, v):
@@ -410,6 +404,7 @@ class OneRun:
     for S members with their own parameters, vmapped and sharded."""
 
     batched = False
+    resume_command = "jaxdem run --resume"
 
     def __init__(self, model: Model, plan: dict, params, out):
         self.model, self.plan, self.params, self.out = model, plan, params, out
@@ -488,13 +483,15 @@ class OneRun:
                             bonds={"pairs": m.a["pairs"], "r_e": m.a["r_e"]},
                             boundary_names=m.boundary_names, group_names=m.group_names)
 
-    def reopen(self, n_fr: int, n_re: int):
-        m = self.model
-        return ResultWriter.reopen(self.out, n_fr, n_re, m.boundary_names, m.group_names)
+    def resumable(self) -> dict:
+        """The latest checkpoint of ``out`` that reads back whole and what was written
+        before it (:func:`jaxdem.io.read_resumable`)."""
+        return read_resumable(self.out, self.model.boundary_names, self.model.group_names)
 
-    def read_frames(self, n_fr: int, n_re: int):
-        m = self.model
-        return _read_frames(self.out, n_fr, n_re, reaction_paths(m.boundary_names, m.group_names))
+    def reopen(self, saved: dict):
+        """The writer that goes on with ``out`` from ``saved`` (reopened in place, or
+        rebuilt from what was read when its last writer did not close it)."""
+        return ResultWriter.resume(self.out, saved)
 
 
 @dataclass
@@ -570,11 +567,11 @@ class _Loop:
 
     def _reopen(self):
         run, plan, out = self.run, self.plan, self.out
-        with h5py.File(out, "r") as f:
-            ck = read_checkpoint(f)
-            x0 = f["particles/initial_position"][...] if "particles/initial_position" in f else None
+        saved = run.resumable()   # the latest checkpoint that reads back whole
+        x0 = saved.get("particles", {}).get("initial_position")
         if x0 is not None:
             _check_same_particles(out, x0, self.model.a["position"])
+        ck = saved["checkpoint"]
         meta = ck["meta"]
         for key in ("spf", "spr", "n_blocks"):
             if int(meta.get(key, -1)) != plan[key]:
@@ -582,11 +579,9 @@ class _Loop:
                                  f"{meta.get(key)} in the file, {plan[key]} here: another device or jaxdem?)")
         self.state = run.restore(ck["arrays"], meta)
         self.done, self.reallocs = int(meta["blocks_done"]), int(meta["reallocations"])
-        n_fr, n_re = int(meta["n_frames"]), int(meta["n_reactions"])
-        old = run.read_frames(n_fr, n_re)
-        self.frames, self.reac, self.reac_t = [old[0]], [old[1]], [old[2]]
-        self.resumed_from = n_fr
-        self.writer = _open_writer(out, lambda: run.reopen(n_fr, n_re))
+        self.frames, self.reac, self.reac_t = [saved["frames"]], [saved["reactions"]], [saved["reaction_time"]]
+        self.resumed_from = int(meta["n_frames"])
+        self.writer = _open_writer(out, lambda: run.reopen(saved), "--resume")
 
     def _start(self, capacity):
         model = self.model
@@ -614,12 +609,11 @@ class _Loop:
 
     def store(self, frames, reac, reac_t):
         fr, re = self.run.stored(frames, reac)
-        n = self.counts()[0]
         self.frames.append(fr)
         self.reac.append(re)
         self.reac_t.append(reac_t)
         if self.writer is not None:
-            _guard(self.writer, n, lambda: self.writer.append(fr, reac_t, re))
+            _guard(self.writer, lambda: self.writer.append(fr, reac_t, re), self.run.resumable)
 
     def check_health(self, frames, reac, reac_t):
         """Stop (keeping the frames before the failing one) on a violation, if asked."""
@@ -725,7 +719,7 @@ class _Loop:
             n_fr, n_re = self.counts()
             meta.update(blocks_done=self.done, reallocations=self.reallocs, n_frames=n_fr,
                         n_reactions=n_re, spf=plan["spf"], spr=plan["spr"], n_blocks=plan["n_blocks"])
-            _guard(writer, n_fr, lambda: writer.write_checkpoint(arrays, meta))
+            _guard(writer, lambda: writer.write_checkpoint(arrays, meta), run.resumable)
         self.clock.lap("output", particle_steps=active * plan["spf"] * self.model.n * len(self.monitors))
         if self.bar is not None:
             self.bar.update(active * plan["spf"])
@@ -746,27 +740,35 @@ class _Loop:
         if self.bar is not None:
             self.bar.close()
         writer = self.writer
-        if writer is not None and getattr(writer, "failed", False):
-            writer.abandon()
-        elif writer is not None:
+        if writer is not None and not writer.failed:   # (a failed writer has abandoned its file)
             try:
                 writer.close(wall_time=time.perf_counter() - self.t0, reallocations=self.reallocs,
                              complete=self.complete, **self.timings,
                              **_health_attrs(self.monitors, self.health_stop))
-            except (OSError, RuntimeError):
+            except H5_ERRORS as e:
                 if finished:   # the file failed only now: report it (else the first error stands)
-                    raise OutputError(f"cannot finish writing {self.out}; its frames and checkpoint "
-                                      "are kept") from None
+                    raise _write_error(writer, e, self.run.resumable) from None
+
+    def interrupted(self) -> Interrupted:
+        """The Interrupted of a run stopped by Ctrl-C after a chunk (:mod:`jaxdem.interrupt`)."""
+        n, step = self.counts()[0], self.done * self.plan["spf"]
+        out = self.out
+        where = f" in {out}: continue with `{self.run.resume_command} {out}`" if out is not None else ""
+        return Interrupted(f"interrupted (Ctrl-C) at step {step} (t = {step * self.model.dt:.6g} s); "
+                           f"{n} frames kept{where}", frames_kept=n)
 
 
 def drive(run, *, progress, max_reallocations: int, capacity=None, resume: bool = False,
-          max_chunks: int | None = None, clock: PhaseClock | None = None, label: str = "") -> Driven:
+          max_chunks: int | None = None, clock: PhaseClock | None = None, label: str = "",
+          stop=None) -> Driven:
     """The chunk loop of every run, single or batched (``run``: :class:`OneRun` or
     :class:`jaxdem.sweep.Members`): chunk -> overflow check (grow, redo) -> non-finite
     and health checks -> store -> checkpoint -> progress, then the last frame. One
     compiled program serves every chunk and the last frame (``active`` blocks of
     ``plan["chunk_blocks"]`` step). ``resume`` continues ``run.out`` from its
-    checkpoint, bit for bit."""
+    checkpoint, bit for bit. ``stop`` (:func:`jaxdem.interrupt.stop_on_interrupt`): a
+    Ctrl-C ends the run after the chunk it came in, once its checkpoint is written,
+    with :class:`jaxdem.interrupt.Interrupted`."""
     loop = _Loop(run, progress=progress, max_reallocations=max_reallocations, capacity=capacity,
                  resume=resume, max_chunks=max_chunks, clock=clock, label=label)
     n_blocks, finished = run.plan["n_blocks"], False
@@ -775,11 +777,15 @@ def drive(run, *, progress, max_reallocations: int, capacity=None, resume: bool 
             loop.check_start()
         while loop.done < n_blocks and (max_chunks is None or loop.chunks < max_chunks):
             loop.step()
+            if stop is not None and stop.requested and loop.done < n_blocks:
+                break   # Ctrl-C: the chunk and its checkpoint are written
         if loop.done >= n_blocks:
             loop.last_frame()
         finished = True
     finally:
         loop.close(finished)
+    if not loop.complete and stop is not None and stop.requested:
+        raise loop.interrupted()
     return Driven(frames=loop.frames, reactions=loop.reac, reaction_times=loop.reac_t, state=loop.state,
                   reallocations=loop.reallocs, overflows=loop.overflows, complete=loop.complete,
                   first_chunk_time=loop.first_chunk, resumed_from=loop.resumed_from,
@@ -787,14 +793,14 @@ def drive(run, *, progress, max_reallocations: int, capacity=None, resume: bool 
 
 
 def _simulate(model: Model, out, progress, params, max_reallocations, capacity, resume=False,
-              max_chunks=None, clock=None) -> Result:
+              max_chunks=None, clock=None, stop=None) -> Result:
     t0 = time.perf_counter()
     plan = _plan(model)
     params = model.params() if params is None else params
     out = Path(out) if out is not None else None
     run = OneRun(model, plan, params, out)
     d = drive(run, progress=progress, max_reallocations=max_reallocations, capacity=capacity,
-              resume=resume, max_chunks=max_chunks, clock=clock)
+              resume=resume, max_chunks=max_chunks, clock=clock, stop=stop)
     frames = run.joined(d.frames)
     nb = len(model.reaction_names)
     reac = np.concatenate(d.reactions) if d.reactions else np.zeros((0, nb, 3))
@@ -807,16 +813,16 @@ def _simulate(model: Model, out, progress, params, max_reallocations, capacity, 
                   timings=d.timings, health=d.health)
 
 
-def _open_writer(out: Path, make):
+def _open_writer(out: Path, make, field: str = "out"):
     try:
         return make()
-    except OSError as e:
-        raise SceneError("out", str(out), f"a path jaxdem can write ({_reason(e)})") from None
+    except H5_ERRORS as e:
+        raise SceneError(field, str(out), f"a path jaxdem can write ({_reason(e)})") from None
 
 
 def _reason(e: Exception) -> str:
     """The operating system's words for a failed write (h5py wraps them in HDF5's)."""
-    text = getattr(e, "strerror", None) or str(e)
+    text = getattr(e, "strerror", None) or " ".join(str(e).split())
     m = re.search(r"errno = (\d+), error message = '([^']*)'", str(e))
     if m:
         return f"{m.group(2)} [errno {m.group(1)}]"
@@ -839,21 +845,33 @@ def _check_space(writer, n_frames, frames, reac, arrays) -> None:
     except OSError:
         return
     if free < need:
+        kept = (f"the {n_frames} frames and the checkpoint written before are kept in it (free "
+                f"space, then `{writer.resume_command} {writer.path}`)" if n_frames else
+                "nothing was written to it yet (free space, then run the scene again)")
         raise OutputError(f"cannot write {writer.path}: No space left on device ({free} bytes free, "
-                          f"the next chunk needs about {need}); the {n_frames} frames and the "
-                          f"checkpoint written before are kept in it (free space, then "
-                          f"`jaxdem run --resume {writer.path}`)")
+                          f"the next chunk needs about {need}); {kept}")
 
 
-def _guard(writer, n, fn):
-    """Run a write; an OSError becomes an OutputError that says what is kept (n frames)."""
+def _write_error(writer, e, resumable) -> OutputError:
+    """The OutputError of a failed write (its writer has abandoned the file): what the
+    file keeps, read back as a resumed run reads it (``resumable``)."""
+    path = writer.path
+    try:
+        n = int(resumable()["checkpoint"]["meta"]["n_frames"])
+        kept = (f"the {n} frames up to its last checkpoint are kept in it (free space, then "
+                f"`{writer.resume_command} {path}`)")
+    except SceneError as err:
+        kept = f"it cannot be resumed: {err.expected}"
+    return OutputError(f"cannot write {path}: {_reason(e)}; {kept}")
+
+
+def _guard(writer, fn, resumable):
+    """Run a write; its failure (the writer abandons the file) becomes an OutputError
+    that says what the file keeps."""
     try:
         fn()
-    except (OSError, RuntimeError) as e:    # h5py raises RuntimeError when a flush fails
-        writer.failed = True     # closed without more writes (ResultWriter.abandon)
-        raise OutputError(f"cannot write {writer.path}: {_reason(e)}; the {n} frames and the "
-                          f"checkpoint written before are kept in it (free space, then "
-                          f"`jaxdem run --resume {writer.path}`)") from None
+    except H5_ERRORS as e:    # h5py raises RuntimeError when a flush fails
+        raise _write_error(writer, e, resumable) from None
 
 
 def _attrs(model: Model) -> dict:

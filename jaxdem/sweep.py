@@ -64,7 +64,9 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from .cache import use_compilation_cache
 from .config import apply_override, scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
-from .io import ENERGY_KEYS, FORMAT_VERSION, FRAME_KEYS, ResultWriter, reaction_paths
+from .interrupt import stop_on_interrupt
+from .io import (ENERGY_KEYS, FORMAT_VERSION, FRAME_KEYS, H5_ERRORS, ResultWriter, damaged, reaction_paths,
+                 read_checkpoint)
 from .build import Features, build, model_of
 from .coefficients import MATERIAL_PARAMS
 from .model import Model, State
@@ -319,36 +321,42 @@ class SweepResult(RunRecord):
 class SweepWriter(ResultWriter):
     """Writer of one sweep's HDF5 file (layout in the module docstring); frame data
     grows along axis 1 and the file is flushed after every chunk. Checkpoints
-    (:meth:`ResultWriter.write_checkpoint`) hold the members' states stacked."""
+    (:meth:`ResultWriter.write_checkpoint`) hold the members' states stacked; a failed
+    write abandons the file (:class:`jaxdem.io.Writer`)."""
+
+    xdmf = False
+    resume_command = "jaxdem sweep --resume"
 
     def __init__(self, path, *, attrs, names, values, scenes, particles, bonds, boundary_names,
                  group_names=()):
         self.path = Path(path)
-        self.f = h5py.File(self.path, "w")
-        for k, v in attrs.items():
-            self.f.attrs[k] = v
-        self.f.attrs["format_version"] = FORMAT_VERSION
-        self.f.attrs["kind"] = "sweep"
-        self.f.attrs["n_scenarios"] = len(values)
-        self.f.attrs["complete"] = False
-        g = self.f.create_group("parameters")
-        g.attrs["names"] = list(names)
-        for j, name in enumerate(names):
-            g.create_dataset(name, data=np.array([v[j] for v in values], np.float64))
-        if all(np.ndim(x) == 0 for v in values for x in v):   # a plain table when all are scalars
-            g.create_dataset("table", data=np.array(values, np.float64).reshape(len(values), len(names)))
-        g.create_dataset("scenes", data=np.array(scenes, dtype=h5py.string_dtype()))
-        for grp, data in (("particles", particles), ("bonds", bonds)):
-            h = self.f.create_group(grp)
-            for k, v in data.items():
-                h.create_dataset(k, data=v)
-        self.boundary_names = list(boundary_names)
+        self.boundary_names, self.group_names = list(boundary_names), list(group_names)
         self.reaction_paths = reaction_paths(boundary_names, group_names)
-        for grp in ("frames", "energy", "boundaries") + (("groups",) if group_names else ()):
-            self.f.create_group(grp)
-        for path in self.reaction_paths:
-            self.f.create_group(path)
-        self.f.flush()
+
+        def make():
+            for k, v in attrs.items():
+                self.f.attrs[k] = v
+            self.f.attrs["format_version"] = FORMAT_VERSION
+            self.f.attrs["kind"] = "sweep"
+            self.f.attrs["n_scenarios"] = len(values)
+            self.f.attrs["complete"] = False
+            self.f.attrs["writing"] = True
+            g = self.f.create_group("parameters")
+            g.attrs["names"] = list(names)
+            for j, name in enumerate(names):
+                g.create_dataset(name, data=np.array([v[j] for v in values], np.float64))
+            if all(np.ndim(x) == 0 for v in values for x in v):   # a plain table when all are scalars
+                g.create_dataset("table", data=np.array(values, np.float64).reshape(len(values), len(names)))
+            g.create_dataset("scenes", data=np.array(scenes, dtype=h5py.string_dtype()))
+            for grp, data in (("particles", particles), ("bonds", bonds)):
+                h = self.f.create_group(grp)
+                for k, v in data.items():
+                    h.create_dataset(k, data=v)
+            for grp in ("frames", "energy", "boundaries") + (("groups",) if group_names else ()):
+                self.f.create_group(grp)
+            for path in self.reaction_paths:
+                self.f.create_group(path)
+        self._create(make)
 
     def _append(self, group, name, data, axis):
         data = np.asarray(data)
@@ -369,36 +377,41 @@ class SweepWriter(ResultWriter):
 
     def append(self, frames, reaction_time, reactions):
         """frames: {key: [S, k, ...]} with ``time`` [k]; reactions [S, k, B, 3]."""
-        self._append("frames", "time", frames["time"], 0)
-        self._append("energy", "time", frames["time"], 0)
-        for k in FRAME_KEYS[1:]:
-            if k in frames:
-                self._append("frames", k, frames[k], 1)
-        for k in ENERGY_KEYS:
-            self._append("energy", k, frames[k], 1)
-        for b, path in enumerate(self.reaction_paths):
-            self._append(path, "time", reaction_time, 0)
-            self._append(path, "force", reactions[:, :, b, :], 1)
-        self.f.flush()
+        with self._writing():
+            self._append("frames", "time", frames["time"], 0)
+            self._append("energy", "time", frames["time"], 0)
+            for k in FRAME_KEYS[1:]:
+                if k in frames:
+                    self._append("frames", k, frames[k], 1)
+            for k in ENERGY_KEYS:
+                self._append("energy", k, frames[k], 1)
+            for b, path in enumerate(self.reaction_paths):
+                self._append(path, "time", reaction_time, 0)
+                self._append(path, "force", reactions[:, :, b, :], 1)
+            self.f.flush()
 
     @classmethod
     def reopen(cls, path, n_frames: int, n_reactions: int, boundary_names, group_names=()) -> "SweepWriter":
         """Open an interrupted sweep to append to, cut back to ``n_frames`` frames and
-        ``n_reactions`` reaction samples (time along axis 0, the rest along axis 1)."""
+        ``n_reactions`` reaction samples (time along axis 0, the rest along axis 1);
+        ``writing`` is set, and flushed, before anything else is changed."""
         self = cls.__new__(cls)
         self.path = Path(path)
         self.f = h5py.File(self.path, "r+")
-        self.boundary_names = list(boundary_names)
+        self.boundary_names, self.group_names = list(boundary_names), list(group_names)
         self.reaction_paths = reaction_paths(boundary_names, group_names)
         groups = [("frames", n_frames), ("energy", n_frames)]
         groups += [(path, n_reactions) for path in self.reaction_paths]
-        for group, count in groups:
-            for name, ds in self.f[group].items():
-                axis = 0 if name == "time" else 1
-                if ds.shape[axis] > count:
-                    ds.resize(count, axis=axis)
-        self.f.attrs["complete"] = False
-        self.f.flush()
+        with self._writing():
+            self.f.attrs["writing"] = True
+            self.f.flush()
+            for group, count in groups:
+                for name, ds in self.f[group].items():
+                    axis = 0 if name == "time" else 1
+                    if ds.shape[axis] > count:
+                        ds.resize(count, axis=axis)
+            self.f.attrs.modify("complete", False)
+            self.f.flush()
         return self
 
 
@@ -442,6 +455,7 @@ class Members:
     member axis first; the interface of :class:`jaxdem.runner.OneRun`."""
 
     batched = True
+    resume_command = "jaxdem sweep --resume"
 
     def __init__(self, model, plan, params, velocities, keys, combos, scenes, out, devices):
         self.model, self.plan, self.out, self.velocities = model, plan, out, velocities
@@ -573,23 +587,37 @@ class Members:
                            bonds={"pairs": m.a["pairs"], "r_e": m.a["r_e"]},
                            boundary_names=m.boundary_names, group_names=m.group_names)
 
-    def reopen(self, n_fr: int, n_re: int):
-        return SweepWriter.reopen(self.out, n_fr, n_re, self.model.boundary_names, self.model.group_names)
+    def resumable(self) -> dict:
+        """The latest checkpoint of the sweep file and what was written before it (the
+        keys of :func:`jaxdem.io.read_resumable` that a resume uses)."""
+        try:
+            with h5py.File(self.out, "r") as f:
+                ck = read_checkpoint(f)
+                if ck is None:
+                    raise SceneError("--resume", str(self.out), "a sweep with a checkpoint (it stopped "
+                                     "before its first chunk was written; run it again)")
+                n_fr, n_re = int(ck["meta"]["n_frames"]), int(ck["meta"]["n_reactions"])
+                fr = {k: (f["frames"][k][:n_fr] if k == "time" else f["frames"][k][:, :n_fr])
+                      for k in FRAME_KEYS if k in f["frames"]}
+                fr.update({k: f["energy"][k][:, :n_fr] for k in ENERGY_KEYS if k in f["energy"]})
+                paths = reaction_paths(self.model.boundary_names, self.model.group_names)
+                reac, reac_t = np.zeros((self.S, n_re, len(paths), 3)), np.zeros(n_re)
+                for b, path in enumerate(paths):
+                    g = f[path]
+                    if "force" in g:
+                        reac = reac.astype(g["force"].dtype)
+                        reac[:, :, b] = g["force"][:, :n_re]
+                        reac_t = g["time"][:n_re]
+                if fr["time"].shape[0] != n_fr or reac_t.shape[0] != n_re:
+                    raise ValueError(f"the frames or reactions end before the checkpoint ({n_fr} frames)")
+        except H5_ERRORS as e:
+            raise damaged(self.out, "its checkpoint or the frames before it", e) from None
+        return {"checkpoint": ck, "frames": fr, "reactions": reac, "reaction_time": reac_t}
 
-    def read_frames(self, n_fr: int, n_re: int):
-        with h5py.File(self.out, "r") as f:
-            fr = {k: (f["frames"][k][:n_fr] if k == "time" else f["frames"][k][:, :n_fr])
-                  for k in FRAME_KEYS if k in f["frames"]}
-            fr.update({k: f["energy"][k][:, :n_fr] for k in ENERGY_KEYS if k in f["energy"]})
-            paths = reaction_paths(self.model.boundary_names, self.model.group_names)
-            reac, reac_t = np.zeros((self.S, n_re, len(paths), 3)), np.zeros(n_re)
-            for b, path in enumerate(paths):
-                g = f[path]
-                if "force" in g:
-                    reac = reac.astype(g["force"].dtype)
-                    reac[:, :, b] = g["force"][:, :n_re]
-                    reac_t = g["time"][:n_re]
-        return fr, reac, reac_t
+    def reopen(self, saved: dict):
+        meta = saved["checkpoint"]["meta"]
+        return SweepWriter.reopen(self.out, int(meta["n_frames"]), int(meta["n_reactions"]),
+                                  self.model.boundary_names, self.model.group_names)
 
 
 def sweep(scene: Scene, grid, out: str | Path | None = None, *, precision: str | None = None,
@@ -625,7 +653,8 @@ def sweep(scene: Scene, grid, out: str | Path | None = None, *, precision: str |
             _check_members(Path(out), keys, combos)
     elif resume:
         raise SceneError("resume", True, "a sweep file to resume (out)")
-    with held(out if jax.process_index() == 0 else None), jax.enable_x64(scene.run.precision == "float64"):
+    with (held(out if jax.process_index() == 0 else None), jax.enable_x64(scene.run.precision == "float64"),
+          stop_on_interrupt() as stop):
         models = [build(s) for s in scenes]
         model = batch_model(models, keys, combos)
         clock.lap("build")
@@ -637,7 +666,7 @@ def sweep(scene: Scene, grid, out: str | Path | None = None, *, precision: str |
         t0 = time.perf_counter()
         d = drive(run, progress=(progress if jax.process_index() == 0 else False),
                   max_reallocations=max_reallocations, capacity=neighbor_capacity, resume=resume,
-                  max_chunks=max_chunks, clock=clock, label=f"{model.scene.name} x{run.S}")
+                  max_chunks=max_chunks, clock=clock, label=f"{model.scene.name} x{run.S}", stop=stop)
     frames = run.joined(d.frames)
     reac = np.concatenate(d.reactions, axis=1)
     reac_t = np.concatenate(d.reaction_times)
