@@ -16,7 +16,7 @@ import numpy as np
 
 from . import native as NV
 from . import terms as T
-from .bonds import find_bonds
+from .bonds import bond_completion, find_bonds
 from .coefficients import MATERIAL_PARAMS
 from .errors import AccuracyWarning, PerformanceWarning, SceneError
 from .extremes import check_loads, check_scales, impact_limit
@@ -180,14 +180,21 @@ def particles(scene: Scene) -> dict:
 
 
 def bonds(scene: Scene, a: dict) -> dict:
-    """The bond pairs (n_b, 2), their rest lengths and their material pair m_i M + m_j
-    (the row of :func:`jaxdem.derive.bond_data`'s table)."""
+    """The bond pairs (n_b, 2), their rest lengths, their material pair m_i M + m_j
+    (the row of :func:`jaxdem.derive.bond_data`'s table) and their ends' surface
+    completion (:func:`jaxdem.bonds.bond_completion` on lattice bodies where
+    run.surface_correction, else 1)."""
     r_infl = np.array([m.r_infl for m in scene.materials])
     bondable = np.array([0 < m.tensile_strength for m in scene.materials])
     pairs, r_e = find_bonds(a["position"], a["radius"], a["body"], a["material"], r_infl,
                             bondable, tol=scene.run.bond_tolerance)
     bond_type = (a["material"][pairs[:, 0]] * len(scene.materials) + a["material"][pairs[:, 1]]).astype(np.int32)
-    return {"pairs": pairs, "r_e": r_e, "bond_type": bond_type}
+    if scene.run.surface_correction:
+        lattice = np.array([b.lattice != "explicit" for b in scene.bodies])[a["body"]]
+        completion = bond_completion(a["position"], a["radius"], pairs, lattice)
+    else:
+        completion = np.ones((len(pairs), 2))
+    return {"pairs": pairs, "r_e": r_e, "bond_type": bond_type, "completion": completion}
 
 
 def parameters(scene: Scene, mt: dict) -> dict:
@@ -259,7 +266,8 @@ def time_step(scene: Scene, a: dict, mt: dict, feats: Features) -> tuple[dict, f
     info = stable_dt(mass, a["radius"], a["material"], pairs, a["r_e"], mt, walls,
                      contact_coordination=run.contact_coordination,
                      global_damping=run.global_damping, contacts=feats.contacts,
-                     extra_lambda=extra, contact_factor=contact_factor(feats, mt))
+                     extra_lambda=extra, contact_factor=contact_factor(feats, mt),
+                     completion=a["completion"])
     # the fastest impact of the initial state, and particles too small for the
     # working precision (jaxdem/extremes.py)
     check_scales(scene, a["radius"], mass, a["body"], mt, run.precision)

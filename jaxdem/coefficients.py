@@ -9,7 +9,8 @@ JAX arrays or tracers (the compiled step) alike.
 MODEL.md's rules:
 
 * bar cross-section A0_ij = pi (d_i + d_j)^2 / 8 (text after Eq. 4); a bond's area is
-  a (r_e / 2 rbar)^p A0 (docs/calibration.md), a contact's a_c A0;
+  w a (r_e / 2 rbar)^p A0 (docs/calibration.md; w the surface completion of
+  :func:`jaxdem.bonds.bond_completion`, 1 in the bulk), a contact's a_c A0;
 * E' of a pair of two materials: the series value 2 E1 E2 / (E1 + E2); a boundary and a
   particle likewise with the boundary's E;
 * the bar stiffness k = A E' / r_e with r_e the bond's rest length, 2 rbar for a contact
@@ -124,9 +125,18 @@ def bond_area_factor(a, p, r_e, R_i, R_j):
     return a * (r_e / (R_i + R_j)) ** p
 
 
-def bond_ae(a, p, r_e, R_i, R_j, e_pair):
-    """A E' of a bond: a (r_e / 2 rbar)^p A0 E'."""
-    return bond_area_factor(a, p, r_e, R_i, R_j) * reference_area(2 * R_i, 2 * R_j) * e_pair
+def bond_ae(a, p, r_e, R_i, R_j, e_pair, completion=None):
+    """A E' of a bond: w a (r_e / 2 rbar)^p A0 E', with w the mean of the surface
+    completion weights of its two ends (:func:`jaxdem.bonds.bond_completion`, an
+    (n_b, 2) array; None: w = 1, the bulk)."""
+    ae = bond_area_factor(a, p, r_e, R_i, R_j) * reference_area(2 * R_i, 2 * R_j) * e_pair
+    return ae if completion is None else ae * completion_weight(completion)
+
+
+def completion_weight(completion):
+    """w = (w_i + w_j) / 2 of a bond from its ends' completion weights (n_b, 2): each
+    end's half of the bond carries its own end's weight."""
+    return 0.5 * (completion[..., 0] + completion[..., 1])
 
 
 def stiffness(ae, r_ref):

@@ -29,7 +29,8 @@ class Topology:
     """The scene's arrays that the step reads and never changes: material index, radius
     [m] and volume [m^3] of every particle; with loads the body of each particle and of
     each load; with bonds the bond pairs (n_b, 2), their material pair m_i M + m_j, their
-    host-side rest lengths and the initial positions they were found at."""
+    host-side rest lengths, the initial positions they were found at and their ends'
+    surface completion (n_b, 2) (:func:`jaxdem.bonds.bond_completion`)."""
 
     material: Any
     radius: Any
@@ -40,6 +41,7 @@ class Topology:
     bond_type: Any = None
     r_e: Any = None
     position: Any = None
+    completion: Any = None
 
 
 @pytree_dataclass
@@ -154,7 +156,7 @@ def bond_data(params, topo: Topology, pair: PairCoefficients, R, mass, dx0, nati
                        K.pair_table("damage_band", params.damage_band)]).reshape(7, M * M)
     tb = [col[topo.bond_type] for col in table]   # 1-D gathers: 2x faster than one of rows
     r_e = jnp.sqrt(dot3(dx0, dx0))
-    ae = K.bond_ae(tb[0], tb[1], topo.r_e, Ri, Rj, tb[3])
+    ae = K.bond_ae(tb[0], tb[1], topo.r_e, Ri, Rj, tb[3], topo.completion)
     c = K.dashpot_scale(tb[5], K.reduced_mass(m_i, m_j))
     return BondData(pairs=p, i=i, j=j, r_e=r_e, rbar=0.5 * (Ri + Rj), ae=ae, alpha=tb[4], c=c,
                     eps_c=tb[2], band=tb[6], kd=K.damper(c, K.stiffness(ae, r_e)) if native else None,
@@ -182,5 +184,5 @@ def derive(params, topo: Topology, features, n: int, n_materials: int, dtype, na
             sphere = 4.0 / 3.0 * jnp.pi * R ** 3   # the sphere's volume, whatever the mass model
             shear = params.multibody_shear[mat] * params.e_prime[mat]
             d = dataclasses.replace(d, multibody=MB.setup(dX, b.i, b.j, n, sphere, shear, R, mat,
-                                                           n_materials))
+                                                           n_materials, topo.completion))
     return d

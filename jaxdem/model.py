@@ -225,7 +225,8 @@ class Model:
         if self.features.bonds:
             t = dataclasses.replace(t, pairs=jnp.asarray(a["pairs"]), r_e=jnp.asarray(a["r_e"], dt_),
                                     position=jnp.asarray(a["position"], dt_),
-                                    bond_type=jnp.asarray(a["bond_type"]))
+                                    bond_type=jnp.asarray(a["bond_type"]),
+                                    completion=jnp.asarray(a["completion"], dt_))
         return t
 
     def _topology(self, state) -> Topology:

@@ -77,20 +77,29 @@ class Constants(NamedTuple):
     vg: Any
 
 
-def setup(dX, i, j, n, vol, shear, radius, group, n_groups) -> Constants:
+def setup(dX, i, j, n, vol, shear, radius, group, n_groups, completion=None) -> Constants:
     """Per-particle constants: det K_p of the full bond set (the fade and activity
     reference; inf where the bonds do not span 3D) and c_p V_p G_p (``shear`` = g E' per
-    particle [Pa]), with c_p = (tr K_p,0 / R_p^2) / max over p's ``group`` (material) of
-    the same: the completeness of p's neighbourhood, 1 in the bulk of a lattice, about
-    1/2 on a free face, so that a surface particle loses its share of the term with its
-    missing bonds, as its bars do (without it a free skin is relatively stiffer in shear
-    and holds the core's lateral contraction back)."""
+    particle [Pa]), with c_p = (tr K~_p / R_p^2) / max over p's ``group`` (material) of
+    the same, K~_p = sum_b w_p(b) dX_b (x) dX_b with the bonds' surface completion
+    weights at p (``completion`` (n_b, 2), :func:`jaxdem.bonds.bond_completion`; None:
+    1): the completeness of p's neighbourhood as its bars see it. Without the surface
+    correction c_p is about 1/2 on a free face, so that a surface particle loses its
+    share of the term with its missing bonds, as its bars do (without it a free skin is
+    relatively stiffer in shear and holds the core's lateral contraction back); with it
+    the bars of a face particle are completed and c_p = 1 there too, so the term, like
+    the bars, gives a member the bulk's stiffness."""
     ones = jnp.ones(i.shape, dX.dtype)
     K0 = shape_tensor(dX, i, j, ones, n)
     det0 = det3(K0)
-    tr = jnp.trace(K0, axis1=1, axis2=2)
+    if completion is None:
+        tr = jnp.trace(K0, axis1=1, axis2=2)
+    else:   # each end's weight on its own share
+        r2 = jnp.sum(dX * dX, axis=1)
+        z = jnp.zeros(n, dX.dtype)
+        tr = z.at[i].add(completion[:, 0] * r2, mode="drop").at[j].add(completion[:, 1] * r2, mode="drop")
     # a particle whose bonds do not span 3D (a chain, a plane) gets no term
-    spans = det0 > 1e-6 * (tr / 3.0) ** 3
+    spans = det0 > 1e-6 * (jnp.trace(K0, axis1=1, axis2=2) / 3.0) ** 3
     t = tr / radius ** 2
     full = jax.ops.segment_max(t, group, num_segments=n_groups)
     c = t / jnp.where(full[group] > 0, full[group], 1.0)

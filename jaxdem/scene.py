@@ -366,6 +366,11 @@ class Run:
     estimate. neighbor_skin: skin of the contact neighbour list [m] (default R_min);
     neighbor_capacity_multiplier: room allocated in the list per pair found.
     bond_tolerance: relative tolerance of the influence-radius test.
+    surface_correction: give the bonds of a lattice body's surface particles the
+        stiffness of their missing neighbours (:func:`jaxdem.bonds.bond_completion`), so
+        that a member a few particles across is as stiff as the periodic tensor its
+        material was calibrated on (docs/calibration.md, "Members"); false: every bond
+        a (r_e / 2 rbar)^p A0, soft skins.
     chunk_steps: steps per compiled chunk between overflow checks and file writes.
     max_memory: bytes the run may use (default: the memory available); a scene whose
     estimated need is larger is refused before anything is allocated (jaxdem.checks).
@@ -398,6 +403,7 @@ class Run:
     neighbor_skin: float | None = None
     neighbor_capacity_multiplier: float = 1.25
     bond_tolerance: float = 1e-6
+    surface_correction: bool = True
     chunk_steps: int = 2000
     precision: str = "float32"
     max_memory: float | None = None
@@ -426,6 +432,8 @@ class Run:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
                 raise SceneError(f"{path}.{k}", v, f"an integer >= {lo}")
         _num(f"{path}.bond_tolerance", self.bond_tolerance, lo=0, hi=0.1)
+        if not isinstance(self.surface_correction, bool):
+            raise SceneError(f"{path}.surface_correction", self.surface_correction, "true or false")
         _choice(f"{path}.precision", self.precision, ("float32", "float64"))
         if self.max_memory is not None:
             _num(f"{path}.max_memory", self.max_memory, lo=0, lo_open=True)

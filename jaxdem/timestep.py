@@ -43,13 +43,13 @@ def contact_steps_needed(ratio):
     return ELASTIC_STEPS + DAMPED_STEPS * np.asarray(ratio, np.float64)
 
 
-def bond_stiffness(radius, material, pairs, r_e, mat_table):
+def bond_stiffness(radius, material, pairs, r_e, mat_table, completion=None):
     """k = A E' / r_e of every bond, the stiffness of the bond term
-    (:func:`jaxdem.coefficients.bond_ae`)."""
+    (:func:`jaxdem.coefficients.bond_ae`, with the bonds' surface ``completion``)."""
     R, mat = radius, material
     i, j = pairs[:, 0], pairs[:, 1]
     mix = lambda name: K.mixed(name, mat_table[name][mat[i]], mat_table[name][mat[j]])
-    ae = K.bond_ae(mix("area_factor"), mix("area_exponent"), r_e, R[i], R[j], mix("e_prime"))
+    ae = K.bond_ae(mix("area_factor"), mix("area_exponent"), r_e, R[i], R[j], mix("e_prime"), completion)
     return K.stiffness(ae, r_e)
 
 
@@ -108,7 +108,7 @@ def multibody_lambda(mass, pairs, dX, vg):
 
 def stable_dt(mass, radius, material, pairs, r_e, mat_table, walls, *,
               contact_coordination: int, global_damping: float, contacts: bool,
-              extra_lambda=None, contact_factor=(1.0, 1.0)) -> dict:
+              extra_lambda=None, contact_factor=(1.0, 1.0), completion=None) -> dict:
     """Critical time step [s] of a scene and what limits it.
 
     ``mat_table`` holds per-material arrays (e_prime, area_factor,
@@ -116,7 +116,8 @@ def stable_dt(mass, radius, material, pairs, r_e, mat_table, walls, *,
     list of dicts with young, damping_ratio, viscosity_ratio, friction (None: the
     material's value); ``extra_lambda`` adds rows of further terms
     (:func:`multibody_lambda`); ``contact_factor`` (elastic, viscous) scales the
-    contact and wall rows for the granular terms (jaxdem.build.contact_factor).
+    contact and wall rows for the granular terms (jaxdem.build.contact_factor);
+    ``completion`` the bonds' surface completion (:func:`jaxdem.bonds.bond_completion`).
     """
     m = np.asarray(mass, np.float64)
     R = np.asarray(radius, np.float64)
@@ -127,7 +128,7 @@ def stable_dt(mass, radius, material, pairs, r_e, mat_table, walls, *,
     visc = np.zeros(n)
     if len(pairs):
         i, j = pairs[:, 0], pairs[:, 1]
-        k = bond_stiffness(R, mat, pairs, r_e, mat_table)
+        k = bond_stiffness(R, mat, pairs, r_e, mat_table, completion)
         g = 1.0 / np.sqrt(m[i] * m[j])
         np.add.at(lam, i, k * (1 / m[i] + g))
         np.add.at(lam, j, k * (1 / m[j] + g))

@@ -66,15 +66,16 @@ def test_central_isotropic_limit_and_cauchy_relation(x64):
 
 
 def test_specimen_approaches_periodic_tensor_as_it_grows(x64):
-    # reference: the exact periodic E, nu; the finite block differs by its surface
-    # (missing bonds in a skin of depth r_infl R), an error that must shrink with size
+    # reference: the exact periodic E, nu; the finite block of plain bonds (no surface
+    # completion) differs by its surface (missing bonds in a skin of depth r_infl R), an
+    # error that must shrink with size (the completion: tests/test_members.py)
     mat = jd.Material("m", density=1000.0, young=1e9, area_factor=0.3, area_exponent=-1.0,
                       tensile_strength=1e6, r_infl=4.0)
     ref = moduli(elastic_tensor(periodic_bonds(lattice_cell("cubic"), 4.0), 0.3, -1.0, 1e9))
     E0, nu0 = float(ref["E_axis"]), float(ref["nu_axis"])
     errs = []
     for n in (4, 5, 6):
-        model, vc = specimen_model("cubic", n, mat)
+        model, vc = specimen_model("cubic", n, mat, surface_correction=False)
         p = model.params()
         u, setup = solve(model, p, nbrs=specimen_neighbors(model))
         sig, eps = measure(model, p, u, setup, vc)  # whole cross-section
@@ -138,7 +139,7 @@ def test_model_bond_stiffness_uses_area_exponent(x64):
         mat = jd.Material("m", density=1000.0, young=1e9, area_factor=0.4, area_exponent=p,
                           tensile_strength=1e6, r_infl=4.0)
         body = jd.Body("b", "m", lattice="cubic", lo=(0, 0, 0), hi=(0.06, 0.06, 0.06), radius=0.01)
-        return jd.Scene([mat], [body], run=jd.Run(precision="float64"))
+        return jd.Scene([mat], [body], run=jd.Run(precision="float64", surface_correction=False))
     m0, m1 = jd.build(scene(0.0)), jd.build(scene(-2.0))
     ae0 = np.asarray(m0.derived(m0.params()).bond.ae)
     ae1 = np.asarray(m1.derived(m1.params()).bond.ae)

@@ -75,3 +75,18 @@ def test_bond_stiffness_of_estimate_is_the_force_stiffness(x64):
     k_est = timestep.bond_stiffness(model.a["radius"], model.a["material"], model.a["pairs"],
                                     model.a["r_e"], model.a["params"])
     assert k_est[0] == pytest.approx(k_force, rel=1e-8)
+
+
+def test_completed_bond_stiffness_of_estimate_is_the_force_stiffness(x64):
+    """Two particles of a cubic lattice body: each end misses its opposite partner, so
+    with the surface completion (jaxdem.bonds.bond_completion) the bond counts twice,
+    in the force and in the estimate alike."""
+    body = jd.Body("bar", "glued", lattice="cubic", lo=(0, 0, 0), hi=(4 * R, 2 * R, 2 * R), radius=R)
+    scene = jd.Scene([MATS[2]], [body], [], run=jd.Run(precision="float64", dt=1e-7))
+    model = jd.build(scene, native=False)
+    assert model.n_bonds == 1 and model.a["completion"].tolist() == [[2.0, 2.0]]
+    k_force = _stiffness_of_force(model, 1)
+    k_est = timestep.bond_stiffness(model.a["radius"], model.a["material"], model.a["pairs"],
+                                    model.a["r_e"], model.a["params"], model.a["completion"])
+    plain = K.stiffness(K.bond_ae(0.7, 1.5, 2 * R, R, R, 3e8), 2 * R)
+    assert k_est[0] == pytest.approx(k_force, rel=1e-8) and k_force == pytest.approx(2 * plain, rel=1e-8)

@@ -93,15 +93,17 @@ def check_size(kind: str, n: int, n_z: int, r_infl: float, *, cell=None, tension
                      f"r_infl = {r_infl:g}; {hint}")
 
 
-def specimen_model(kind: str, n: int, material: Material, *, seed: int = 0, n_z: int | None = None):
+def specimen_model(kind: str, n: int, material: Material, *, seed: int = 0, n_z: int | None = None,
+                   surface_correction: bool = True):
     """A model of an n x n x n_z block (particle counts per edge for cubic; conventional
     cells for fcc; for random, a periodic packing of n^3 spheres, tiled round(n_z / n)
-    times along z, cut open) of spheres of diameter 1. Returns (model, volume per
-    particle)."""
+    times along z, cut open) of spheres of diameter 1. ``surface_correction``: the
+    scene's run.surface_correction (:func:`jaxdem.bonds.bond_completion`; lattices
+    only). Returns (model, volume per particle)."""
     n_z = n if n_z is None else n_z
     mat = Material(**{**material.__dict__, "name": "specimen",
                       "tensile_strength": material.tensile_strength or 1.0})
-    run = Run(precision="float64", bond_tolerance=1e-6)
+    run = Run(precision="float64", bond_tolerance=1e-6, surface_correction=surface_correction)
     if kind in ("cubic", "fcc"):
         a = 1.0 if kind == "cubic" else np.sqrt(2.0)
         hi = (a * n, a * n, a * n_z)
