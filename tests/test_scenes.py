@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import jaxdem as jd
+from jaxdem import coefficients as K
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +70,8 @@ def test_cutting_draft_and_wedge(cutting):
 
 def c11_cubic(model, params):
     """Exact small-strain C11 of the periodic cubic lattice (Cauchy-Born sum over the
-    bonds of one interior particle, each bond's k r_e^2 n_x^4, halved, per cell volume)."""
+    bonds of one interior particle, each bond's plain k r_e^2 n_x^4 (without the surface
+    completion of its far end), halved, per cell volume)."""
     d = model.derived(params)
     b = d.bond
     x0 = model.a["position"]
@@ -80,7 +82,7 @@ def c11_cubic(model, params):
     mine = (i == centre) | (j == centre)
     dx = x0[i[mine]] - x0[j[mine]]
     r = np.linalg.norm(dx, axis=1)
-    k = np.asarray(b.ae)[mine] / np.asarray(b.r_e)[mine]
+    k = (np.asarray(b.ae) / K.completion_weight(model.a["completion"]))[mine] / np.asarray(b.r_e)[mine]
     return 0.5 * np.sum(k * r**2 * (dx[:, 0] / r) ** 4) / model.a["volume"][centre]
 
 
