@@ -3,10 +3,12 @@
 the bending stiffness (static pure bending) and the longitudinal wave speed (the
 lowest axial mode of a free bar) of square bars n x n particles in section, for the
 calibrated lattice materials of this folder, with the surface correction
-(run.surface_correction, jaxdem.bonds.bond_completion) on and off. Writes
-members.json and members.png next to this file.
+(run.surface_correction, jaxdem.bonds.bond_completion) on and off; the strength of
+concrete bars, the calibration specimen of concrete.toml and the first 5 ms of the
+beam-impact scene, on and off. Writes members.json and members.png next to this file.
 
-    .venv/bin/python calibration/members.py           (about 15 minutes on 2 CPU cores)
+    .venv/bin/python calibration/members.py     (about an hour on 2 free CPU cores; a
+                                                 run continues where members.json stops)
 
 Units d = 1 (the specimen of jaxdem.calibration.specimen); every modulus is reported
 over the member's outer section (n d)^2 and I = (n d)^4 / 12, against the material's
@@ -151,6 +153,40 @@ def strength_row(n, corrected):
     return row
 
 
+def specimen_row(corrected):
+    """The calibration specimen of concrete.toml (10 x 10 x 20, measured in the core
+    the bond reach from the faces, as jaxdem.calibration.calibrate does): E, nu, f_t."""
+    mat = read_material(HERE / "concrete.toml", "concrete")
+    model, vc = specimen_model("cubic", 10, mat, n_z=20, surface_correction=corrected)
+    nb = specimen_neighbors(model)
+    core = jax.jit(lambda p: uniaxial(model, p, vc, nbrs=nb))(model.params())
+    s, _, rec = tension_to_failure(model, model.params(), vc)
+    row = {"corrected": corrected, "E_core": float(core["E"]), "nu_core": float(core["nu"]),
+           "f_t_core": float(s), "events": len(rec["events"]), "peak": rec["peak_event"]}
+    print(json.dumps(row), flush=True)
+    return row
+
+
+def beam_row(corrected, v0=4.0, t_end=0.005):
+    """The beam-impact scene's first t_end (float32, as shipped): the first arrival (10 %
+    of the peak) and the peak of the left support's vertical reaction after the impact,
+    and the bonds broken at t_end."""
+    import jaxdem as jd
+    t_imp = 0.001 / v0                  # the hammer starts 1 mm above the beam
+    sc = jd.load_scene("beam-impact", [f"hammer.velocity={v0}", f"run.t_end={t_end}",
+                                       "run.frame_interval=0.00025", "run.reaction_interval=1e-5",
+                                       f"run.surface_correction={'true' if corrected else 'false'}"])
+    res = jd.simulate(sc)
+    r = res.reactions["support_left"]
+    t, fz = r["time"] - t_imp, np.abs(r["force"][:, 2])
+    k = int(np.argmax(fz))
+    row = {"corrected": corrected, "v0": v0, "t_end": t_end, "dt_limit": res.model.dt_info["limit"],
+           "arrival_ms": 1e3 * float(t[np.argmax(fz > 0.1 * fz.max())]), "peak_kN": float(fz.max()) / 1e3,
+           "peak_time_ms": 1e3 * float(t[k]), "broken_bonds": int((~res.frames["bond_intact"][-1]).sum())}
+    print(json.dumps(row), flush=True)
+    return row
+
+
 def plot(rows):
     import matplotlib
     matplotlib.use("Agg")
@@ -164,7 +200,7 @@ def plot(rows):
             ax[1].plot([x["n"] for x in r], [x["EI_rel"] for x in r], ls, color=col,
                        label=f"{name}, correction {lab}")
     ns = np.array(SIZES, float)
-    ax[1].plot(ns, (ns ** 2 - 1) / ns ** 2, "k:", label="(n² − 1)/n²: lumped section")
+    lumped, = ax[1].plot(ns, (ns ** 2 - 1) / ns ** 2, "k:", label="(n² − 1)/n²: the columns' second moment")
     for a, what in zip(ax, ("axial E / target E", "EI / (E (nd)⁴/12)")):
         a.axhspan(0.98, 1.02, color="0.9")
         a.axhline(1.0, color="k", lw=0.8)
@@ -172,6 +208,7 @@ def plot(rows):
     ax[0].set_title("axial modulus (static stretch)")
     ax[1].set_title("bending stiffness (pure bending)")
     ax[0].legend(fontsize=7)
+    ax[1].legend(handles=[lumped], fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(HERE / "members.png", dpi=110)
 
@@ -203,7 +240,12 @@ def main():
             for corrected in (False, True):
                 if (n, corrected) not in have:
                     strength.append(strength_row(n, corrected))
-                    out.write_text(json.dumps({**doc, "strength": strength}, indent=1))
+                    doc["strength"] = strength
+                    out.write_text(json.dumps(doc, indent=1))
+        for part, fn in (("specimen", specimen_row), ("beam", beam_row)):
+            if part not in doc:
+                doc[part] = [fn(False), fn(True)]
+                out.write_text(json.dumps(doc, indent=1))
     plot(rows)
 
 

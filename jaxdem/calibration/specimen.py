@@ -94,12 +94,17 @@ def check_size(kind: str, n: int, n_z: int, r_infl: float, *, cell=None, tension
 
 
 def specimen_model(kind: str, n: int, material: Material, *, seed: int = 0, n_z: int | None = None,
-                   surface_correction: bool = True):
+                   surface_correction: bool = False):
     """A model of an n x n x n_z block (particle counts per edge for cubic; conventional
     cells for fcc; for random, a periodic packing of n^3 spheres, tiled round(n_z / n)
     times along z, cut open) of spheres of diameter 1. ``surface_correction``: the
     scene's run.surface_correction (:func:`jaxdem.bonds.bond_completion`; lattices
-    only). Returns (model, volume per particle)."""
+    only). Off by default: the virtual tests measure the core by the per-particle virial
+    stress, which splits each bond's virial 1/2 : 1/2 between its ends while the
+    completion weights its energy w_i : w_j, so within the bond reach of a completed face
+    a particle's virial is not its share of the stress (measured: the core of a 6^3
+    multibody block reads E 1.20x the periodic value); with plain bonds the core is
+    within 0.7 % from n = 6 (docs/calibration.md). Returns (model, volume per particle)."""
     n_z = n if n_z is None else n_z
     mat = Material(**{**material.__dict__, "name": "specimen",
                       "tensile_strength": material.tensile_strength or 1.0})
