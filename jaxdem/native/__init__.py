@@ -13,6 +13,13 @@ are those of the pure-JAX term beside it (:func:`jaxdem.terms.with_derivatives_o
 the kernel once per batch member. The kernels are used only on the CPU backend
 (:func:`available`; the choice is :func:`jaxdem.build.build`'s), and the pure-JAX
 terms where no compiler is found or ``JAXDEM_NATIVE=0``; tests compare the two.
+
+Threads: the contact, bond, boundary and list kernels split their work into
+:func:`threads` parts (``JAXDEM_THREADS``, default the CPUs the process may use;
+:func:`set_threads`) and run them on XLA's own intra-op thread pool, the pair passes
+with a private halo per part summed in part order (``parallel.h``): results are
+deterministic for a given thread count and equal to the one-thread results to
+round-off. Below a few thousand items a kernel stays on one thread.
 """
 from __future__ import annotations
 
@@ -36,6 +43,8 @@ import jax.numpy as jnp
 
 
 SOURCE = Path(__file__).with_name("kernels.cc")
+#: the headers the sources include (the threads of parallel.h): part of the build's hash
+HEADERS = sorted(Path(__file__).parent.glob("*.h"))
 FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC"]
 
 
@@ -87,7 +96,7 @@ def _compile() -> Path:
     cxx = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++") or shutil.which("clang++")
     if cxx is None:
         raise RuntimeError("no C++ compiler (g++, c++, clang++ or $CXX) found")
-    src = SOURCE.read_bytes()
+    src = SOURCE.read_bytes() + b"".join(h.read_bytes() for h in HEADERS)
     key = hashlib.sha256(src + " ".join([cxx, *FLAGS, jax.__version__, _cpu_tag()]).encode()).hexdigest()[:16]
     out = _cache_dir() / f"jaxdem_kernels_{key}.so"
     if out.exists():
@@ -110,8 +119,13 @@ def _load() -> str | None:
     reason is warned once)."""
     if os.environ.get("JAXDEM_NATIVE", "1") == "0":
         return None
+    count = threads()   # first: a bad $JAXDEM_THREADS is an error, not a fallback
     try:
         lib = ctypes.cdll.LoadLibrary(str(_compile()))
+        lib.JaxdemSetThreads.argtypes = [ctypes.c_int32]
+        lib.JaxdemThreads.restype = ctypes.c_int32
+        lib.JaxdemPartsFor.argtypes = [ctypes.c_int64]
+        lib.JaxdemPartsFor.restype = ctypes.c_int32
         for name in _TARGETS:
             for tag in ("F32", "F64"):
                 jax.ffi.register_ffi_target(f"jaxdem_{name}_{tag}",
@@ -120,7 +134,76 @@ def _load() -> str | None:
     except Exception as exc:   # no compiler, no headers: the pure-JAX path still works
         warnings.warn(f"jaxdem native CPU kernels unavailable, using pure JAX ({exc})", RuntimeWarning)
         return None
+    lib.JaxdemSetThreads(count)
+    _lib.append(lib)
     return "ok"
+
+
+_lib: list = []          # the loaded library, once
+_threads: list[int] = []  # set_threads's count (none: default_threads())
+
+
+def default_threads() -> int:
+    """``$JAXDEM_THREADS`` (an integer >= 1), else the CPUs this process may run on
+    (``os.sched_getaffinity``: a process held to fewer CPUs uses fewer threads)."""
+    env = os.environ.get("JAXDEM_THREADS", "").strip()
+    if env:
+        try:
+            value = int(env)
+        except ValueError:
+            value = 0
+        if value < 1:
+            from ..errors import SceneError
+            raise SceneError("JAXDEM_THREADS", env, "an integer >= 1 (the threads of the fused CPU kernels)")
+        return value
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def threads() -> int:
+    """The number of parts the fused kernels split their work into: :func:`set_threads`'s
+    count, else :func:`default_threads`."""
+    return _threads[-1] if _threads else default_threads()
+
+
+def set_threads(n: int | None) -> int:
+    """Split the fused kernels' work into ``n`` parts from the next kernel call on (no
+    recompilation: the count is read by the kernels when they run); None: back to
+    :func:`default_threads`. More parts than cores is correct, only slower. Returns the
+    count now in force."""
+    if n is not None:
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            from ..errors import SceneError
+            raise SceneError("threads", n, "an integer >= 1 (the threads of the fused CPU kernels)")
+        _threads[:] = [int(n)]
+    else:
+        _threads.clear()
+    count = threads()
+    if _lib:
+        _lib[0].JaxdemSetThreads(count)
+    return count
+
+
+@contextlib.contextmanager
+def using_threads(n: int | None):
+    """:func:`set_threads` ``n`` inside the block, the count before it restored after."""
+    before = list(_threads)
+    try:
+        yield set_threads(n)
+    finally:
+        _threads[:] = before
+        if _lib:
+            _lib[0].JaxdemSetThreads(threads())
+
+
+def parts(work: int) -> int:
+    """The number of parts a kernel splits ``work`` items into at the present count (at
+    most :func:`threads`, each part at least ``kMinPart`` items of parallel.h): the
+    items are pairs (contacts), bonds, particles x boundaries (walls) and 4 x particles
+    (the list build). 1 where the kernels are not loaded."""
+    return int(_lib[0].JaxdemPartsFor(int(work))) if _load() is not None else 1
 
 
 def available() -> bool:

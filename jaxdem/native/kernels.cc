@@ -20,8 +20,11 @@
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
+#include "parallel.h"
 
 namespace ffi = xla::ffi;
+using jaxdem::PairParts;
+using jaxdem::PartRows;
 
 namespace {
 
@@ -106,17 +109,20 @@ inline T contact_law(T r, T rbar, T alpha, T ae, T k, T c_sm, T eta_sm, T mu, co
 
 // Adds a pair's force f (and its dissipative part g) to particle j at once and to
 // particle i through a running sum flushed when i changes: the lists are sorted by i,
-// so this halves the read-modify-writes of the scatter.
+// so this halves the read-modify-writes of the scatter. The rows are those of one
+// part of the pass (jaxdem::PartRows: its own rows in place, others in its halo).
 template <typename T>
 struct Accumulator {
-  T* F;
-  T* Fd;
+  PartRows<T>& F;
+  PartRows<T>& Fd;
   int64_t cur = -1;
   T fi[3] = {0, 0, 0}, gi[3] = {0, 0, 0};
-  Accumulator(T* F_, T* Fd_) : F(F_), Fd(Fd_) {}
+  Accumulator(PartRows<T>& F_, PartRows<T>& Fd_) : F(F_), Fd(Fd_) {}
   inline void flush() {
-    if (cur >= 0)
-      for (int q = 0; q < 3; ++q) F[3 * cur + q] += fi[q], Fd[3 * cur + q] += gi[q];
+    if (cur >= 0) {
+      T *a = F.row(cur), *b = Fd.row(cur);
+      for (int q = 0; q < 3; ++q) a[q] += fi[q], b[q] += gi[q];
+    }
     for (int q = 0; q < 3; ++q) fi[q] = T(0), gi[q] = T(0);
   }
   inline void add(int64_t i, int64_t j, const T* f, const T* g) {
@@ -124,30 +130,30 @@ struct Accumulator {
       flush();
       cur = i;
     }
+    T *a = F.row(j), *b = Fd.row(j);
     for (int q = 0; q < 3; ++q) {
       fi[q] += f[q], gi[q] += g[q];
-      F[3 * j + q] -= f[q], Fd[3 * j + q] -= g[q];
+      a[q] -= f[q], b[q] -= g[q];
     }
   }
 };
 
 // The per-particle virial W_i (N, 9) of a stress evaluation (terms: Contribution.virial,
-// Eq. 9), zeroed; nullptr when the caller gave no room for it (a (0,) buffer: a step).
+// Eq. 9); nullptr when the caller gave no room for it (a (0,) buffer: a step). Each
+// part of a kernel zeroes its own rows.
 template <typename T, ffi::DataType DT>
 inline T* virial_of(ffi::ResultBuffer<DT>& Wb, int64_t n) {
-  if (Wb->element_count() != 9 * n) return nullptr;
-  T* W = Wb->typed_data();
-  std::memset(W, 0, sizeof(T) * 9 * n);
-  return W;
+  return Wb->element_count() == 9 * n ? Wb->typed_data() : nullptr;
 }
 
 // -f (x) dx / 2 of a pair (force f on i, dx = x_i - x_j) to both particles (terms._virial).
 template <typename T>
-inline void add_virial(T* W, int64_t i, int64_t j, const T* f, const T* dx) {
+inline void add_virial(PartRows<T>& W, int64_t i, int64_t j, const T* f, const T* dx) {
+  T *wi = W.row(i), *wj = W.row(j);
   for (int a = 0; a < 3; ++a)
     for (int c = 0; c < 3; ++c) {
       const T w = T(-0.5) * f[a] * dx[c];
-      W[9 * i + 3 * a + c] += w, W[9 * j + 3 * a + c] += w;
+      wi[3 * a + c] += w, wj[3 * a + c] += w;
     }
 }
 
@@ -155,7 +161,7 @@ inline void add_virial(T* W, int64_t i, int64_t j, const T* f, const T* dx) {
 // flags: contact_flag (dashpot, Eq. 5 friction, intact bonds mask their slot).
 // tables: (6, nm * nm) pair-type coefficients e, ac, alpha, lam, zt, mu.
 template <ffi::DataType DT>
-ffi::Error Contacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
+ffi::Error Contacts(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
                     ffi::Buffer<ffi::S32> idxb, ffi::Buffer<DT> radb, ffi::Buffer<DT> massb,
                     ffi::Buffer<ffi::S32> matb, ffi::Buffer<DT> tabb, ffi::Buffer<ffi::S32> slotb,
                     ffi::Buffer<ffi::PRED> intactb, ffi::ResultBuffer<DT> Fb,
@@ -176,42 +182,55 @@ ffi::Error Contacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
   const int32_t* __restrict mat = matb.typed_data();
   const int32_t* __restrict slot = slotb.typed_data();
   const bool* __restrict intact = intactb.typed_data();
-  T* F = Fb->typed_data();
-  T* Fd = Fdb->typed_data();
-  std::memset(F, 0, sizeof(T) * 3 * n);
-  std::memset(Fd, 0, sizeof(T) * 3 * n);
   T* W = virial_of<T>(Wb, n);
-  Accumulator<T> acc(F, Fd);
+  const PairParts parts(I, J, cap, n);
+  std::vector<PartRows<T>> rF(parts.parts), rFd(parts.parts), rW(parts.parts);
+  std::vector<double> energies(parts.parts);
+  jaxdem::parallel_for(pool, parts.parts, [&](int t) {
+    const int64_t p0 = parts.begin[t], p1 = parts.begin[t + 1], lo = parts.lo[t], hi = parts.lo[t + 1];
+    int64_t hlo = lo, hhi = hi;
+    if (parts.parts > 1) jaxdem::touched_rows(I, J, p0, p1, n, hlo, hhi);
+    rF[t].init(Fb->typed_data(), 3, lo, hi, hlo, hhi);
+    rFd[t].init(Fdb->typed_data(), 3, lo, hi, hlo, hhi);
+    rW[t].init(W, 9, lo, hi, hlo, hhi);
+    Accumulator<T> acc(rF[t], rFd[t]);
+    double energy = 0.0;
+    for (int64_t p = p0; p < p1; ++p) {
+      const int64_t i = I[p], j = J[p];
+      if (i >= n || j >= n) continue;
+      if (exclusive && slot[p] >= 0 && intact[slot[p]]) continue;   // the bond acts instead
+      T dx[3], dv[3];
+      for (int k = 0; k < 3; ++k) dx[k] = (x0[3 * i + k] - x0[3 * j + k]) + (u[3 * i + k] - u[3 * j + k]);
+      const T r2 = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2];
+      const T rbar = T(0.5) * (R[i] + R[j]);
+      const T r_e = T(2) * rbar;
+      if (!(r2 > T(0)) || !(r2 < r_e * r_e)) continue;   // apart: no force, no energy
+      const T r = std::sqrt(r2);
+      if (!(r < r_e)) continue;
+      for (int k = 0; k < 3; ++k) dv[k] = v[3 * i + k] - v[3 * j + k];
+      const int ty = mat[i] * nm + mat[j];
+      const T e = tab[ty], ac = tab[nt + ty], alpha = tab[2 * nt + ty];
+      const T di = T(2) * R[i], dj = T(2) * R[j];
+      const T a0 = T(M_PI) * (di + dj) * (di + dj) / T(8);
+      const T sm = std::sqrt(M[i] * M[j] / (M[i] + M[j]));
+      const T ae = ac * a0 * e;
+      const T inv = T(1) / r;
+      const T nrm[3] = {dx[0] * inv, dx[1] * inv, dx[2] * inv};
+      T f[3], g[3];
+      energy += double(contact_law(r, rbar, alpha, ae, ae / r_e, T(2) * tab[3 * nt + ty] * sm,
+                                   T(2) * tab[4 * nt + ty] * sm, tab[5 * nt + ty], nrm, dv, damping,
+                                   friction, f, g));
+      acc.add(i, j, f, g);
+      if (W) add_virial(rW[t], i, j, f, dx);
+    }
+    acc.flush();
+    energies[t] = energy;
+  });
+  jaxdem::reduce(pool, rF, n);
+  jaxdem::reduce(pool, rFd, n);
+  jaxdem::reduce(pool, rW, n);
   double energy = 0.0;
-  for (int64_t p = 0; p < cap; ++p) {
-    const int64_t i = I[p], j = J[p];
-    if (i >= n || j >= n) continue;
-    if (exclusive && slot[p] >= 0 && intact[slot[p]]) continue;   // the bond acts instead
-    T dx[3], dv[3];
-    for (int k = 0; k < 3; ++k) dx[k] = (x0[3 * i + k] - x0[3 * j + k]) + (u[3 * i + k] - u[3 * j + k]);
-    const T r2 = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2];
-    const T rbar = T(0.5) * (R[i] + R[j]);
-    const T r_e = T(2) * rbar;
-    if (!(r2 > T(0)) || !(r2 < r_e * r_e)) continue;   // apart: no force, no energy
-    const T r = std::sqrt(r2);
-    if (!(r < r_e)) continue;
-    for (int k = 0; k < 3; ++k) dv[k] = v[3 * i + k] - v[3 * j + k];
-    const int t = mat[i] * nm + mat[j];
-    const T e = tab[t], ac = tab[nt + t], alpha = tab[2 * nt + t];
-    const T di = T(2) * R[i], dj = T(2) * R[j];
-    const T a0 = T(M_PI) * (di + dj) * (di + dj) / T(8);
-    const T sm = std::sqrt(M[i] * M[j] / (M[i] + M[j]));
-    const T ae = ac * a0 * e;
-    const T inv = T(1) / r;
-    const T nrm[3] = {dx[0] * inv, dx[1] * inv, dx[2] * inv};
-    T f[3], g[3];
-    energy += double(contact_law(r, rbar, alpha, ae, ae / r_e, T(2) * tab[3 * nt + t] * sm,
-                                 T(2) * tab[4 * nt + t] * sm, tab[5 * nt + t], nrm, dv, damping,
-                                 friction, f, g));
-    acc.add(i, j, f, g);
-    if (W) add_virial(W, i, j, f, dx);
-  }
-  acc.flush();
+  for (const double e : energies) energy += e;
   eb->typed_data()[0] = T(energy);
   return ffi::Error::Success();
 }
@@ -371,7 +390,7 @@ constexpr void (*kPass1[8])(BondBlock<T>&, int64_t, int) = {
 // the energy of the intact bonds,
 // the bond status after the test (true: intact) and the number of bonds it broke.
 template <ffi::DataType DT>
-ffi::Error Bonds(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
+ffi::Error Bonds(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
                  ffi::Buffer<ffi::S32> ib, ffi::Buffer<ffi::S32> jb, ffi::Buffer<DT> reb,
                  ffi::Buffer<DT> rbarb, ffi::Buffer<DT> aeb, ffi::Buffer<DT> alphab,
                  ffi::Buffer<ffi::PRED> wb, ffi::Buffer<DT> epscb, ffi::Buffer<DT> kdb,
@@ -391,50 +410,66 @@ ffi::Error Bonds(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
   const T *__restrict EC = epscb.typed_data(), *__restrict KD = kdb.typed_data(),
           *__restrict D0 = d0b.typed_data();
   const bool* __restrict W = wb.typed_data();
-  T* __restrict G = Gb->typed_data();
   bool* __restrict WN = wnb->typed_data();
-  std::memset(G, 0, sizeof(T) * 8 * n);
-  BondBlock<T> P{x0,  u,  v,  I,  J,  re, rb, AE, AL, EC, KD, D0, reinterpret_cast<const uint8_t*>(W),
-                 reinterpret_cast<uint8_t*>(WN), nb};
-  T *fx = P.fx, *fy = P.fy, *fz = P.fz, *gx = P.gx, *gy = P.gy, *gz = P.gz, *en = P.en;
-  const T *bar = P.bar, *on = P.on;
-  // particle i's running sum (the bonds are sorted by i), flushed when i changes
-  V8<T> acc = {};
-  int64_t cur = -1;
-  int32_t broken = 0;
   const auto pass1 = kPass1<T>[(damping ? bond_flag::kDamping : 0) | (fracture ? bond_flag::kFracture : 0) |
                                (has_d0 ? bond_flag::kHasD0 : 0)];
-  double energy = 0.0;
-  for (int64_t b0 = 0; b0 < nb; b0 += kBlock) {
-    const int m = nb - b0 < kBlock ? int(nb - b0) : kBlock;
-    pass1(P, b0, m);
-    broken += int32_t(P.broken);
-    for (int q = 0; q < m; ++q) {
-      const int64_t b = b0 + q, i = I[b], j = J[b];
-      if (bar[q] != T(0)) {   // inside the barrier: the whole bond again, scalar
-        T d0[3], du[3], ref[3], w[3], dv[3], f[3], g[3], e;
-        for (int k = 0; k < 3; ++k) {
-          ref[k] = D0[k * nb + b];
-          d0[k] = has_d0 ? ref[k] : x0[3 * i + k] - x0[3 * j + k];
-          du[k] = u[3 * i + k] - u[3 * j + k];
-          w[k] = has_d0 ? du[k] : (d0[k] - ref[k]) + du[k];
-          dv[k] = v[3 * i + k] - v[3 * j + k];
+  const PairParts parts(I, J, nb, n);
+  std::vector<PartRows<T>> rG(parts.parts);
+  std::vector<double> energies(parts.parts);
+  std::vector<int32_t> brokens(parts.parts);
+  jaxdem::parallel_for(pool, parts.parts, [&](int t) {
+    const int64_t b_lo = parts.begin[t], b_hi = parts.begin[t + 1], lo = parts.lo[t], hi = parts.lo[t + 1];
+    int64_t hlo = lo, hhi = hi;
+    if (parts.parts > 1) jaxdem::touched_rows(I, J, b_lo, b_hi, n, hlo, hhi);
+    PartRows<T>& G = rG[t];
+    G.init(Gb->typed_data(), 8, lo, hi, hlo, hhi);
+    std::unique_ptr<BondBlock<T>> P(new BondBlock<T>{
+        x0, u, v, I, J, re, rb, AE, AL, EC, KD, D0, reinterpret_cast<const uint8_t*>(W),
+        reinterpret_cast<uint8_t*>(WN), nb});
+    T *fx = P->fx, *fy = P->fy, *fz = P->fz, *gx = P->gx, *gy = P->gy, *gz = P->gz, *en = P->en;
+    const T *bar = P->bar, *on = P->on;
+    // particle i's running sum (the bonds are sorted by i), flushed when i changes
+    V8<T> acc = {};
+    int64_t cur = -1;
+    int32_t broken = 0;
+    double energy = 0.0;
+    for (int64_t b0 = b_lo; b0 < b_hi; b0 += kBlock) {
+      const int m = b_hi - b0 < kBlock ? int(b_hi - b0) : kBlock;
+      pass1(*P, b0, m);
+      broken += int32_t(P->broken);
+      for (int q = 0; q < m; ++q) {
+        const int64_t b = b0 + q, i = I[b], j = J[b];
+        if (bar[q] != T(0)) {   // inside the barrier: the whole bond again, scalar
+          T d0[3], du[3], ref[3], w[3], dv[3], f[3], g[3], e;
+          for (int k = 0; k < 3; ++k) {
+            ref[k] = D0[k * nb + b];
+            d0[k] = has_d0 ? ref[k] : x0[3 * i + k] - x0[3 * j + k];
+            du[k] = u[3 * i + k] - u[3 * j + k];
+            w[k] = has_d0 ? du[k] : (d0[k] - ref[k]) + du[k];
+            dv[k] = v[3 * i + k] - v[3 * j + k];
+          }
+          bond_one(d0, du, ref, w, dv, re[b], rb[b], AE[b], AL[b], KD[b], on[q], damping, f, g, e);
+          fx[q] = f[0], fy[q] = f[1], fz[q] = f[2], gx[q] = g[0], gy[q] = g[1], gz[q] = g[2], en[q] = e;
         }
-        bond_one(d0, du, ref, w, dv, re[b], rb[b], AE[b], AL[b], KD[b], on[q], damping, f, g, e);
-        fx[q] = f[0], fy[q] = f[1], fz[q] = f[2], gx[q] = g[0], gy[q] = g[1], gz[q] = g[2], en[q] = e;
+        energy += double(en[q]);
+        const V8<T> fg = {fx[q], fy[q], fz[q], T(0), gx[q], gy[q], gz[q], T(0)};
+        if (i != cur) {
+          if (cur >= 0) add8(G.row(cur), acc);
+          acc = V8<T>{};
+          cur = i;
+        }
+        acc += fg;
+        add8(G.row(j), -fg);
       }
-      energy += double(en[q]);
-      const V8<T> fg = {fx[q], fy[q], fz[q], T(0), gx[q], gy[q], gz[q], T(0)};
-      if (i != cur) {
-        if (cur >= 0) add8(G + 8 * cur, acc);
-        acc = V8<T>{};
-        cur = i;
-      }
-      acc += fg;
-      add8(G + 8 * j, -fg);
     }
-  }
-  if (cur >= 0) add8(G + 8 * cur, acc);
+    if (cur >= 0) add8(G.row(cur), acc);
+    energies[t] = energy;
+    brokens[t] = broken;
+  });
+  jaxdem::reduce(pool, rG, n);
+  double energy = 0.0;
+  int32_t broken = 0;
+  for (int t = 0; t < parts.parts; ++t) energy += energies[t], broken += brokens[t];
   ebb->typed_data()[0] = T(energy);
   nbrokenb->typed_data()[0] = broken;
   return ffi::Error::Success();
@@ -449,8 +484,8 @@ ffi::Error Bonds(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
 // on every particle, each boundary's reaction, and (elastic energy, sum f . V_b,
 // sum f_d . V_b).
 template <ffi::DataType DT>
-ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ffi::Buffer<DT> radb,
-                 ffi::Buffer<DT> massb, ffi::Buffer<ffi::S32> matb, ffi::Buffer<DT> mpb,
+ffi::Error Walls(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
+                 ffi::Buffer<DT> radb, ffi::Buffer<DT> massb, ffi::Buffer<ffi::S32> matb, ffi::Buffer<DT> mpb,
                  ffi::Buffer<DT> wpb, ffi::Buffer<ffi::S32> wfb, ffi::ResultBuffer<DT> Fb,
                  ffi::ResultBuffer<DT> Fdb, ffi::ResultBuffer<DT> reb, ffi::ResultBuffer<DT> scb,
                  ffi::ResultBuffer<DT> Wb) {
@@ -466,91 +501,106 @@ ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ff
   const int32_t* __restrict wf = wfb.typed_data();
   T* F = Fb->typed_data();
   T* Fd = Fdb->typed_data();
-  T* react = reb->typed_data();
-  std::memset(F, 0, sizeof(T) * 3 * n);
-  std::memset(Fd, 0, sizeof(T) * 3 * n);
   T* W = virial_of<T>(Wb, n);
-  double energy = 0.0, p_bound = 0.0, p_diss = 0.0;
-  alignas(64) T hb[kBlock];   // a plane: the gaps of a block of particles (pass 1)
-  for (int64_t b = 0; b < nw; ++b) {
-    T w[16];   // a local copy: the stores to F cannot alias it
-    std::memcpy(w, wp + 16 * b, sizeof(w));
-    const bool damping = wf[b] & wall_flag::kDamping, friction = wf[b] & wall_flag::kFriction,
-               box = wf[b] & wall_flag::kBox;
-    double rx = 0.0, ry = 0.0, rz = 0.0;
-    for (int64_t i = 0; i < n; ++i) {
-      T rel[3], nrm[3], h;
-      if (!box) {
-        if (i % kBlock == 0) {   // the gaps of the next block, vectorised
-          const int64_t m = n - i < kBlock ? n - i : kBlock;
-          T touch = T(0);   // 1 where a particle of the block touches
+  // parts of whole blocks of particles, each owning its particles' rows; the sums over
+  // particles (energy, powers, reactions) per part, added in part order
+  const int parts = jaxdem::parts_for(n * std::max<int64_t>(nw, 1));
+  const int64_t blocks = (n + kBlock - 1) / kBlock;
+  std::vector<double> sums(parts * (3 + 3 * nw), 0.0);
+  jaxdem::parallel_for(pool, parts, [&](int t) {
+    const int64_t i0 = std::min(n, kBlock * (blocks * t / parts)), i1 = std::min(n, kBlock * (blocks * (t + 1) / parts));
+    std::memset(F + 3 * i0, 0, sizeof(T) * 3 * (i1 - i0));
+    std::memset(Fd + 3 * i0, 0, sizeof(T) * 3 * (i1 - i0));
+    if (W) std::memset(W + 9 * i0, 0, sizeof(T) * 9 * (i1 - i0));
+    double* sum = sums.data() + t * (3 + 3 * nw);   // energy, p_bound, p_diss, reactions
+    double energy = 0.0, p_bound = 0.0, p_diss = 0.0;
+    alignas(64) T hb[kBlock];   // a plane: the gaps of a block of particles (pass 1)
+    for (int64_t b = 0; b < nw; ++b) {
+      T w[16];   // a local copy: the stores to F cannot alias it
+      std::memcpy(w, wp + 16 * b, sizeof(w));
+      const bool damping = wf[b] & wall_flag::kDamping, friction = wf[b] & wall_flag::kFriction,
+                 box = wf[b] & wall_flag::kBox;
+      double rx = 0.0, ry = 0.0, rz = 0.0;
+      for (int64_t i = i0; i < i1; ++i) {
+        T rel[3], nrm[3], h;
+        if (!box) {
+          if ((i - i0) % kBlock == 0) {   // the gaps of the next block, vectorised
+            const int64_t m = i1 - i < kBlock ? i1 - i : kBlock;
+            T touch = T(0);   // 1 where a particle of the block touches
 #pragma omp simd reduction(max : touch)
-          for (int64_t q = 0; q < m; ++q) {
-            const int64_t k = 3 * (i + q);
-            hb[q] = ((x0[k] - w[0]) + (u[k] - w[3])) * w[6] + ((x0[k + 1] - w[1]) + (u[k + 1] - w[4])) * w[7] +
-                    ((x0[k + 2] - w[2]) + (u[k + 2] - w[5])) * w[8];
-            touch = hb[q] < R[i + q] ? T(1) : touch;
+            for (int64_t q = 0; q < m; ++q) {
+              const int64_t k = 3 * (i + q);
+              hb[q] = ((x0[k] - w[0]) + (u[k] - w[3])) * w[6] + ((x0[k + 1] - w[1]) + (u[k + 1] - w[4])) * w[7] +
+                      ((x0[k + 2] - w[2]) + (u[k + 2] - w[5])) * w[8];
+              touch = hb[q] < R[i + q] ? T(1) : touch;
+            }
+            if (touch == T(0)) {   // none touches: the next block
+              i += m - 1;
+              continue;
+            }
           }
-          if (touch == T(0)) {   // none touches: the next block
-            i += m - 1;
-            continue;
+          h = hb[(i - i0) % kBlock];
+          if (!(h < R[i])) continue;
+          nrm[0] = w[6], nrm[1] = w[7], nrm[2] = w[8];
+        } else {   // boundaries.box_distance
+          for (int k = 0; k < 3; ++k) rel[k] = (x0[3 * i + k] - w[k]) + (u[3 * i + k] - w[3 + k]);
+          T q[3], out[3], sg[3];
+          bool is_out = false;
+          int kmax = 0;
+          for (int k = 0; k < 3; ++k) {
+            q[k] = std::fabs(rel[k]) - w[6 + k];
+            out[k] = q[k] > T(0) ? q[k] : T(0);
+            sg[k] = rel[k] > T(0) ? T(1) : (rel[k] < T(0) ? T(-1) : T(0));
+            is_out = is_out || q[k] > T(0);
+            if (q[k] > q[kmax]) kmax = k;
           }
+          if (is_out) {
+            const T o2 = out[0] * out[0] + out[1] * out[1] + out[2] * out[2];
+            h = o2 > T(0) ? std::sqrt(o2) : T(0);
+            const T inv = o2 > T(0) ? T(1) / h : T(1);
+            for (int k = 0; k < 3; ++k) nrm[k] = sg[k] * out[k] * inv;
+          } else {
+            h = q[kmax];
+            for (int k = 0; k < 3; ++k) nrm[k] = k == kmax ? sg[k] : T(0);
+          }
+          if (!(h < R[i])) continue;
         }
-        h = hb[i % kBlock];
-        if (!(h < R[i])) continue;
-        nrm[0] = w[6], nrm[1] = w[7], nrm[2] = w[8];
-      } else {   // boundaries.box_distance
-        for (int k = 0; k < 3; ++k) rel[k] = (x0[3 * i + k] - w[k]) + (u[3 * i + k] - w[3 + k]);
-        T q[3], out[3], sg[3];
-        bool is_out = false;
-        int kmax = 0;
+        const int m = mat[i];
+        const T ep = mp[m], ac = mp[nm + m], alpha = mp[2 * nm + m];
+        const T lam = w[13] < T(0) ? mp[3 * nm + m] : w[13];
+        const T zt = w[14] < T(0) ? mp[4 * nm + m] : w[14];
+        const T e = T(2) * ep * w[12] / (ep + w[12]);   // potential.series_modulus
+        const T Ri = R[i];
+        const T a0 = T(M_PI) * (T(4) * Ri) * (T(4) * Ri) / T(8);
+        const T ae = ac * a0 * e;
+        const T sm = std::sqrt(M[i]);
+        T dv[3], f[3], g[3];
+        for (int k = 0; k < 3; ++k) dv[k] = v[3 * i + k] - w[9 + k];
+        // the mirror image: Phi_c(2h) / 2 of a pair of radius R
+        energy += double(T(0.5) * contact_law(T(2) * h, Ri, alpha, ae, ae / Ri, T(2) * lam * sm, T(2) * zt * sm,
+                                              w[15], nrm, dv, damping, friction, f, g));
         for (int k = 0; k < 3; ++k) {
-          q[k] = std::fabs(rel[k]) - w[6 + k];
-          out[k] = q[k] > T(0) ? q[k] : T(0);
-          sg[k] = rel[k] > T(0) ? T(1) : (rel[k] < T(0) ? T(-1) : T(0));
-          is_out = is_out || q[k] > T(0);
-          if (q[k] > q[kmax]) kmax = k;
+          F[3 * i + k] += f[k];
+          Fd[3 * i + k] += g[k];
+          p_bound += double(f[k] * w[9 + k]);
+          p_diss += double(g[k] * w[9 + k]);
         }
-        if (is_out) {
-          const T o2 = out[0] * out[0] + out[1] * out[1] + out[2] * out[2];
-          h = o2 > T(0) ? std::sqrt(o2) : T(0);
-          const T inv = o2 > T(0) ? T(1) / h : T(1);
-          for (int k = 0; k < 3; ++k) nrm[k] = sg[k] * out[k] * inv;
-        } else {
-          h = q[kmax];
-          for (int k = 0; k < 3; ++k) nrm[k] = k == kmax ? sg[k] : T(0);
-        }
-        if (!(h < R[i])) continue;
+        rx -= double(f[0]), ry -= double(f[1]), rz -= double(f[2]);
+        if (W)   // -f (x) r_iw, r_iw = h n from the boundary to the centre
+          for (int a = 0; a < 3; ++a)
+            for (int c = 0; c < 3; ++c) W[9 * i + 3 * a + c] -= f[a] * h * nrm[c];
       }
-      const int m = mat[i];
-      const T ep = mp[m], ac = mp[nm + m], alpha = mp[2 * nm + m];
-      const T lam = w[13] < T(0) ? mp[3 * nm + m] : w[13];
-      const T zt = w[14] < T(0) ? mp[4 * nm + m] : w[14];
-      const T e = T(2) * ep * w[12] / (ep + w[12]);   // potential.series_modulus
-      const T Ri = R[i];
-      const T a0 = T(M_PI) * (T(4) * Ri) * (T(4) * Ri) / T(8);
-      const T ae = ac * a0 * e;
-      const T sm = std::sqrt(M[i]);
-      T dv[3], f[3], g[3];
-      for (int k = 0; k < 3; ++k) dv[k] = v[3 * i + k] - w[9 + k];
-      // the mirror image: Phi_c(2h) / 2 of a pair of radius R
-      energy += double(T(0.5) * contact_law(T(2) * h, Ri, alpha, ae, ae / Ri, T(2) * lam * sm, T(2) * zt * sm, w[15],
-                                            nrm, dv, damping, friction, f, g));
-      for (int k = 0; k < 3; ++k) {
-        F[3 * i + k] += f[k];
-        Fd[3 * i + k] += g[k];
-        p_bound += double(f[k] * w[9 + k]);
-        p_diss += double(g[k] * w[9 + k]);
-      }
-      rx -= double(f[0]), ry -= double(f[1]), rz -= double(f[2]);
-      if (W)   // -f (x) r_iw, r_iw = h n from the boundary to the centre
-        for (int a = 0; a < 3; ++a)
-          for (int c = 0; c < 3; ++c) W[9 * i + 3 * a + c] -= f[a] * h * nrm[c];
+      sum[3 + 3 * b] = rx, sum[4 + 3 * b] = ry, sum[5 + 3 * b] = rz;
     }
-    react[3 * b] = T(rx), react[3 * b + 1] = T(ry), react[3 * b + 2] = T(rz);
-  }
+    sum[0] = energy, sum[1] = p_bound, sum[2] = p_diss;
+  });
+  std::vector<double> total(3 + 3 * nw, 0.0);
+  for (int t = 0; t < parts; ++t)
+    for (int64_t k = 0; k < 3 + 3 * nw; ++k) total[k] += sums[t * (3 + 3 * nw) + k];
+  T* react = reb->typed_data();
+  for (int64_t k = 0; k < 3 * nw; ++k) react[k] = T(total[3 + k]);
   T* sc = scb->typed_data();
-  sc[0] = T(energy), sc[1] = T(p_bound), sc[2] = T(p_diss);
+  sc[0] = T(total[0]), sc[1] = T(total[1]), sc[2] = T(total[2]);
   return ffi::Error::Success();
 }
 
@@ -562,7 +612,7 @@ ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ff
 // part in no pair. count: the pairs found (more than the capacity: overflow, the
 // list holds the first ones).
 template <ffi::DataType DT>
-ffi::Error Pairs(ffi::Buffer<DT> xb, ffi::Buffer<DT> cutb, ffi::ResultBuffer<ffi::S32> idxb,
+ffi::Error Pairs(ffi::ThreadPool pool, ffi::Buffer<DT> xb, ffi::Buffer<DT> cutb, ffi::ResultBuffer<ffi::S32> idxb,
                  ffi::ResultBuffer<ffi::S32> countb) {
   using T = ffi::NativeType<DT>;
   const int64_t n = xb.element_count() / 3;
@@ -610,30 +660,41 @@ ffi::Error Pairs(ffi::Buffer<DT> xb, ffi::Buffer<DT> cutb, ffi::ResultBuffer<ffi
     for (int64_t i = 0; i < n; ++i)
       if (cell[i] >= 0) order[fill[cell[i]]++] = int32_t(i);
   }
-  std::vector<int32_t> js;
-  int64_t p = 0, count = 0;
-  for (int64_t i = 0; i < n; ++i) {
-    if (cell[i] < 0) continue;
-    const int64_t c0 = cell[i] % nc[0], c1 = (cell[i] / nc[0]) % nc[1], c2 = cell[i] / (nc[0] * nc[1]);
-    js.clear();
-    for (int64_t a = std::max<int64_t>(0, c2 - 1); a <= std::min(nc[2] - 1, c2 + 1); ++a)
-      for (int64_t b = std::max<int64_t>(0, c1 - 1); b <= std::min(nc[1] - 1, c1 + 1); ++b)
-        for (int64_t e = std::max<int64_t>(0, c0 - 1); e <= std::min(nc[0] - 1, c0 + 1); ++e) {
-          const int64_t c = (a * nc[1] + b) * nc[0] + e;
-          for (int64_t q = start[c]; q < start[c + 1]; ++q) {
-            const int32_t j = order[q];
-            if (j <= i) continue;
-            const T dx = x[3 * i] - x[3 * j], dy = x[3 * i + 1] - x[3 * j + 1], dz = x[3 * i + 2] - x[3 * j + 2];
-            if (dx * dx + dy * dy + dz * dz < cut2) js.push_back(j);
+  // the particles in parts of consecutive i, each listing its pairs in order; the
+  // lists are copied one after the other into the result, which is therefore the
+  // one-part list exactly
+  const int parts = jaxdem::parts_for(4 * n);   // a particle's search: about 4 pairs' work
+  std::vector<std::vector<int32_t>> found(parts);   // (i, j) of each part, in order
+  jaxdem::parallel_for(pool, parts, [&](int t) {
+    std::vector<int32_t>& out = found[t];
+    std::vector<int32_t> js;
+    for (int64_t i = n * t / parts; i < n * (t + 1) / parts; ++i) {
+      if (cell[i] < 0) continue;
+      const int64_t c0 = cell[i] % nc[0], c1 = (cell[i] / nc[0]) % nc[1], c2 = cell[i] / (nc[0] * nc[1]);
+      js.clear();
+      for (int64_t a = std::max<int64_t>(0, c2 - 1); a <= std::min(nc[2] - 1, c2 + 1); ++a)
+        for (int64_t b = std::max<int64_t>(0, c1 - 1); b <= std::min(nc[1] - 1, c1 + 1); ++b)
+          for (int64_t e = std::max<int64_t>(0, c0 - 1); e <= std::min(nc[0] - 1, c0 + 1); ++e) {
+            const int64_t c = (a * nc[1] + b) * nc[0] + e;
+            for (int64_t q = start[c]; q < start[c + 1]; ++q) {
+              const int32_t j = order[q];
+              if (j <= i) continue;
+              const T dx = x[3 * i] - x[3 * j], dy = x[3 * i + 1] - x[3 * j + 1], dz = x[3 * i + 2] - x[3 * j + 2];
+              if (dx * dx + dy * dy + dz * dz < cut2) js.push_back(j);
+            }
           }
-        }
-    std::sort(js.begin(), js.end());
-    for (const int32_t j : js) {
-      if (p < cap) I[p] = int32_t(i), J[p] = j, ++p;
-      ++count;
+      std::sort(js.begin(), js.end());
+      for (const int32_t j : js) out.push_back(int32_t(i)), out.push_back(j);
     }
-  }
-  for (; p < cap; ++p) I[p] = J[p] = int32_t(n);
+  });
+  std::vector<int64_t> first(parts + 1, 0);   // the list position of each part's first pair
+  for (int t = 0; t < parts; ++t) first[t + 1] = first[t] + int64_t(found[t].size() / 2);
+  const int64_t count = first[parts];
+  jaxdem::parallel_for(pool, parts, [&](int t) {
+    const int64_t s = std::min(first[t], cap), e = std::min(first[t + 1], cap);
+    for (int64_t p = s; p < e; ++p) I[p] = found[t][2 * (p - first[t])], J[p] = found[t][2 * (p - first[t]) + 1];
+  });
+  for (int64_t p = std::min(count, cap); p < cap; ++p) I[p] = J[p] = int32_t(n);
   countb->typed_data()[0] = int32_t(std::min<int64_t>(count, INT32_MAX));
   return ffi::Error::Success();
 }
@@ -672,27 +733,36 @@ ffi::Error Gone(ffi::Buffer<ffi::PRED> beforeb, ffi::Buffer<ffi::PRED> afterb,
 
 }  // namespace
 
-// FFI bindings: the argument and result buffers of each kernel, in order
+// The number of parts the kernels split their work into (jaxdem.native.set_threads).
+extern "C" void JaxdemSetThreads(int32_t threads) { jaxdem::g_threads.store(threads < 1 ? 1 : threads); }
+extern "C" int32_t JaxdemThreads() { return jaxdem::threads(); }
+// the parts of a kernel's `work` items (pairs, bonds, particles x boundaries, 4 x particles
+// of the list build) at the present count
+extern "C" int32_t JaxdemPartsFor(int64_t work) { return jaxdem::parts_for(work); }
+
+// FFI bindings: the argument and result buffers of each kernel, in order (the kernels
+// that split their work first take XLA's intra-op thread pool)
+#define CTX_POOL .Ctx<ffi::ThreadPool>()
 #define ARG_T(DT) .Arg<ffi::Buffer<DT>>()
 #define ARG_I .Arg<ffi::Buffer<ffi::S32>>()
 #define RET_T(DT) .Ret<ffi::Buffer<DT>>()
 #define JAXDEM_CONTACTS(NAME, DT)                                                             \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                              \
       NAME, Contacts<DT>,                                                                     \
-      ffi::Ffi::Bind() ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT) \
+      ffi::Ffi::Bind() CTX_POOL ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT) \
           ARG_I.Arg<ffi::Buffer<ffi::PRED>>() RET_T(DT) RET_T(DT) RET_T(DT) RET_T(DT)          \
               .Attr<int64_t>("flags"));
 #define JAXDEM_BONDS(NAME, DT)                                                                \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                              \
       NAME, Bonds<DT>,                                                                        \
-      ffi::Ffi::Bind() ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_I ARG_T(DT) ARG_T(DT) ARG_T(DT) \
+      ffi::Ffi::Bind() CTX_POOL ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_I ARG_T(DT) ARG_T(DT) ARG_T(DT) \
           ARG_T(DT) .Arg<ffi::Buffer<ffi::PRED>>() ARG_T(DT) ARG_T(DT) ARG_T(DT) RET_T(DT)      \
               RET_T(DT) .Ret<ffi::Buffer<ffi::PRED>>() .Ret<ffi::Buffer<ffi::S32>>()             \
                   .Attr<int64_t>("flags"));
 #define JAXDEM_WALLS(NAME, DT)                                                                \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                              \
       NAME, Walls<DT>,                                                                        \
-      ffi::Ffi::Bind() ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT)       \
+      ffi::Ffi::Bind() CTX_POOL ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT)       \
           ARG_T(DT) ARG_I RET_T(DT) RET_T(DT) RET_T(DT) RET_T(DT) RET_T(DT));
 
 JAXDEM_CONTACTS(JaxdemContactsF32, ffi::F32)
@@ -701,7 +771,7 @@ JAXDEM_BONDS(JaxdemBondsF32, ffi::F32)
 JAXDEM_BONDS(JaxdemBondsF64, ffi::F64)
 #define JAXDEM_PAIRS(NAME, DT)                                                                \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, Pairs<DT>,                                              \
-                                ffi::Ffi::Bind() ARG_T(DT) ARG_T(DT) .Ret<ffi::Buffer<ffi::S32>>() \
+                                ffi::Ffi::Bind() CTX_POOL ARG_T(DT) ARG_T(DT) .Ret<ffi::Buffer<ffi::S32>>() \
                                     .Ret<ffi::Buffer<ffi::S32>>());
 
 JAXDEM_WALLS(JaxdemWallsF32, ffi::F32)
