@@ -15,8 +15,17 @@ def _cache_switch(args) -> None:
     use_compilation_cache(False if args.no_compilation_cache else None)
 
 
+def _threads_switch(args) -> None:
+    """``--threads``: the fused CPU kernels' thread count (jaxdem.native.set_threads),
+    which otherwise follows $JAXDEM_THREADS or the CPUs the process may use."""
+    if args.threads is not None:
+        from .native import set_threads
+        set_threads(args.threads)
+
+
 def _run(args) -> int:
     _cache_switch(args)
+    _threads_switch(args)
     from .config import load_scene
     from .io import total_energy
     from .runner import OutputError, SimulationError, simulate, stored_scene
@@ -152,11 +161,25 @@ def _plot(args) -> int:
 
 
 def _bench(args) -> int:
-    from .benchmarks.suite import bench
+    from .benchmarks.suite import bench, thread_scaling
 
     ns = [int(float(v)) for v in args.n.split(",")] if args.n else \
         ([1000, 10000] if args.quick else [1000, 10000, 100000])
     precisions = ("float32", "float64") if args.precision == "both" else (args.precision,)
+    if args.cores:
+        try:
+            cores = tuple(int(c) for c in args.cores.split(","))
+        except ValueError:
+            cores = ()
+        if not cores or min(cores) < 1:
+            raise SceneError("--cores", args.cores, "comma-separated CPU counts >= 1, e.g. 1,2")
+        suites = tuple(args.suite.split(",")) if args.suite else ("granular", "bonded")
+        ns = [int(float(v)) for v in args.n.split(",")] if args.n else [10000, 100000]
+        for prec in precisions:
+            thread_scaling(suites=suites, ns=ns, cores=cores, precision=prec, repeats=args.repeats,
+                           rounds=args.rounds, quick=args.quick, out=args.out, markdown_path=args.markdown,
+                           log=lambda s: print(s, flush=True))
+        return 0
     suites = tuple(args.suite.split(",")) if args.suite else \
         (("granular", "bonded") if args.quick else ("granular", "bonded", "cutting", "beam"))
     bench(suites=suites, ns=ns, precisions=precisions, quick=args.quick, repeats=args.repeats,
@@ -167,6 +190,7 @@ def _bench(args) -> int:
 
 def _sweep(args) -> int:
     _cache_switch(args)
+    _threads_switch(args)
     import numpy as np
 
     from .config import load_scene
@@ -203,6 +227,10 @@ def _sweep(args) -> int:
     return 0
 
 
+THREADS_HELP = ("threads of the fused CPU kernels (default: $JAXDEM_THREADS, else the CPUs the "
+                "process may use)")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="jaxdem", description="Differentiable particle simulator "
                                 "(Brighenti, Carpinteri & Corbari 2015) in JAX.")
@@ -220,6 +248,7 @@ def main(argv=None) -> int:
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scene value, e.g. run.t_end=0.1 (repeatable)")
     r.add_argument("--precision", choices=("float32", "float64"))
+    r.add_argument("--threads", type=int, metavar="N", help=THREADS_HELP)
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.add_argument("--no-compilation-cache", action="store_true",
                    help="compile every program anew: no persistent compilation cache "
@@ -233,6 +262,7 @@ def main(argv=None) -> int:
     sw.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a scene value for every member, e.g. run.t_end=0.01 (repeatable)")
     sw.add_argument("--precision", choices=("float32", "float64"))
+    sw.add_argument("--threads", type=int, metavar="N", help=THREADS_HELP)
     sw.add_argument("--quiet", action="store_true", help="no progress bar")
     sw.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     sw.add_argument("--no-compilation-cache", action="store_true",
@@ -250,6 +280,11 @@ def main(argv=None) -> int:
     bn.add_argument("--kernels", choices=("auto", "jax", "both"), default="auto",
                     help="the fused CPU pair kernels where they apply (auto), pure JAX, or both "
                          "side by side")
+    bn.add_argument("--cores", metavar="C1,C2,...",
+                    help="thread scaling instead of the suite: each case held to each of these CPU "
+                         "counts (default suites granular,bonded, N 1e4,1e5; docs/performance.md, Threads)")
+    bn.add_argument("--rounds", type=int, default=3,
+                    help="with --cores: fresh processes per case and CPU count (the best is kept)")
     bn.add_argument("--out", default="bench.json", help="JSON results (default bench.json)")
     bn.add_argument("--markdown", help="write the table into this markdown file (e.g. docs/performance.md)")
     sub.add_parser("scenes", help="list the built-in scenes")

@@ -49,6 +49,35 @@ def test_a_case_reports_what_it_ran(tmp_path):
     json.dumps(r)                                # JSON-serialisable as reported
 
 
+def test_thread_scaling_reports_speedup_and_efficiency(monkeypatch, tmp_path):
+    """thread_scaling with the cases replaced by known rates: each process is held to
+    c CPUs with c kernel threads, the rounds alternate the counts, and the best rate,
+    spread, speed-up and efficiency (speed-up / 2 for 1 -> 2 cores) are those of the
+    rates given; the table lands between its markers."""
+    calls = []
+    rates = {1: iter([1.0e6, 0.8e6]), 2: iter([1.5e6, 1.8e6])}
+
+    def case(suite, n, precision, steps, repeats, cores=None, threads=None, **kw):
+        calls.append((cores, threads))
+        r = rates[cores].__next__()
+        return dict(suite=suite, n=n, precision=precision, particle_steps_per_s=r, time_per_step_s=n / r,
+                    cpu_s_per_step=n / r)
+    monkeypatch.setattr(bench, "case_in_subprocess", case)
+    doc = tmp_path / "perf.md"
+    doc.write_text("x\n" + bench.THREADS_BEGIN + "\nold\n" + bench.THREADS_END + "\ny\n")
+    res = bench.thread_scaling(suites=("granular",), ns=(1000,), rounds=2, out=str(tmp_path / "t.json"),
+                               markdown_path=str(doc), log=lambda s: None)
+    assert calls == [(1, 1), (2, 2), (1, 1), (2, 2)]
+    one, two = res["cases"][0]["by_cores"]["1"], res["cases"][0]["by_cores"]["2"]
+    assert one["best"] == 1.0e6 and one["spread"] == pytest.approx(0.8)
+    assert two["best"] == 1.8e6 and two["speedup"] == pytest.approx(1.8)
+    assert two["efficiency"] == pytest.approx(0.9)
+    text = doc.read_text()
+    assert "old" not in text and text.startswith("x\n") and text.endswith("y\n")
+    assert "| granular | float32 | 1000 | 1e+06 (0.80) | 1.8e+06 (0.83) | 90 % |" in text
+    assert json.loads((tmp_path / "t.json").read_text())["cases"][0]["by_cores"]["2"]["efficiency"] == pytest.approx(0.9)
+
+
 def test_lammps_inputs_carry_jaxdems_particles_and_bonds(tmp_path):
     g = granular_input(200, 10, tmp_path)
     data = (tmp_path / "granular.data").read_text()

@@ -1,5 +1,5 @@
 """The CLI's handling of its input: --version, a key given twice to --set or --param,
-and a negative number for a vector field. Bad input exits 2 with a message naming
+a negative number for a vector field, and the kernels' thread count. Bad input exits 2 with a message naming
 the key and the values, before anything is compiled."""
 import subprocess
 import sys
@@ -60,3 +60,23 @@ def test_a_negative_number_for_a_vector_is_refused(no_compile, tmp_path, capsys)
     assert np.allclose(sc.bodies[1].velocity, [0, 0, -3.0]) and np.allclose(sc.run.gravity, [0, 0, 9.81])
     assert main(["run", "demo", "--set", "block.velocity=-3", "--out", str(tmp_path / "x.h5")]) == 2
     assert "block.velocity = -3" in capsys.readouterr().err
+
+
+def test_threads_sets_the_kernels_count_and_refuses_a_bad_one(no_compile, tmp_path, capsys):
+    """--threads N reaches jaxdem.native.set_threads before the scene is read (here a
+    scene that does not exist, so nothing runs); 0 is refused naming the field and the
+    value; bench --cores likewise."""
+    from jaxdem import native as NV
+    out = str(tmp_path / "x.h5")
+    try:
+        assert main(["run", "no-such-scene", "--threads", "3", "--out", out]) == 2
+        assert NV.threads() == 3
+    finally:
+        NV.set_threads(None)
+    assert main(["run", "demo", "--threads", "0", "--out", out]) == 2
+    assert "threads = 0: expected an integer >= 1" in capsys.readouterr().err
+    assert main(["sweep", "demo", "--param", "block.velocity=1,2", "--threads", "-1", "--out", out]) == 2
+    assert "threads = -1" in capsys.readouterr().err
+    assert main(["bench", "--cores", "0,2"]) == 2
+    assert "--cores = '0,2': expected comma-separated CPU counts" in capsys.readouterr().err
+    assert not (tmp_path / "x.h5").exists()

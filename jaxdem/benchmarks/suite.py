@@ -23,6 +23,9 @@ bonds x steps / s), contact pairs, compile time, peak resident memory (ru_maxrss
 the case's process), neighbour-list rebuilds in the timed block. The growth of the
 cost with N is fitted as time/step ~ N^k.
 
+``--cores 1,2`` measures the step's parallel efficiency instead (:func:`thread_scaling`):
+each case held to 1, then 2 CPUs, in several fresh processes each.
+
 ``--peer lammps`` runs the same granular and bonded systems in LAMMPS (the PyPI wheel,
 ``pip install "jaxdem[peer]"``) in the same command on the same cores
 (:mod:`jaxdem.benchmarks.peer`) and prints the ratio jaxdem / LAMMPS.
@@ -272,12 +275,13 @@ def run_case(suite: str, n: int, precision: str, steps: int, repeats: int) -> di
 
 
 def case_in_subprocess(suite, n, precision, steps, repeats, timeout=1800, kernels="auto",
-                       cores: int | None = None) -> dict:
+                       cores: int | None = None, threads: int | None = None) -> dict:
     """One case in a fresh process; ``kernels="jax"`` turns the fused CPU kernels off
     (``JAXDEM_NATIVE=0``, :mod:`jaxdem.native`) to measure the pure-JAX step. ``cores``:
     the process is held to that many CPUs (``os.sched_setaffinity``, set before JAX
     starts): XLA otherwise runs its own ops on every core, which a comparison with one
-    LAMMPS rank must not allow (docs/performance.md, "How a case is timed")."""
+    LAMMPS rank must not allow (docs/performance.md, "How a case is timed"). ``threads``:
+    the fused kernels' thread count (``JAXDEM_THREADS``; default: the CPUs it may use)."""
     pin = f"import os; os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[:{int(cores)}]); " \
         if cores else ""
     code = (pin + "import json,sys; from jaxdem.benchmarks.suite import run_case; "
@@ -285,6 +289,8 @@ def case_in_subprocess(suite, n, precision, steps, repeats, timeout=1800, kernel
     env = dict(os.environ)
     if kernels == "jax":
         env["JAXDEM_NATIVE"] = "0"
+    if threads is not None:
+        env["JAXDEM_THREADS"] = str(int(threads))
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout,
                        env=env)
     for line in p.stdout.splitlines():
@@ -370,12 +376,13 @@ def markdown(res: dict) -> str:
 BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
 
 
-def write_markdown(res: dict, path: Path) -> None:
-    """Put the table between the bench markers of ``path`` (the rest is kept)."""
-    table = BEGIN + "\n" + markdown(res) + END
-    text = path.read_text() if path.exists() else "# Performance\n\n" + BEGIN + "\n" + END + "\n"
-    if BEGIN in text and END in text:
-        a, b = text.index(BEGIN), text.index(END) + len(END)
+def write_markdown(res: dict, path: Path, table_of=None, begin=BEGIN, end=END) -> None:
+    """Put the table (``table_of(res)``, default :func:`markdown`) between the markers
+    ``begin`` and ``end`` of ``path`` (the rest is kept)."""
+    table = begin + "\n" + (table_of or markdown)(res) + end
+    text = path.read_text() if path.exists() else "# Performance\n\n" + begin + "\n" + end + "\n"
+    if begin in text and end in text:
+        a, b = text.index(begin), text.index(end) + len(end)
         text = text[:a] + table + text[b:]
     else:
         text = text.rstrip() + "\n\n" + table + "\n"
@@ -418,6 +425,91 @@ def bench(suites=("granular", "bonded", "cutting", "beam"), ns=(1000, 10000, 100
         write_markdown(res, Path(markdown_path))
         log(f"wrote the table into {markdown_path}")
     return res
+
+
+THREADS_BEGIN, THREADS_END = "<!-- bench-threads:begin -->", "<!-- bench-threads:end -->"
+
+
+def thread_scaling(suites=("granular", "bonded"), ns=(10000, 100000), cores=(1, 2), precision="float32",
+                   repeats=5, rounds=3, quick=False, out="bench-threads.json", markdown_path=None,
+                   log=print) -> dict:
+    """The step's parallel efficiency: each case run in ``rounds`` fresh processes per
+    CPU count of ``cores``, each process held to that many CPUs before JAX starts
+    (``os.sched_setaffinity``), so that XLA's own threads and the fused kernels' parts
+    (:func:`jaxdem.native.default_threads`: the CPUs the process may use) both follow
+    it. The rounds alternate the CPU counts, so that a change of the machine's load
+    falls on both. Per CPU count: every round's rate (the best of ``repeats`` blocks of
+    the same steps, :func:`run_case`), the best of them and their spread (worst / best);
+    the speed-up and the efficiency speed-up / (c / c_0) from the best rates, c_0 the
+    first count. The load average (``os.getloadavg``) is recorded around each process:
+    on a shared machine another process on the second core is time the step loses."""
+    from datetime import datetime, timezone
+    rows = []
+    for suite in suites:
+        for n in ns:
+            steps = steps_for(n, quick)
+            runs = {c: [] for c in cores}
+            loads = []
+            for _ in range(rounds):
+                for c in cores:
+                    l0 = os.getloadavg()[0]
+                    r = case_in_subprocess(suite, n, precision, steps, repeats, cores=c, threads=c)
+                    loads += [l0, os.getloadavg()[0]]
+                    if "error" in r:
+                        log(_line(r))
+                        continue
+                    runs[c].append(r)
+                    log(f"{suite:>9} {precision} N={r['n']:>7} cores={c}: {r['particle_steps_per_s']:.3g} "
+                        f"particle-steps/s ({r['time_per_step_s'] * 1e3:.3g} ms/step), load {l0:.1f}")
+            row = dict(suite=suite, requested_n=n, precision=precision, steps=steps, repeats=repeats,
+                       rounds=rounds, load_min=min(loads), load_max=max(loads), by_cores={})
+            for c in cores:
+                rates = [r["particle_steps_per_s"] for r in runs[c]]
+                if not rates:
+                    continue
+                row["n"] = runs[c][0]["n"]
+                row["by_cores"][str(c)] = dict(rates=rates, best=max(rates), spread=min(rates) / max(rates),
+                                               ms_per_step=[r["time_per_step_s"] * 1e3 for r in runs[c]],
+                                               cpu_ms_per_step=[r["cpu_s_per_step"] * 1e3 for r in runs[c]])
+            base = row["by_cores"].get(str(cores[0]))
+            for c in cores:
+                got = row["by_cores"].get(str(c))
+                if base and got:
+                    got["speedup"] = got["best"] / base["best"]
+                    got["efficiency"] = got["speedup"] / (c / cores[0])
+            rows.append(row)
+    res = dict(date=datetime.now(timezone.utc).isoformat(timespec="seconds"), machine=machine(),
+               cores=list(cores), cases=rows)
+    if out:
+        Path(out).write_text(json.dumps(res, indent=1))
+        log(f"wrote {out}")
+    if markdown_path:
+        write_markdown(res, Path(markdown_path), threads_markdown, THREADS_BEGIN, THREADS_END)
+        log(f"wrote the table into {markdown_path}")
+    return res
+
+
+def threads_markdown(res: dict) -> str:
+    """The thread-scaling table of :func:`thread_scaling`'s results."""
+    cores = res["cores"]
+    c0 = cores[0]
+    head = " | ".join(f"{c} {'core' if c == 1 else 'cores'}: particle-steps/s, best (spread)" for c in cores)
+    eff = " | ".join(f"efficiency {c0} → {c}" for c in cores[1:])
+    lines = [f"Machine: {res['machine']['platform']}, {res['machine']['cpus']} CPUs, jax "
+             f"{res['machine']['jax']}; {res['date']}. Best of the rounds (fresh processes, each the "
+             "best of its timed blocks); spread = worst / best round.", "",
+             f"| suite | precision | N | {head} | {eff} | load during the case |",
+             "|---|---|---:|" + "---:|" * len(cores) + "---:|" * (len(cores) - 1) + "---|"]
+    for r in res["cases"]:
+        cells = []
+        for c in cores:
+            b = r["by_cores"].get(str(c))
+            cells.append(f"{b['best']:.3g} ({b['spread']:.2f})" if b else "failed")
+        effs = [f"{r['by_cores'][str(c)]['efficiency'] * 100:.0f} %" if "efficiency" in r["by_cores"].get(str(c), {})
+                else "" for c in cores[1:]]
+        lines.append(f"| {r['suite']} | {r['precision']} | {r.get('n', r['requested_n'])} | " + " | ".join(cells)
+                     + " | " + " | ".join(effs) + f" | {r['load_min']:.1f}–{r['load_max']:.1f} |")
+    return "\n".join(lines) + "\n"
 
 
 def _line(r: dict) -> str:
