@@ -151,7 +151,7 @@ def test_bond_kernel_threaded_equals_one_thread(x64):
 def test_walls_kernel_threaded_equals_one_thread(x64):
     """Five planes (a box's floor and sides, tilted) and a moving box inside, with
     dashpot and friction and the virial, against particles filling the box."""
-    x, _, rng = _cloud()
+    x, _, rng = _cloud(n=17576)
     n = len(x)
     lo, hi = x.min(0) + 0.004, x.max(0) - 0.004   # the outer layers overlap the planes
     planes = [(lo, (0.02, 0.0, 1.0)), (lo, (1.0, 0.03, 0.0)), (hi, (-1.0, 0.0, 0.02)),
@@ -171,7 +171,7 @@ def test_walls_kernel_threaded_equals_one_thread(x64):
     f = jnp.asarray
     call = jax.jit(lambda: NV.walls(cfg, f(x), f(rng.normal(0, 1e-4, (n, 3))), f(rng.normal(0, 0.1, (n, 3))),
                                     f(R), f(mass), f(mat), f(mp), f(wp), virial=True))
-    F, Fd, react, sc, W = _compare(call, n * len(cfg))
+    F, Fd, react, sc, W = _compare(call, n * len(cfg) // 8)
     assert np.all(np.max(np.abs(react), axis=1) > 0)   # every boundary pushes
 
 

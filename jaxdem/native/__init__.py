@@ -201,8 +201,8 @@ def using_threads(n: int | None):
 def parts(work: int) -> int:
     """The number of parts a kernel splits ``work`` items into at the present count (at
     most :func:`threads`, each part at least ``kMinPart`` items of parallel.h): the
-    items are pairs (contacts), bonds, particles x boundaries (walls) and 4 x particles
-    (the list build). 1 where the kernels are not loaded."""
+    items are pairs (contacts), bonds, particles x boundaries / 8 (walls) and 4 x
+    particles (the list build). 1 where the kernels are not loaded."""
     return int(_lib[0].JaxdemPartsFor(int(work))) if _load() is not None else 1
 
 

@@ -111,13 +111,12 @@ inline T contact_law(T r, T rbar, T alpha, T ae, T k, T c_sm, T eta_sm, T mu, co
 // particle i through a running sum flushed when i changes: the lists are sorted by i,
 // so this halves the read-modify-writes of the scatter. The rows are those of one
 // part of the pass (jaxdem::PartRows: its own rows in place, others in its halo).
-template <typename T>
+template <typename T, typename Rows>
 struct Accumulator {
-  PartRows<T>& F;
-  PartRows<T>& Fd;
+  const Rows F, Fd;
   int64_t cur = -1;
   T fi[3] = {0, 0, 0}, gi[3] = {0, 0, 0};
-  Accumulator(PartRows<T>& F_, PartRows<T>& Fd_) : F(F_), Fd(Fd_) {}
+  Accumulator(Rows F_, Rows Fd_) : F(F_), Fd(Fd_) {}
   inline void flush() {
     if (cur >= 0) {
       T *a = F.row(cur), *b = Fd.row(cur);
@@ -147,8 +146,8 @@ inline T* virial_of(ffi::ResultBuffer<DT>& Wb, int64_t n) {
 }
 
 // -f (x) dx / 2 of a pair (force f on i, dx = x_i - x_j) to both particles (terms._virial).
-template <typename T>
-inline void add_virial(PartRows<T>& W, int64_t i, int64_t j, const T* f, const T* dx) {
+template <typename T, typename Rows>
+inline void add_virial(const Rows& W, int64_t i, int64_t j, const T* f, const T* dx) {
   T *wi = W.row(i), *wj = W.row(j);
   for (int a = 0; a < 3; ++a)
     for (int c = 0; c < 3; ++c) {
@@ -160,6 +159,64 @@ inline void add_virial(PartRows<T>& W, int64_t i, int64_t j, const T* f, const T
 // Granular contacts over the slots of a contact list (contacts.contact_pairs).
 // flags: contact_flag (dashpot, Eq. 5 friction, intact bonds mask their slot).
 // tables: (6, nm * nm) pair-type coefficients e, ac, alpha, lam, zt, mu.
+// The inputs of the contact kernel.
+template <typename T>
+struct ContactInputs {
+  const T *x0, *u, *v, *R, *M, *tab;
+  const int32_t *I, *J, *mat, *slot;
+  const bool* intact;
+  int64_t n, nt;
+  int nm;
+  bool damping, friction, exclusive;
+};
+
+// The slots [p0, p1) of the contact kernel (one part of it), into the rows F, Fd and
+// (with W) the virial; returns the elastic energy. The inputs are read into locals
+// first (restrict: the stores into the rows do not alias them).
+template <typename T, typename Rows3, typename Rows9>
+double contacts_part(const ContactInputs<T>& in, int64_t p0, int64_t p1, const Rows3 F, const Rows3 Fd,
+                     const Rows9* W) {
+  const T *__restrict x0 = in.x0, *__restrict u = in.u, *__restrict v = in.v;
+  const T *__restrict R = in.R, *__restrict M = in.M, *__restrict tab = in.tab;
+  const int32_t *__restrict I = in.I, *__restrict J = in.J, *__restrict mat = in.mat, *__restrict slot = in.slot;
+  const bool* __restrict intact = in.intact;
+  const int64_t n = in.n, nt = in.nt;
+  const int nm = in.nm;
+  const bool damping = in.damping, friction = in.friction, exclusive = in.exclusive;
+  Accumulator<T, Rows3> acc(F, Fd);
+  double energy = 0.0;
+  for (int64_t p = p0; p < p1; ++p) {
+    const int64_t i = I[p], j = J[p];
+    if (i >= n || j >= n) continue;
+    if (exclusive && slot[p] >= 0 && intact[slot[p]]) continue;   // the bond acts instead
+    T dx[3], dv[3];
+    for (int k = 0; k < 3; ++k) dx[k] = (x0[3 * i + k] - x0[3 * j + k]) + (u[3 * i + k] - u[3 * j + k]);
+    const T r2 = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2];
+    const T rbar = T(0.5) * (R[i] + R[j]);
+    const T r_e = T(2) * rbar;
+    if (!(r2 > T(0)) || !(r2 < r_e * r_e)) continue;   // apart: no force, no energy
+    const T r = std::sqrt(r2);
+    if (!(r < r_e)) continue;
+    for (int k = 0; k < 3; ++k) dv[k] = v[3 * i + k] - v[3 * j + k];
+    const int t = mat[i] * nm + mat[j];
+    const T e = tab[t], ac = tab[nt + t], alpha = tab[2 * nt + t];
+    const T di = T(2) * R[i], dj = T(2) * R[j];
+    const T a0 = T(M_PI) * (di + dj) * (di + dj) / T(8);
+    const T sm = std::sqrt(M[i] * M[j] / (M[i] + M[j]));
+    const T ae = ac * a0 * e;
+    const T inv = T(1) / r;
+    const T nrm[3] = {dx[0] * inv, dx[1] * inv, dx[2] * inv};
+    T f[3], g[3];
+    energy += double(contact_law(r, rbar, alpha, ae, ae / r_e, T(2) * tab[3 * nt + t] * sm,
+                                 T(2) * tab[4 * nt + t] * sm, tab[5 * nt + t], nrm, dv, damping,
+                                 friction, f, g));
+    acc.add(i, j, f, g);
+    if (W) add_virial(*W, i, j, f, dx);
+  }
+  acc.flush();
+  return energy;
+}
+
 template <ffi::DataType DT>
 ffi::Error Contacts(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
                     ffi::Buffer<ffi::S32> idxb, ffi::Buffer<DT> radb, ffi::Buffer<DT> massb,
@@ -171,60 +228,33 @@ ffi::Error Contacts(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buffer<DT> u
   const int64_t n = radb.element_count();
   const int64_t cap = idxb.element_count() / 2;
   const int64_t nt = tabb.element_count() / 6;
-  const int nm = static_cast<int>(std::lround(std::sqrt(double(nt))));
-  const bool damping = flags & contact_flag::kDamping, friction = flags & contact_flag::kFriction,
-             exclusive = flags & contact_flag::kExclusive;
-  const T *__restrict x0 = x0b.typed_data(), *__restrict u = ub.typed_data(),
-          *__restrict v = vb.typed_data();
-  const int32_t *__restrict I = idxb.typed_data(), *__restrict J = I + cap;
-  const T *__restrict R = radb.typed_data(), *__restrict M = massb.typed_data(),
-          *__restrict tab = tabb.typed_data();
-  const int32_t* __restrict mat = matb.typed_data();
-  const int32_t* __restrict slot = slotb.typed_data();
-  const bool* __restrict intact = intactb.typed_data();
+  const int32_t* I = idxb.typed_data();
+  const ContactInputs<T> in{x0b.typed_data(), ub.typed_data(), vb.typed_data(), radb.typed_data(),
+                            massb.typed_data(), tabb.typed_data(), I, I + cap, matb.typed_data(),
+                            slotb.typed_data(), intactb.typed_data(), n, nt,
+                            static_cast<int>(std::lround(std::sqrt(double(nt)))),
+                            bool(flags & contact_flag::kDamping), bool(flags & contact_flag::kFriction),
+                            bool(flags & contact_flag::kExclusive)};
   T* W = virial_of<T>(Wb, n);
-  const PairParts parts(I, J, cap, n);
+  const PairParts parts(in.I, in.J, cap, n);
   std::vector<PartRows<T>> rF(parts.parts), rFd(parts.parts), rW(parts.parts);
   std::vector<double> energies(parts.parts);
   jaxdem::parallel_for(pool, parts.parts, [&](int t) {
     const int64_t p0 = parts.begin[t], p1 = parts.begin[t + 1], lo = parts.lo[t], hi = parts.lo[t + 1];
     int64_t hlo = lo, hhi = hi;
-    if (parts.parts > 1) jaxdem::touched_rows(I, J, p0, p1, n, hlo, hhi);
+    if (parts.parts > 1) jaxdem::touched_rows(in.I, in.J, p0, p1, n, hlo, hhi);
     rF[t].init(Fb->typed_data(), 3, lo, hi, hlo, hhi);
     rFd[t].init(Fdb->typed_data(), 3, lo, hi, hlo, hhi);
     rW[t].init(W, 9, lo, hi, hlo, hhi);
-    Accumulator<T> acc(rF[t], rFd[t]);
-    double energy = 0.0;
-    for (int64_t p = p0; p < p1; ++p) {
-      const int64_t i = I[p], j = J[p];
-      if (i >= n || j >= n) continue;
-      if (exclusive && slot[p] >= 0 && intact[slot[p]]) continue;   // the bond acts instead
-      T dx[3], dv[3];
-      for (int k = 0; k < 3; ++k) dx[k] = (x0[3 * i + k] - x0[3 * j + k]) + (u[3 * i + k] - u[3 * j + k]);
-      const T r2 = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2];
-      const T rbar = T(0.5) * (R[i] + R[j]);
-      const T r_e = T(2) * rbar;
-      if (!(r2 > T(0)) || !(r2 < r_e * r_e)) continue;   // apart: no force, no energy
-      const T r = std::sqrt(r2);
-      if (!(r < r_e)) continue;
-      for (int k = 0; k < 3; ++k) dv[k] = v[3 * i + k] - v[3 * j + k];
-      const int ty = mat[i] * nm + mat[j];
-      const T e = tab[ty], ac = tab[nt + ty], alpha = tab[2 * nt + ty];
-      const T di = T(2) * R[i], dj = T(2) * R[j];
-      const T a0 = T(M_PI) * (di + dj) * (di + dj) / T(8);
-      const T sm = std::sqrt(M[i] * M[j] / (M[i] + M[j]));
-      const T ae = ac * a0 * e;
-      const T inv = T(1) / r;
-      const T nrm[3] = {dx[0] * inv, dx[1] * inv, dx[2] * inv};
-      T f[3], g[3];
-      energy += double(contact_law(r, rbar, alpha, ae, ae / r_e, T(2) * tab[3 * nt + ty] * sm,
-                                   T(2) * tab[4 * nt + ty] * sm, tab[5 * nt + ty], nrm, dv, damping,
-                                   friction, f, g));
-      acc.add(i, j, f, g);
-      if (W) add_virial(rW[t], i, j, f, dx);
+    if (parts.parts > 1) {   // own rows in place, the others in the halos
+      const auto w = rW[t].template view<9>();
+      energies[t] = contacts_part<T>(in, p0, p1, rF[t].template view<3>(), rFd[t].template view<3>(),
+                                     W ? &w : nullptr);
+    } else {   // one part owns every row: the serial loop
+      const auto w = rW[t].template whole<9>();
+      energies[t] = contacts_part<T>(in, p0, p1, rF[t].template whole<3>(), rFd[t].template whole<3>(),
+                                     W ? &w : nullptr);
     }
-    acc.flush();
-    energies[t] = energy;
   });
   jaxdem::reduce(pool, rF, n);
   jaxdem::reduce(pool, rFd, n);
@@ -376,6 +406,59 @@ constexpr void (*kPass1[8])(BondBlock<T>&, int64_t, int) = {
     bonds_pass1_f<T, 0>, bonds_pass1_f<T, 1>, bonds_pass1_f<T, 2>, bonds_pass1_f<T, 3>,
     bonds_pass1_f<T, 4>, bonds_pass1_f<T, 5>, bonds_pass1_f<T, 6>, bonds_pass1_f<T, 7>};
 
+// The bonds [b_lo, b_hi) of the bond kernel (one part of it): pass 1 by blocks, then
+// the forces added to the rows G (the part's own in place, others in its halo), the
+// bonds inside the barrier redone scalar. Every input is read into a local first, so
+// that the vector stores into G cannot make the loop reload them.
+template <typename T, typename Rows>
+void bonds_part(BondBlock<T>& P, void (*pass1)(BondBlock<T>&, int64_t, int), int64_t b_lo, int64_t b_hi,
+                const Rows G, bool damping, bool has_d0, double& energy_out, int32_t& broken_out) {
+  const T *__restrict x0 = P.x0, *__restrict u = P.u, *__restrict v = P.v;
+  const int32_t *__restrict I = P.I, *__restrict J = P.J;
+  const T *__restrict re = P.re, *__restrict rb = P.rb, *__restrict AE = P.AE, *__restrict AL = P.AL,
+          *__restrict KD = P.KD, *__restrict D0 = P.D0;
+  const int64_t nb = P.nb;
+  T *fx = P.fx, *fy = P.fy, *fz = P.fz, *gx = P.gx, *gy = P.gy, *gz = P.gz, *en = P.en;
+  const T *bar = P.bar, *on = P.on;
+  // particle i's running sum (the bonds are sorted by i), flushed when i changes
+  V8<T> acc = {};
+  int64_t cur = -1;
+  int32_t broken = 0;
+  double energy = 0.0;
+  for (int64_t b0 = b_lo; b0 < b_hi; b0 += kBlock) {
+    const int m = b_hi - b0 < kBlock ? int(b_hi - b0) : kBlock;
+    pass1(P, b0, m);
+    broken += int32_t(P.broken);
+    for (int q = 0; q < m; ++q) {
+      const int64_t b = b0 + q, i = I[b], j = J[b];
+      if (bar[q] != T(0)) {   // inside the barrier: the whole bond again, scalar
+        T d0[3], du[3], ref[3], w[3], dv[3], f[3], g[3], e;
+        for (int k = 0; k < 3; ++k) {
+          ref[k] = D0[k * nb + b];
+          d0[k] = has_d0 ? ref[k] : x0[3 * i + k] - x0[3 * j + k];
+          du[k] = u[3 * i + k] - u[3 * j + k];
+          w[k] = has_d0 ? du[k] : (d0[k] - ref[k]) + du[k];
+          dv[k] = v[3 * i + k] - v[3 * j + k];
+        }
+        bond_one(d0, du, ref, w, dv, re[b], rb[b], AE[b], AL[b], KD[b], on[q], damping, f, g, e);
+        fx[q] = f[0], fy[q] = f[1], fz[q] = f[2], gx[q] = g[0], gy[q] = g[1], gz[q] = g[2], en[q] = e;
+      }
+      energy += double(en[q]);
+      const V8<T> fg = {fx[q], fy[q], fz[q], T(0), gx[q], gy[q], gz[q], T(0)};
+      if (i != cur) {
+        if (cur >= 0) add8(G.row(cur), acc);
+        acc = V8<T>{};
+        cur = i;
+      }
+      acc += fg;
+      add8(G.row(j), -fg);
+    }
+  }
+  if (cur >= 0) add8(G.row(cur), acc);
+  energy_out = energy;
+  broken_out = broken;
+}
+
 // Bonds (contacts.bond_pairs, sharp criterion) with the fracture test of
 // bonds.break_bonds: a bond intact before (w_prev = 1) stays intact while its strain
 // eps = u + u^2/2 < eps_c (bond_flag::kFracture), and only intact bonds act. flags:
@@ -418,53 +501,19 @@ ffi::Error Bonds(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, 
   std::vector<double> energies(parts.parts);
   std::vector<int32_t> brokens(parts.parts);
   jaxdem::parallel_for(pool, parts.parts, [&](int t) {
-    const int64_t b_lo = parts.begin[t], b_hi = parts.begin[t + 1], lo = parts.lo[t], hi = parts.lo[t + 1];
+    const int64_t lo = parts.lo[t], hi = parts.lo[t + 1];
     int64_t hlo = lo, hhi = hi;
-    if (parts.parts > 1) jaxdem::touched_rows(I, J, b_lo, b_hi, n, hlo, hhi);
-    PartRows<T>& G = rG[t];
-    G.init(Gb->typed_data(), 8, lo, hi, hlo, hhi);
+    if (parts.parts > 1) jaxdem::touched_rows(I, J, parts.begin[t], parts.begin[t + 1], n, hlo, hhi);
+    rG[t].init(Gb->typed_data(), 8, lo, hi, hlo, hhi);
     std::unique_ptr<BondBlock<T>> P(new BondBlock<T>{
         x0, u, v, I, J, re, rb, AE, AL, EC, KD, D0, reinterpret_cast<const uint8_t*>(W),
         reinterpret_cast<uint8_t*>(WN), nb});
-    T *fx = P->fx, *fy = P->fy, *fz = P->fz, *gx = P->gx, *gy = P->gy, *gz = P->gz, *en = P->en;
-    const T *bar = P->bar, *on = P->on;
-    // particle i's running sum (the bonds are sorted by i), flushed when i changes
-    V8<T> acc = {};
-    int64_t cur = -1;
-    int32_t broken = 0;
-    double energy = 0.0;
-    for (int64_t b0 = b_lo; b0 < b_hi; b0 += kBlock) {
-      const int m = b_hi - b0 < kBlock ? int(b_hi - b0) : kBlock;
-      pass1(*P, b0, m);
-      broken += int32_t(P->broken);
-      for (int q = 0; q < m; ++q) {
-        const int64_t b = b0 + q, i = I[b], j = J[b];
-        if (bar[q] != T(0)) {   // inside the barrier: the whole bond again, scalar
-          T d0[3], du[3], ref[3], w[3], dv[3], f[3], g[3], e;
-          for (int k = 0; k < 3; ++k) {
-            ref[k] = D0[k * nb + b];
-            d0[k] = has_d0 ? ref[k] : x0[3 * i + k] - x0[3 * j + k];
-            du[k] = u[3 * i + k] - u[3 * j + k];
-            w[k] = has_d0 ? du[k] : (d0[k] - ref[k]) + du[k];
-            dv[k] = v[3 * i + k] - v[3 * j + k];
-          }
-          bond_one(d0, du, ref, w, dv, re[b], rb[b], AE[b], AL[b], KD[b], on[q], damping, f, g, e);
-          fx[q] = f[0], fy[q] = f[1], fz[q] = f[2], gx[q] = g[0], gy[q] = g[1], gz[q] = g[2], en[q] = e;
-        }
-        energy += double(en[q]);
-        const V8<T> fg = {fx[q], fy[q], fz[q], T(0), gx[q], gy[q], gz[q], T(0)};
-        if (i != cur) {
-          if (cur >= 0) add8(G.row(cur), acc);
-          acc = V8<T>{};
-          cur = i;
-        }
-        acc += fg;
-        add8(G.row(j), -fg);
-      }
-    }
-    if (cur >= 0) add8(G.row(cur), acc);
-    energies[t] = energy;
-    brokens[t] = broken;
+    if (parts.parts > 1)   // own rows in place, the others in the halo
+      bonds_part(*P, pass1, parts.begin[t], parts.begin[t + 1], rG[t].template view<8>(), damping, has_d0,
+                 energies[t], brokens[t]);
+    else   // one part owns every row: the serial loop
+      bonds_part(*P, pass1, parts.begin[t], parts.begin[t + 1], rG[t].template whole<8>(), damping, has_d0,
+                 energies[t], brokens[t]);
   });
   jaxdem::reduce(pool, rG, n);
   double energy = 0.0;
@@ -504,7 +553,8 @@ ffi::Error Walls(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, 
   T* W = virial_of<T>(Wb, n);
   // parts of whole blocks of particles, each owning its particles' rows; the sums over
   // particles (energy, powers, reactions) per part, added in part order
-  const int parts = jaxdem::parts_for(n * std::max<int64_t>(nw, 1));
+  // a particle against a boundary, mostly the vectorised gap test: about 1/8 of a pair's work
+  const int parts = jaxdem::parts_for(n * std::max<int64_t>(nw, 1) / 8);
   const int64_t blocks = (n + kBlock - 1) / kBlock;
   std::vector<double> sums(parts * (3 + 3 * nw), 0.0);
   jaxdem::parallel_for(pool, parts, [&](int t) {
@@ -736,8 +786,8 @@ ffi::Error Gone(ffi::Buffer<ffi::PRED> beforeb, ffi::Buffer<ffi::PRED> afterb,
 // The number of parts the kernels split their work into (jaxdem.native.set_threads).
 extern "C" void JaxdemSetThreads(int32_t threads) { jaxdem::g_threads.store(threads < 1 ? 1 : threads); }
 extern "C" int32_t JaxdemThreads() { return jaxdem::threads(); }
-// the parts of a kernel's `work` items (pairs, bonds, particles x boundaries, 4 x particles
-// of the list build) at the present count
+// the parts of a kernel's `work` items (pairs, bonds, particles x boundaries / 8, 4 x
+// particles of the list build) at the present count
 extern "C" int32_t JaxdemPartsFor(int64_t work) { return jaxdem::parts_for(work); }
 
 // FFI bindings: the argument and result buffers of each kernel, in order (the kernels

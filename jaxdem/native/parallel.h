@@ -130,7 +130,32 @@ struct PartRows {
     }
   }
   inline T* row(int64_t p) { return p >= lo && p < hi ? out + w * p : halo.get() + w * (p - hlo); }
+
+  // The same rows as a small value of W columns, to be held in a local of the loop (in
+  // registers: a store through a row cannot make the loop reload it)
+  template <int W>
+  struct View {
+    T* out;
+    T* halo;
+    int64_t lo, hi, hlo;
+    inline T* row(int64_t p) const { return p >= lo && p < hi ? out + W * p : halo + W * (p - hlo); }
+  };
+  template <int W>
+  View<W> view() const {
+    return View<W>{out, halo.get(), lo, hi, hlo};
+  }
+  // the rows of a part that owns them all (a kernel on one part): no test
+  template <int W>
+  struct Whole {
+    T* out;
+    inline T* row(int64_t p) const { return out + W * p; }
+  };
+  template <int W>
+  Whole<W> whole() const {
+    return Whole<W>{out};
+  }
 };
+
 
 // The rows [hlo, hhi) the valid pairs (both indices < n) of [b0, b1) touch, or the
 // empty range [n, 0) where there are none.
