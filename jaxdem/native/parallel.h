@@ -27,9 +27,11 @@
 
 #include <algorithm>
 #include <atomic>
+#include <condition_variable>
 #include <cstdint>
 #include <cstring>
 #include <memory>
+#include <mutex>
 #include <thread>
 #include <vector>
 
@@ -54,7 +56,9 @@ inline int parts_for(int64_t work, int64_t least = kMinPart) {
 // and waits only for parts a pool thread has already begun, so the call completes
 // even where the pool runs nothing (a pool of size 1, or one busy with other ops);
 // a pool task that starts after the last part was claimed finds none and returns
-// without touching f.
+// without touching f. The caller spins briefly for the last parts, then sleeps until
+// the thread that ends the last one wakes it: on a loaded machine a spinning caller
+// would take the CPU from the very thread it waits for.
 template <typename F>
 void parallel_for(xla::ffi::ThreadPool& pool, int parts, F&& f) {
   if (parts <= 1) {
@@ -63,6 +67,8 @@ void parallel_for(xla::ffi::ThreadPool& pool, int parts, F&& f) {
   }
   struct Job {
     std::atomic<int> next{0}, done{0};
+    std::mutex m;
+    std::condition_variable cv;
   };
   auto job = std::make_shared<Job>();
   auto* fn = &f;
@@ -70,14 +76,19 @@ void parallel_for(xla::ffi::ThreadPool& pool, int parts, F&& f) {
     for (int t = job->next.fetch_add(1, std::memory_order_relaxed); t < parts;
          t = job->next.fetch_add(1, std::memory_order_relaxed)) {
       (*fn)(t);
-      job->done.fetch_add(1, std::memory_order_release);
+      if (job->done.fetch_add(1, std::memory_order_acq_rel) + 1 == parts) {
+        std::lock_guard<std::mutex> lock(job->m);
+        job->cv.notify_all();
+      }
     }
   };
   const int64_t helpers = std::min<int64_t>(parts - 1, pool.num_threads());
   for (int64_t h = 0; h < helpers; ++h) pool.Schedule(decltype(run)(run));   // a copy each
   run();
-  for (int spin = 0; job->done.load(std::memory_order_acquire) < parts; ++spin)
-    if (spin > 256) std::this_thread::yield();
+  for (int spin = 0; spin < 4096; ++spin)
+    if (job->done.load(std::memory_order_acquire) == parts) return;
+  std::unique_lock<std::mutex> lock(job->m);
+  job->cv.wait(lock, [&] { return job->done.load(std::memory_order_acquire) == parts; });
 }
 
 // The split of a pair list (I, J: m pairs, an index >= n marks an empty slot) into
