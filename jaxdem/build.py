@@ -70,20 +70,22 @@ def select_terms(ft: Features, native: bool, n_boundaries: int, extra: tuple = (
     they are summed: loads and gravity, bonds (first: the bond kernel's fracture test
     sets which contacts the bonds mask), contacts, the multibody term, boundaries,
     global damping, then the ``extra`` terms. The fused kernels (``native``) serve the
-    step where they cover the terms (not the damage surrogate or the granular terms),
-    and the stress evaluation's contacts and boundaries (their kernels sum the virial;
-    its bonds are the JAX term's)."""
+    step where they cover the terms (not the damage surrogate), and the stress
+    evaluation's contacts and boundaries without the granular terms (their kernels sum
+    the virial; its bonds and granular terms are the JAX terms)."""
     def pick(kernels: bool, stress: bool) -> tuple:
         out = [T.external]
+        gran, gran_kernels = ft.granular_terms, kernels and not stress   # no virial in the granular kernels
         if ft.bonds:   # the bond kernel sums no virial
             out.append(T.bonds_kernel if kernels and not (ft.damage_band or stress) else T.bonds)
         if ft.contacts:
-            out.append(T.contacts_granular if ft.granular_terms else
+            out.append((T.contacts_granular_kernel if gran_kernels else T.contacts_granular) if gran else
                        T.contacts_kernel if kernels else T.contacts)
         if ft.multibody:
             out.append(T.multibody)
         if n_boundaries:
-            out.append(T.walls_kernel if kernels and not ft.granular_terms else T.walls)
+            out.append((T.walls_granular_kernel if gran_kernels else T.walls) if gran else
+                       T.walls_kernel if kernels else T.walls)
         if ft.global_damping:
             out.append(T.global_damping)
         return tuple(out) + tuple(extra)

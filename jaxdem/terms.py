@@ -163,8 +163,11 @@ def with_derivatives_of(reference):
             shape = jax.eval_shape(functools.partial(kernel, model), inp)
             ref, dref = jax.jvp(functools.partial(reference, model), (inp,), (dinp,))
             zero = lambda s: jnp.zeros(s.shape, s.dtype)
-            out = [None if s is None else (zero(s) if r is None else r) for s, r in zip(shape, ref)]
-            dout = [None if s is None else np.zeros(s.shape, jax.dtypes.float0)
+            # the springs (a pytree) are the reference's, of the same structure
+            tree = lambda s: isinstance(s, Springs)
+            out = [None if s is None else r if tree(s) else (zero(s) if r is None else r)
+                   for s, r in zip(shape, ref)]
+            dout = [None if s is None else d if tree(s) else np.zeros(s.shape, jax.dtypes.float0)
                     if not jnp.issubdtype(s.dtype, jnp.inexact) else (zero(s) if d is None else d)
                     for s, d in zip(shape, dref)]
             return Contribution(*out), Contribution(*dout)
@@ -424,6 +427,39 @@ def contacts_granular(model, inp: Inputs) -> Contribution:
                             if inp.stress else None)
 
 
+#: the rows the granular kernels add to the contact kernel's table: k_t / k_n, k_r / k_n, mu_r
+GRANULAR_TABLE = ("tangential_stiffness", "rolling_stiffness", "rolling_friction")
+
+
+@with_derivatives_of(contacts_granular)
+def contacts_granular_kernel(model, inp: Inputs) -> Contribution:
+    """:func:`contacts_granular` by the fused kernel (:func:`jaxdem.native.granular_contacts`):
+    the tangential springs, spins, torques and rolling springs in the contact pass."""
+    ft, d = model.features, inp.d
+    F = NV.GranularFlag
+    hist = ft.history and ft.pair_friction
+    with jax.named_scope("contact_forces"):
+        flags = (F.DAMPING * ft.pair_damping | F.FRICTION * ft.pair_friction | F.HISTORY * ft.history
+                 | F.ROTATIONS * ft.rotations | F.ROLLING * ft.rolling | F.EXCLUSIVE * ft.exclusive)
+        zero = jnp.zeros(d.pair.e_prime.size, inp.x0.dtype)
+        tables = jnp.stack([getattr(d.pair, k).reshape(-1) for k in CONTACT_TABLE]
+                           + [zero if getattr(d.pair, k) is None else getattr(d.pair, k).reshape(-1)
+                              for k in GRANULAR_TABLE])
+        if ft.exclusive:
+            slot, on = inp.slot_bond, inp.intact
+        else:
+            slot, on = jnp.zeros((0,), jnp.int32), jnp.zeros((0,), bool)
+        with NV.scopes(pair_damping=ft.pair_damping, friction_eq5=ft.pair_friction and not hist,
+                       tangential_history=hist, rolling_resistance=ft.rolling):
+            f, fd, torque, e, es, s_t, s_r = NV.granular_contacts(
+                flags, inp.x0, inp.u, inp.v, inp.omega if ft.rotations else None, inp.nbrs.idx, d.radius,
+                d.mass, d.material, tables, slot, on, inp.springs.contact_tangential if hist else None,
+                inp.springs.contact_rolling if ft.rolling else None, inp.params.dt)
+        return Contribution(force=f, dissipative=fd if ft.pair_damping or ft.pair_friction else None,
+                            elastic=e, torque=torque, spring_energy=es,
+                            springs=Springs(contact_tangential=s_t, contact_rolling=s_r))
+
+
 # -------------------------------------------------------------- boundaries
 def wall_motion(params, b, t):
     """(velocity, displacement) of boundary b at time t ([3] each; b a slice: [B, 3]):
@@ -530,11 +566,12 @@ def walls(model, inp: Inputs) -> Contribution:
                         spring_energy=energy if model.features.granular_terms else None, springs=springs)
 
 
-@with_derivatives_of(walls)
-def walls_kernel(model, inp: Inputs) -> Contribution:
-    """:func:`walls`, every boundary in one pass of the fused kernel
-    (:func:`jaxdem.native.walls`)."""
-    ft, p, d = model.features, inp.params, inp.d
+def _wall_rows(model, inp: Inputs, extra=()):
+    """The walls kernels' (wp, mp): per boundary (B, 16) its origin, shift, shape (unit
+    normal or half size), velocity, E, damping and viscosity ratios and friction at
+    time t; per material (5 + len(extra), nm) E', contact area factor, alpha, damping
+    and viscosity ratios and the ``extra`` parameters."""
+    p = inp.params
     # the motion of every boundary at once: a few ops per step whatever their number
     vel, shift = wall_motion(p, slice(None), inp.t)
     plane = jnp.asarray([k == "plane" for k in model.boundary_kinds])[:, None]
@@ -542,8 +579,17 @@ def walls_kernel(model, inp: Inputs) -> Contribution:
                       p.wall_shape)
     wp = jnp.concatenate([p.wall_origin, shift, shape, vel, jnp.stack(
         [p.wall_young, p.wall_damping, p.wall_viscosity, p.wall_friction], 1)], 1)
-    mp = jnp.stack([p.e_prime, p.contact_area_factor, p.penetration_fraction, p.damping_ratio,
-                    p.friction_viscosity_ratio])
+    mp = jnp.stack([getattr(p, k) for k in ("e_prime", "contact_area_factor", "penetration_fraction",
+                                            "damping_ratio", "friction_viscosity_ratio") + tuple(extra)])
+    return wp, mp
+
+
+@with_derivatives_of(walls)
+def walls_kernel(model, inp: Inputs) -> Contribution:
+    """:func:`walls`, every boundary in one pass of the fused kernel
+    (:func:`jaxdem.native.walls`)."""
+    ft, d = model.features, inp.d
+    wp, mp = _wall_rows(model, inp)
     cfg = tuple((kind, bool(ft.wall_damping[b]), bool(ft.wall_friction[b]))
                 for b, kind in enumerate(model.boundary_kinds))
     with NV.scopes(**{f"boundary_{name}": True for name in model.boundary_names}):
@@ -551,3 +597,26 @@ def walls_kernel(model, inp: Inputs) -> Contribution:
                                        virial=inp.stress)
     return Contribution(force=F, dissipative=Fd, elastic=sc[0], reactions=react,
                         boundary_power=sc[1], boundary_dissipation=sc[2], virial=W)
+
+
+@with_derivatives_of(walls)
+def walls_granular_kernel(model, inp: Inputs) -> Contribution:
+    """:func:`walls` with the granular terms (the tangential and rolling springs of each
+    particle at each boundary, spins, torques), every boundary in one pass of the fused
+    kernel (:func:`jaxdem.native.granular_walls`)."""
+    ft, d, s = model.features, inp.d, inp.springs
+    F = NV.GranularFlag
+    wp, mp = _wall_rows(model, inp, GRANULAR_TABLE)
+    common = F.HISTORY * ft.history | F.ROTATIONS * ft.rotations | F.ROLLING * ft.rolling
+    wf = [int(common | F.DAMPING * bool(ft.wall_damping[b]) | F.FRICTION * bool(ft.wall_friction[b])
+              | F.BOX * (kind == "box")) for b, kind in enumerate(model.boundary_kinds)]
+    hist = ft.history and any(ft.wall_friction)
+    with NV.scopes(**{f"boundary_{name}": True for name in model.boundary_names},
+                   tangential_history=hist, rolling_resistance=ft.rolling):
+        f, fd, torque, react, sc, s_t, s_r = NV.granular_walls(
+            wf, inp.x0, inp.u, inp.v, inp.omega if ft.rotations else None, d.radius, d.mass, d.material,
+            mp, wp, s.wall_tangential if ft.history else None, s.wall_rolling if ft.rolling else None,
+            inp.params.dt)
+    return Contribution(force=f, dissipative=fd, elastic=sc[0], torque=torque, reactions=react,
+                        boundary_power=sc[1], boundary_dissipation=sc[2], spring_energy=sc[3],
+                        springs=Springs(wall_tangential=s_t, wall_rolling=s_r))

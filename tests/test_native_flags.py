@@ -1,10 +1,11 @@
-"""The fused kernels' flag bits: the named constants of kernels.cc (namespaces
-``contact_flag``, ``bond_flag``, ``wall_flag``) against the IntFlag classes of
-jaxdem.native (ContactFlag, BondFlag, WallFlag), and no bit tested by its number.
+"""The fused kernels' flag bits: the named constants of the C++ sources (namespaces
+``contact_flag``, ``bond_flag``, ``wall_flag`` of kernels.cc, ``granular_flag`` of
+extras.cc) against the IntFlag classes of jaxdem.native (ContactFlag, BondFlag,
+WallFlag, GranularFlag), and no bit tested by its number.
 
 Reference: the C++ source itself, parsed. These tests need no compiler: they read
-kernels.cc as text, so they run (and guard the names) where the kernels cannot be
-built.
+the sources (jaxdem.native.SOURCES and HEADERS) as text, so they run (and guard the
+names) where the kernels cannot be built.
 """
 import re
 
@@ -13,8 +14,9 @@ import pytest
 
 from jaxdem import native as NV
 
-SOURCE = NV.SOURCE.read_text()
-CLASSES = {"contact": NV.ContactFlag, "bond": NV.BondFlag, "wall": NV.WallFlag}
+SOURCE = "\n".join(f.read_text() for f in NV.SOURCES + NV.HEADERS)
+CLASSES = {"contact": NV.ContactFlag, "bond": NV.BondFlag, "wall": NV.WallFlag,
+           "granular": NV.GranularFlag}
 
 # bitwise tests and sets built from integer literals: `x & 4`, `x | 2`, `c ? 1 : 0`
 LITERAL_BITS = [
@@ -45,7 +47,7 @@ def _cxx_flags(src):
 
 
 def test_cxx_flag_constants_equal_the_python_intflags():
-    """Every constant of kernels.cc's ``<kernel>_flag`` namespaces is the member of the
+    """Every constant of the sources' ``<kernel>_flag`` namespaces is the member of the
     same name of the kernel's IntFlag class, with the same value, and the other way
     round; each kernel's bits are distinct powers of two."""
     cxx = _cxx_flags(SOURCE)
@@ -59,7 +61,7 @@ def test_cxx_flag_constants_equal_the_python_intflags():
 
 def test_the_parser_reads_the_forms_it_must():
     """_cxx_flags on declarations of both forms (one per line, several per line), so
-    that a change of layout in kernels.cc cannot make the comparison above vacuous."""
+    that a change of layout in the sources cannot make the comparison above vacuous."""
     src = """namespace contact_flag {
     constexpr int64_t kDamping = 1;  // a comment
     constexpr int64_t kFriction = 2, kExclusive = 0x4;
@@ -70,7 +72,7 @@ def test_the_parser_reads_the_forms_it_must():
 
 
 def test_no_literal_flag_bits_in_the_kernels():
-    """kernels.cc tests and builds flag sets by name only: no ``& N``, ``| N`` or
+    """The sources test and build flag sets by name only: no ``& N``, ``| N`` or
     ``? N : 0`` with an integer literal N in its code (comments aside). The patterns
     catch the literal forms (checked on samples) and not the named ones."""
     code = _code(SOURCE)

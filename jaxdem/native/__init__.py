@@ -35,7 +35,11 @@ import jax
 import jax.numpy as jnp
 
 
-SOURCE = Path(__file__).with_name("kernels.cc")
+# the translation units of the one shared library, and the headers they include (all
+# of them hashed into the library's cache key): kernels.cc the default laws, extras.cc
+# the granular terms (jaxdem.granular), law.h the laws both use
+SOURCES = tuple(Path(__file__).with_name(name) for name in ("kernels.cc", "extras.cc"))
+HEADERS = tuple(sorted(Path(__file__).parent.glob("*.h")))
 FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC"]
 
 
@@ -61,11 +65,23 @@ class WallFlag(enum.IntFlag):
     BOX = 4         # a box (else a plane)
 
 
+class GranularFlag(enum.IntFlag):
+    """The bits of the granular kernels' flags (``granular_flag`` in extras.cc): the
+    contact kernel's ``flags`` and the walls kernel's per-boundary ints."""
+    DAMPING = 1     # the dashpot of Eq. 10
+    FRICTION = 2    # friction: Eq. 5, or with HISTORY the tangential spring
+    EXCLUSIVE = 4   # an intact bond masks its slot of the contact list
+    HISTORY = 8     # the tangential spring with history (run.tangential = "history")
+    ROTATIONS = 16  # spins: the slip of the contact points and the torques
+    ROLLING = 32    # the rolling spring (rolling resistance)
+    BOX = 64        # the boundary is a box (else a plane)
+
+
 # the names callers (jaxdem.model) combine into the contact and bond kernels' flags:
 # DAMPING serves both, as BondFlag.DAMPING == ContactFlag.DAMPING (tests/test_native_flags.py)
 DAMPING, FRICTION, EXCLUSIVE = ContactFlag.DAMPING, ContactFlag.FRICTION, ContactFlag.EXCLUSIVE
 FRACTURE = BondFlag.FRACTURE   # the bond kernel makes the fracture test first
-_TARGETS = ("Contacts", "Bonds", "Walls", "Pairs", "Gone")
+_TARGETS = ("Contacts", "Bonds", "Walls", "Pairs", "Gone", "GranularContacts", "GranularWalls")
 
 
 def _cache_dir() -> Path:
@@ -87,7 +103,7 @@ def _compile() -> Path:
     cxx = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++") or shutil.which("clang++")
     if cxx is None:
         raise RuntimeError("no C++ compiler (g++, c++, clang++ or $CXX) found")
-    src = SOURCE.read_bytes()
+    src = b"".join(f.name.encode() + b"\0" + f.read_bytes() for f in SOURCES + HEADERS)
     key = hashlib.sha256(src + " ".join([cxx, *FLAGS, jax.__version__, _cpu_tag()]).encode()).hexdigest()[:16]
     out = _cache_dir() / f"jaxdem_kernels_{key}.so"
     if out.exists():
@@ -95,11 +111,11 @@ def _compile() -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
     os.close(fd)
-    cmd = [cxx, *FLAGS, "-w", "-I", jax.ffi.include_dir(), str(SOURCE), "-o", tmp]
+    cmd = [cxx, *FLAGS, "-w", "-I", jax.ffi.include_dir(), *map(str, SOURCES), "-o", tmp]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
         os.unlink(tmp)
-        raise RuntimeError(f"compiling {SOURCE.name} failed:\n{res.stderr[-2000:]}")
+        raise RuntimeError(f"compiling {', '.join(f.name for f in SOURCES)} failed:\n{res.stderr[-2000:]}")
     os.replace(tmp, out)   # atomic: parallel test workers may compile at once
     return out
 
@@ -226,6 +242,60 @@ def walls(cfg, x0, u, v, radius, mass, material, mp, wp, virial=False):
     *out, W = _call("Walls", outs, x0, u, v, radius, mass, material.astype(jnp.int32), mp, wp,
                     jnp.asarray(wf))
     return (*out, W.reshape(n, 3, 3) if virial else None)
+
+
+# ------------------------------------------------------- granular terms
+def _opt(a, dtype):
+    """An optional array argument: ``a``, or an empty one that the kernel does not read."""
+    return jnp.zeros((0,), dtype) if a is None else a
+
+
+def granular_contacts(flags, x0, u, v, omega, idx, radius, mass, material, tables, slot, intact,
+                      s_t, s_r, dt):
+    """Granular contacts with the optional terms of :mod:`jaxdem.granular`
+    (:func:`jaxdem.terms.contacts_granular`, fused; ``flags`` a :class:`GranularFlag`
+    set): (force (N, 3), its dissipative part (N, 3), torque (N, 3) or None without
+    ROTATIONS, elastic energy of the normal law, the springs' stored energy, the
+    tangential springs (capacity, 3) after the step or None without HISTORY and
+    FRICTION, the rolling springs or None without ROLLING). ``tables`` (9, nm^2): the
+    rows of jaxdem.derive.CONTACT_TABLE, then k_t / k_n, k_r / k_n and mu_r (zeros
+    where unused); ``omega``, ``s_t``, ``s_r``: the spins and the springs of the last
+    step (None where unused); ``dt`` the step [s]. No derivative rule of its own:
+    :func:`jaxdem.terms.contacts_granular_kernel` gives it the JAX term's."""
+    flags = GranularFlag(flags)
+    n, cap, dt_ = radius.shape[0], idx.shape[1], x0.dtype
+    hist = GranularFlag.HISTORY in flags and GranularFlag.FRICTION in flags
+    rot, roll = GranularFlag.ROTATIONS in flags, GranularFlag.ROLLING in flags
+    room = lambda on, *shape: jax.ShapeDtypeStruct(shape if on else (0,), dt_)
+    outs = (room(True, n, 3), room(True, n, 3), room(rot, n, 3), room(True, 2), room(hist, cap, 3),
+            room(roll, cap, 3))
+    F, Fd, T, e, st, sr = _call("GranularContacts", outs, x0, u, v, _opt(omega, dt_), idx.astype(jnp.int32),
+                                radius, mass, material.astype(jnp.int32), tables, slot.astype(jnp.int32),
+                                intact.astype(bool), _opt(s_t, dt_), _opt(s_r, dt_),
+                                jnp.reshape(jnp.asarray(dt, dt_), (1,)), flags=flags)
+    return F, Fd, T if rot else None, e[0], e[1], st if hist else None, sr if roll else None
+
+
+def granular_walls(wf, x0, u, v, omega, radius, mass, material, mp, wp, s_t, s_r, dt):
+    """Every rigid boundary with the optional terms of :mod:`jaxdem.granular`
+    (:func:`jaxdem.terms.walls`, fused): (force (N, 3), dissipative part (N, 3), torque
+    (N, 3) or None, reactions (B, 3), (elastic energy, sum f . V_b, sum f_d . V_b, the
+    springs' energy), tangential springs (B, N, 3) or None, rolling springs or None).
+    ``wf`` (B,) the :class:`GranularFlag` ints of each boundary (the tangential springs
+    are carried when any has HISTORY, the rolling ones when any has ROLLING); ``mp``
+    (8, nm) E', contact area factor, alpha, damping and viscosity ratios, k_t / k_n,
+    k_r / k_n and mu_r per material; ``wp`` (B, 16) as :func:`walls`'."""
+    wf = np.asarray(wf, np.int32)
+    n, B, dt_ = x0.shape[0], len(wf), x0.dtype
+    anyf = lambda bit: bool(np.any(wf & int(bit)))
+    hist, rot, roll = anyf(GranularFlag.HISTORY), anyf(GranularFlag.ROTATIONS), anyf(GranularFlag.ROLLING)
+    room = lambda on, *shape: jax.ShapeDtypeStruct(shape if on else (0,), dt_)
+    outs = (room(True, n, 3), room(True, n, 3), room(rot, n, 3), room(True, B, 3), room(True, 4),
+            room(hist, B, n, 3), room(roll, B, n, 3))
+    F, Fd, T, react, sc, st, sr = _call("GranularWalls", outs, x0, u, v, _opt(omega, dt_), radius, mass,
+                                        material.astype(jnp.int32), mp, wp, jnp.asarray(wf),
+                                        _opt(s_t, dt_), _opt(s_r, dt_), jnp.reshape(jnp.asarray(dt, dt_), (1,)))
+    return F, Fd, T if rot else None, react, sc, st if hist else None, sr if roll else None
 
 
 def gone(before, after, room: int):

@@ -20,12 +20,13 @@
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
+#include "law.h"
 
 namespace ffi = xla::ffi;
 
 namespace {
 
-constexpr double kBarrierLinear = 1e-2;  // potential.BARRIER_LINEAR_FRACTION
+using namespace jaxdem_law;
 
 // The bits of each kernel's flags (the int64 attribute "flags" of the contact and bond
 // kernels, the int32 per boundary wf of the walls kernel): a bit means something
@@ -51,58 +52,6 @@ constexpr int kDamping = 1;    // the dashpot of Eq. 10 against the boundary
 constexpr int kFriction = 2;   // the tangential force of Eq. 5
 constexpr int kBox = 4;        // a box (else a plane)
 }  // namespace wall_flag
-
-// Barrier force dPhi_b/dr and energy Phi_b (potential.barrier_force/barrier_energy);
-// zero for s >= s_b, the usual case.
-template <typename T>
-inline void barrier(T r, T r_ref, T rbar, T alpha, T ae, T& force, T& energy) {
-  const T delta = alpha * rbar;
-  const T s = r - r_ref + T(2) * delta;
-  const T s_b = delta;
-  if (!(s < s_b)) {
-    force = T(0), energy = T(0);
-    return;
-  }
-  const T k_b = T(0.5) * s_b * ae / (T(2) * rbar);
-  const T s_m = T(kBarrierLinear) * s_b;
-  const T s_c = s > s_m ? s : s_m;
-  force = -k_b * (s_b * s_b - s_c * s_c) / (s_c * s_c);
-  const T phi_c = k_b * (s_b - s_c) * (s_b - s_c) / s_c;
-  energy = s < s_m ? phi_c - k_b * (s_b * s_b - s_m * s_m) / (s_m * s_m) * (s - s_m) : phi_c;
-}
-
-// The contact law of a touching pair (contacts.contact_pairs / boundaries.wall_forces
-// after the geometry): compression of the bar of Eq. 3 with r_e = 2 rbar plus the
-// barrier, the dashpot of Eq. 10 and Eq. 5 on the stiffness k (A E' / 2 rbar for a
-// pair, A E' / R for a boundary). c_sm and eta_sm are 2 lambda_d sqrt(m) and
-// 2 zeta_t sqrt(m). Writes the force f and its dissipative part g; returns the energy.
-template <typename T>
-inline T contact_law(T r, T rbar, T alpha, T ae, T k, T c_sm, T eta_sm, T mu, const T* nrm,
-                     const T* dv, bool damping, bool friction, T* f, T* g) {
-  const T r_e = T(2) * rbar;
-  const T uu = (r - r_e) / r_e;
-  T fb, ebar;
-  barrier(r, r_e, rbar, alpha, ae, fb, ebar);
-  const T p_el = -(ae * (uu + T(0.5) * uu * uu) + fb);
-  const T sk = std::sqrt(k);
-  const T vn = dv[0] * nrm[0] + dv[1] * nrm[1] + dv[2] * nrm[2];
-  T pn = p_el;
-  if (damping) pn = pn - c_sm * sk * vn;
-  pn = pn > T(0) ? pn : T(0);
-  for (int k = 0; k < 3; ++k) f[k] = pn * nrm[k];
-  if (friction) {
-    const T ut[3] = {dv[0] - vn * nrm[0], dv[1] - vn * nrm[1], dv[2] - vn * nrm[2]};
-    const T ut2 = ut[0] * ut[0] + ut[1] * ut[1] + ut[2] * ut[2];
-    if (ut2 > T(0)) {
-      const T eta = eta_sm * sk;
-      const T coulomb = mu * pn / std::sqrt(ut2);
-      const T gain = eta < coulomb ? eta : coulomb;
-      for (int k = 0; k < 3; ++k) f[k] -= gain * ut[k];
-    }
-  }
-  for (int k = 0; k < 3; ++k) g[k] = f[k] - p_el * nrm[k];
-  return ae * r_e * (T(0.5) * uu * uu + uu * uu * uu * T(1.0 / 6.0)) + ebar;
-}
 
 // Adds a pair's force f (and its dissipative part g) to particle j at once and to
 // particle i through a running sum flushed when i changes: the lists are sorted by i,
@@ -487,8 +436,7 @@ ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ff
 #pragma omp simd reduction(max : touch)
           for (int64_t q = 0; q < m; ++q) {
             const int64_t k = 3 * (i + q);
-            hb[q] = ((x0[k] - w[0]) + (u[k] - w[3])) * w[6] + ((x0[k + 1] - w[1]) + (u[k + 1] - w[4])) * w[7] +
-                    ((x0[k + 2] - w[2]) + (u[k + 2] - w[5])) * w[8];
+            hb[q] = plane_gap(x0 + k, u + k, w);
             touch = hb[q] < R[i + q] ? T(1) : touch;
           }
           if (touch == T(0)) {   // none touches: the next block
@@ -501,25 +449,7 @@ ffi::Error Walls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb, ff
         nrm[0] = w[6], nrm[1] = w[7], nrm[2] = w[8];
       } else {   // boundaries.box_distance
         for (int k = 0; k < 3; ++k) rel[k] = (x0[3 * i + k] - w[k]) + (u[3 * i + k] - w[3 + k]);
-        T q[3], out[3], sg[3];
-        bool is_out = false;
-        int kmax = 0;
-        for (int k = 0; k < 3; ++k) {
-          q[k] = std::fabs(rel[k]) - w[6 + k];
-          out[k] = q[k] > T(0) ? q[k] : T(0);
-          sg[k] = rel[k] > T(0) ? T(1) : (rel[k] < T(0) ? T(-1) : T(0));
-          is_out = is_out || q[k] > T(0);
-          if (q[k] > q[kmax]) kmax = k;
-        }
-        if (is_out) {
-          const T o2 = out[0] * out[0] + out[1] * out[1] + out[2] * out[2];
-          h = o2 > T(0) ? std::sqrt(o2) : T(0);
-          const T inv = o2 > T(0) ? T(1) / h : T(1);
-          for (int k = 0; k < 3; ++k) nrm[k] = sg[k] * out[k] * inv;
-        } else {
-          h = q[kmax];
-          for (int k = 0; k < 3; ++k) nrm[k] = k == kmax ? sg[k] : T(0);
-        }
+        h = box_gap(rel, w + 6, nrm);
         if (!(h < R[i])) continue;
       }
       const int m = mat[i];
