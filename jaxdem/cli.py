@@ -240,8 +240,8 @@ def main(argv=None) -> int:
     bn = sub.add_parser("bench", help="the performance suite (docs/performance.md)")
     bn.add_argument("--n", help="comma-separated particle counts (default 1e3,1e4,1e5; quick: 1e3,1e4)")
     bn.add_argument("--precision", choices=("float32", "float64", "both"), default="both")
-    bn.add_argument("--suite", help="comma-separated: granular,bonded,cutting,beam (default: all; quick: "
-                    "granular,bonded)")
+    bn.add_argument("--suite", help="comma-separated: granular,bonded,cutting,beam,granular-extras "
+                    "(default: granular,bonded,cutting,beam; quick: granular,bonded)")
     bn.add_argument("--quick", action="store_true", help="fewer steps and cases (about a minute)")
     bn.add_argument("--repeats", type=int, default=5,
                     help="timed runs of the same block per case (the best is kept)")

@@ -4,6 +4,9 @@ Suites (N = the number of particles):
 
 - ``granular``: N monodisperse frictional spheres (d = 20 mm) settling under gravity in
   a box (floor and four side walls), started on a loose jittered lattice.
+- ``granular-extras``: the same spheres and box with the optional granular terms
+  (``tangential = "history"``, ``rotations = true``, rolling friction 0.1), started as
+  a bed: a cubic stack in contact (spacing 2.02 R) that compresses under gravity.
 - ``bonded``: a cubic block (d = 20 mm, r_infl = 2d: 32 bonds per particle) on a
   floor, struck by a steel cube of 4 x 4 x 4 particles at 5 m/s.
 - ``cutting`` / ``beam``: the paper's two scenes (``granular-cutting``,
@@ -41,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-SUITES = ("granular", "bonded", "cutting", "beam")
+SUITES = ("granular", "bonded", "cutting", "beam", "granular-extras")
 RADIUS = 0.01
 
 # ---------------------------------------------------------------- scenes
@@ -54,11 +57,12 @@ def granular_params():
                 wall_friction=0.5, gravity=9.81, spacing=2.2, jitter=0.05, speed=0.1)
 
 
-def granular_layout(n: int, seed: int = 0):
+def granular_layout(n: int, seed: int = 0, spacing: float | None = None):
     """Centres (n, 3), velocities and the box (lo, hi) of the settling column: a
-    square column nx x nx x nz on a jittered lattice of spacing 2.2 R."""
+    square column nx x nx x nz on a jittered lattice of spacing 2.2 R (or ``spacing``
+    R)."""
     g = granular_params()
-    R, s = g["radius"], g["spacing"] * g["radius"]
+    R, s = g["radius"], (spacing or g["spacing"]) * g["radius"]
     nx = max(2, int(round((n / 2.0) ** (1 / 3))))        # column twice as tall as wide
     nz = int(math.ceil(n / (nx * nx)))
     grid = np.stack(np.meshgrid(np.arange(nx), np.arange(nx), np.arange(nz), indexing="ij"), -1)
@@ -72,14 +76,20 @@ def granular_layout(n: int, seed: int = 0):
     return pos, vel, lo, hi
 
 
-def granular_scene(n: int, precision: str = "float32", *, friction=True, gravity=True):
+def granular_scene(n: int, precision: str = "float32", *, friction=True, gravity=True, extras=False):
+    """The granular benchmark's scene and initial velocities; ``extras``: the
+    ``granular-extras`` case (history, rotations, rolling friction 0.1, a bed at rest in
+    contact)."""
     import jaxdem as jd
     g = granular_params()
-    pos, vel, lo, hi = granular_layout(n)
+    pos, vel, lo, hi = granular_layout(n, spacing=2.02 if extras else None)
+    if extras:
+        vel = np.zeros_like(vel)
     mu = g["friction"] if friction else 0.0
     mat = jd.Material("grain", density=g["density"], young=g["young"],
                       contact_area_factor=g["contact_area_factor"], damping_ratio=g["damping_ratio"],
-                      friction=mu, friction_viscosity_ratio=g["viscosity_ratio"])
+                      friction=mu, friction_viscosity_ratio=g["viscosity_ratio"],
+                      rolling_friction=0.1 if extras else 0.0)
     body = jd.Body("grains", "grain", lattice="explicit", positions=pos, radius=g["radius"],
                    velocity=(0.0, 0.0, 0.0))
     walls = []
@@ -90,8 +100,8 @@ def granular_scene(n: int, precision: str = "float32", *, friction=True, gravity
     # the stability rule alone (contact_steps = 0): the benchmark times a step, and its
     # timed block keeps the state (contacts formed) of the recorded runs and of the peers
     run = jd.Run(t_end=1.0, gravity=(0.0, 0.0, -g["gravity"] if gravity else 0.0), precision=precision,
-                 contact_steps=0)
-    scene = jd.Scene([mat], [body], walls, run=run, name=f"bench-granular-{n}")
+                 contact_steps=0, **(dict(tangential="history", rotations=True) if extras else {}))
+    scene = jd.Scene([mat], [body], walls, run=run, name=f"bench-granular{'-extras' if extras else ''}-{n}")
     return scene, vel
 
 
@@ -169,6 +179,8 @@ def beam_variant(variant: str, precision: str = "float32"):
 def make_scene(suite: str, n: int, precision: str):
     if suite == "granular":
         return granular_scene(n, precision)
+    if suite == "granular-extras":
+        return granular_scene(n, precision, extras=True)
     if suite == "bonded":
         return bonded_scene(n, precision)
     if suite == "cutting":
