@@ -26,11 +26,12 @@ from jaxdem import terms as T
 pytestmark = pytest.mark.skipif(not NV.available(), reason="no C++ compiler: pure-JAX path only")
 
 R = 0.01
-# float32, of each result's largest value (eps 6e-8): a light wall touch carries
-# ~1e-4 of its force in the rounding of its gap (tests/test_native.py, WALL_TOL32);
-# a spring whose trial force lies within rounding of its Coulomb cap may slide in one
-# path and stick in the other, which moves s by g v / k (the dashpot's share)
-TOL32 = 3e-4
+# float32, of each result's largest value (eps 6e-8): the barrier's gap carries ~1e2
+# ulps near its clamp (tests/test_native.py, CONTACT_TOL32); observed here 1.2e-7. A
+# spring whose trial force lay within rounding of its Coulomb cap could slide in one
+# path and stick in the other (s moves by g v / k, the dashpot's share); none does in
+# this fixed state
+TOL32 = 1e-5
 BOX_Y = 3e-4   # the box's face (y) beside the bed
 SPRINGS = ("contact_tangential", "contact_rolling", "wall_tangential", "wall_rolling")
 

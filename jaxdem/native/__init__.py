@@ -2,10 +2,12 @@
 
 XLA on the CPU runs a pair force as three passes over the pair list (gather the two
 particles, evaluate the law, scatter-add to both), each with its (P, 3) temporaries;
-that is most of the gap to LAMMPS (docs/performance.md). ``kernels.cc`` does the
-same work in one loop per list. It is compiled with the system C++ compiler on first
-use (a few seconds; cached under ``$JAXDEM_CACHE_DIR`` or ``~/.cache/jaxdem``) and
-called from inside the compiled step through ``jax.ffi.ffi_call``.
+that is most of the gap to LAMMPS (docs/performance.md). ``kernels.cc`` (the default
+laws) and ``extras.cc`` (the optional granular terms of :mod:`jaxdem.granular`) do
+the same work in one loop per list, with the laws they share in ``law.h``. They are
+compiled into one library with the system C++ compiler on first use (a few seconds;
+cached under ``$JAXDEM_CACHE_DIR`` or ``~/.cache/jaxdem``) and called from inside the
+compiled step through ``jax.ffi.ffi_call``.
 
 Each kernel is the body of a kernel term of :mod:`jaxdem.terms`, whose derivatives
 are those of the pure-JAX term beside it (:func:`jaxdem.terms.with_derivatives_of`):

@@ -41,6 +41,8 @@ constexpr int kRolling = 32;    // the rolling spring (rolling resistance)
 constexpr int kBox = 64;        // the boundary is a box (else a plane)
 }  // namespace granular_flag
 
+constexpr int kBlock = 256;   // the particles of a block of plane gaps (walls kernel)
+
 template <typename T>
 inline T dot(const T* a, const T* b) {
   return a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
@@ -229,7 +231,9 @@ ffi::Error GranularContacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer
 // rolling, box); st, sr: the springs of each particle at each boundary (B, N, 3) or
 // empty; dt (1). Returns the force and its dissipative part, the torques, each
 // boundary's reaction, (elastic energy, sum f . V_b, sum f_d . V_b, the springs'
-// energy) and the springs after the step.
+// energy) and the springs after the step. A plane's gaps are computed for blocks of
+// kBlock particles in one vectorised pass, and a block none of which touches it is
+// skipped (as kernels.cc's walls kernel).
 template <ffi::DataType DT>
 ffi::Error GranularWalls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
                          ffi::Buffer<DT> wb, ffi::Buffer<DT> radb, ffi::Buffer<DT> massb,
@@ -263,6 +267,7 @@ ffi::Error GranularWalls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT
   if (stnb->element_count()) std::memset(stn, 0, sizeof(T) * stnb->element_count());
   if (srnb->element_count()) std::memset(srn, 0, sizeof(T) * srnb->element_count());
   double energy = 0.0, p_bound = 0.0, p_diss = 0.0, spring = 0.0;
+  alignas(64) T hb[kBlock];   // a plane: the gaps of a block of particles
   for (int64_t b = 0; b < nw; ++b) {
     T wl[16];   // a local copy: the stores to F cannot alias it
     std::memcpy(wl, wp + 16 * b, sizeof(wl));
@@ -279,7 +284,20 @@ ffi::Error GranularWalls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT
     for (int64_t i = 0; i < n; ++i) {
       T nrm[3], h;
       if (!box) {
-        h = plane_gap(x0 + 3 * i, u + 3 * i, wl);
+        if (i % kBlock == 0) {   // the gaps of the next block, vectorised
+          const int64_t m = n - i < kBlock ? n - i : kBlock;
+          T touch = T(0);   // 1 where a particle of the block touches
+#pragma omp simd reduction(max : touch)
+          for (int64_t q = 0; q < m; ++q) {
+            hb[q] = plane_gap(x0 + 3 * (i + q), u + 3 * (i + q), wl);
+            touch = hb[q] < R[i + q] ? T(1) : touch;
+          }
+          if (touch == T(0)) {   // none touches: the next block
+            i += m - 1;
+            continue;
+          }
+        }
+        h = hb[i % kBlock];
         if (!(h < R[i])) continue;
         nrm[0] = wl[6], nrm[1] = wl[7], nrm[2] = wl[8];
       } else {
