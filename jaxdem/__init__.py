@@ -13,14 +13,14 @@ __version__ = "0.1.0"
 #: each public name and the module it lives in
 _EXPORTS = {
     "SceneError": "errors",
-    **dict.fromkeys(("Body", "Box", "Load", "Material", "Plane", "Run", "Scene"), "scene"),
+    **dict.fromkeys(("Body", "Box", "Group", "Load", "Material", "Plane", "Run", "Scene"), "scene"),
     **dict.fromkeys(("load_scene", "scene_from_dict", "scene_to_toml"), "config"),
     **dict.fromkeys(("Model", "Params", "State"), "model"),
     "build": "build",
     **dict.fromkeys(("HealthError", "OutputError", "Result", "SimulationError", "resume", "simulate"),
                    "runner"),
     "HealthWarning": "health",
-    **dict.fromkeys(("SweepResult", "load_sweep", "sweep"), "sweep"),
+    **dict.fromkeys(("SweepResult", "load_sweep", "resume_sweep", "sweep"), "sweep"),
 }
 __all__ = list(_EXPORTS)
 

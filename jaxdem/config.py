@@ -8,6 +8,7 @@ Layout of a scene file (all SI)::
     [[bodies]]                 # jaxdem.scene.Body fields
     [[boundaries]]             # type = "plane" | "box", then Plane / Box fields
     [[loads]]                  # jaxdem.scene.Load fields
+    [[groups]]                 # jaxdem.scene.Group fields (constraints, loads on particles)
 
 ``run.dt = "auto"`` (or no dt) asks for dt_safety x the estimated stability limit.
 """
@@ -22,9 +23,9 @@ import numpy as np
 import tomli_w
 
 from .errors import SceneError
-from .scene import Body, Box, Load, Material, Plane, Run, Scene
+from .scene import Body, Box, Group, Load, Material, Plane, Run, Scene
 
-_TOP = ("name", "run", "materials", "bodies", "boundaries", "loads")
+_TOP = ("name", "run", "materials", "bodies", "boundaries", "loads", "groups")
 _BOUNDARY = {"plane": Plane, "box": Box}
 
 
@@ -84,11 +85,12 @@ def scene_from_dict(d: dict) -> Scene:
             raise SceneError(f"{path}.type", kind, "'plane' or 'box'")
         boundaries.append(_BOUNDARY[kind](**_make(_BOUNDARY[kind], t, path)))
     loads = [Load(**_make(Load, t, f"loads[{k}]")) for k, t in enumerate(_list(d, "loads"))]
+    groups = [Group(**_make(Group, t, f"groups[{k}]")) for k, t in enumerate(_list(d, "groups"))]
     name = d.get("name", "scene")
     if not isinstance(name, str):
         raise SceneError("name", name, "a string")
     scene = Scene(materials=materials, bodies=bodies, boundaries=boundaries, loads=loads,
-                  run=run, name=name)
+                  run=run, name=name, groups=groups)
     scene.validate()
     return scene
 
@@ -134,10 +136,12 @@ def load_scene(source: str | Path, overrides: list[str] | tuple = ()) -> Scene:
 
 def apply_override(d: dict, item: str) -> str:
     """Apply one ``--set key=value`` to a scene dict in place; returns the key in full
-    (``run.<f>``, ``materials.<m>.<f>``, ``bodies.<b>.<f>`` or ``boundaries.<b>.<f>``).
+    (``run.<f>``, ``materials.<m>.<f>``, ``bodies.<b>.<f>``, ``boundaries.<b>.<f>`` or
+    ``groups.<g>.<f>``).
 
     Keys: ``run.t_end``, ``materials.<m>.<field>``, ``bodies.<name>.<field>``,
-    ``boundaries.<name>.<field>``, or ``<body or boundary name>.<field>``. The value
+    ``boundaries.<name>.<field>``, ``groups.<name>.<field>``, or ``<body, boundary or
+    group name>.<field>``. The value
     is read as TOML (``4``, ``[0, 0, -9.81]``, ``"fcc"``, ``true``). A number given for
     a vector field (e.g. ``hammer.velocity=4``) is a magnitude >= 0 along the vector's
     current direction; a negative number is refused (it would reverse the direction:
@@ -165,16 +169,16 @@ def apply_override(d: dict, item: str) -> str:
         parts = parts[1:]
         full = key
     else:
-        if head in ("bodies", "boundaries") and len(parts) == 3:
+        if head in ("bodies", "boundaries", "groups") and len(parts) == 3:
             groups, parts = [head], parts[1:]
         elif len(parts) == 2:
-            groups = ["bodies", "boundaries"]
+            groups = ["bodies", "boundaries", "groups"]
         else:
             raise SceneError("--set", key, "run.<field>, materials.<m>.<field>, or <name>.<field>")
         hits = [(g, t) for g in groups for t in d.get(g, []) if isinstance(t, dict) and t.get("name") == parts[0]]
         if not hits:
             names = [t.get("name") for g in groups for t in d.get(g, []) if isinstance(t, dict)]
-            raise SceneError("--set", key, "a body or boundary name: " + ", ".join(map(str, names)))
+            raise SceneError("--set", key, "a body, boundary or group name: " + ", ".join(map(str, names)))
         group, table = hits[0]
         full = f"{group}.{parts[0]}.{parts[-1]}"
     field = parts[-1]
@@ -216,6 +220,9 @@ def scene_to_dict(scene: Scene) -> dict:
         d["boundaries"] = [{"type": b.kind, **clean(b)} for b in scene.boundaries]
     if scene.loads:
         d["loads"] = [clean(ld) for ld in scene.loads]
+    if scene.groups:   # a free component given as None in Python is nan in TOML
+        d["groups"] = [{k: (np.asarray(v, dtype=np.float64).tolist() if k in ("velocity", "motion") else v)
+                        for k, v in clean(g).items()} for g in scene.groups]
     return d
 
 

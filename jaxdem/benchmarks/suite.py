@@ -26,9 +26,11 @@ bonds x steps / s), contact pairs, compile time, peak resident memory (ru_maxrss
 the case's process), neighbour-list rebuilds in the timed block. The growth of the
 cost with N is fitted as time/step ~ N^k.
 
-``--peer lammps`` runs the same granular and bonded systems in LAMMPS (the PyPI wheel,
-``pip install "jaxdem[peer]"``) in the same command on the same cores
-(:mod:`jaxdem.benchmarks.peer`) and prints the ratio jaxdem / LAMMPS.
+``--peer lammps`` runs the peer cases (a settled granular bed, with Eq. 5 and with the
+tangential history and rotations, and a bonded block squeezed at a constant rate) in
+jaxdem, float64 and float32, and in LAMMPS (the PyPI wheel, ``pip install
+"jaxdem[peer]"``) in the same command on the same core (:mod:`jaxdem.benchmarks.peer`)
+and prints the ratios jaxdem / LAMMPS with what each code's timed block contained.
 """
 from __future__ import annotations
 
@@ -76,13 +78,19 @@ def granular_layout(n: int, seed: int = 0, spacing: float | None = None):
     return pos, vel, lo, hi
 
 
-def granular_scene(n: int, precision: str = "float32", *, friction=True, gravity=True, extras=False):
-    """The granular benchmark's scene and initial velocities; ``extras``: the
-    ``granular-extras`` case (history, rotations, rolling friction 0.1, a bed at rest in
-    contact)."""
+def granular_scene(n: int, precision: str = "float32", *, friction=True, gravity=True, layout=None,
+                   tangential="eq5", rotations=False, global_damping=0.0, extras=False):
+    """The granular benchmark's spheres, material and box of five planes. ``layout``:
+    (positions, velocities, lo, hi) in place of :func:`granular_layout`'s (the settled
+    bed of the LAMMPS peer run, :mod:`jaxdem.benchmarks.peer`); ``tangential``,
+    ``rotations``, ``global_damping``: the :class:`jaxdem.Run` settings. ``extras``: the
+    ``granular-extras`` case (history, rotations, rolling friction 0.1, started as a bed
+    at rest in contact: spacing 2.02 R, no initial velocities)."""
     import jaxdem as jd
     g = granular_params()
-    pos, vel, lo, hi = granular_layout(n, spacing=2.02 if extras else None)
+    if extras:
+        layout, tangential, rotations = granular_layout(n, spacing=2.02), "history", True
+    pos, vel, lo, hi = granular_layout(n) if layout is None else layout
     if extras:
         vel = np.zeros_like(vel)
     mu = g["friction"] if friction else 0.0
@@ -100,8 +108,8 @@ def granular_scene(n: int, precision: str = "float32", *, friction=True, gravity
     # the stability rule alone (contact_steps = 0): the benchmark times a step, and its
     # timed block keeps the state (contacts formed) of the recorded runs and of the peers
     run = jd.Run(t_end=1.0, gravity=(0.0, 0.0, -g["gravity"] if gravity else 0.0), precision=precision,
-                 contact_steps=0, **(dict(tangential="history", rotations=True) if extras else {}))
-    scene = jd.Scene([mat], [body], walls, run=run, name=f"bench-granular{'-extras' if extras else ''}-{n}")
+                 contact_steps=0, tangential=tangential, rotations=rotations, global_damping=global_damping)
+    scene = jd.Scene([mat], [body], walls, run=run, name=f"bench-granular{'-extras' if extras else ''}-{len(pos)}")
     return scene, vel
 
 
@@ -370,12 +378,12 @@ def markdown(res: dict) -> str:
             lines.append(f"| {r['suite'].split(':', 1)[1]} | {r['time_per_step_s'] * 1e3:.3f} | "
                          f"{r['cpu_s_per_step'] * 1e3:.3f} | {r['compile_s']:.1f} |")
     if res.get("peer"):
-        lines += ["", "Peer run (same machine, same command, the same steps; LAMMPS on one MPI rank, the "
-                  "jaxdem process held to one CPU):", "",
-                  "| benchmark | N | jaxdem particle-steps/s | LAMMPS particle-steps/s | jaxdem / LAMMPS |",
-                  "|---|---:|---:|---:|---:|"]
-        for p in res["peer"]:
-            lines.append(f"| {p['suite']} | {p['n']} | {p['jaxdem']:.3g} | {p['lammps']:.3g} | {p['ratio']:.2f} |")
+        from .peer import markdown_rows
+        p0, run = res["peer"][0], res.get("peer_run", {})
+        when = f" {run['date']}, load {run['load_before'][0]:.1f} → {run['load_after'][0]:.1f};" if run else ""
+        lines += ["", f"Peer run (jaxdem/benchmarks/peer.py: the same systems, steps and core in both codes;{when} "
+                  f"{p0['placement']}; particle-steps/s, best of the repeats; counts per particle at the start "
+                  "→ end of the timed block; ratio = jaxdem / LAMMPS):", ""] + markdown_rows(res["peer"])
     return "\n".join(lines) + "\n"
 
 
@@ -394,14 +402,14 @@ def write_markdown(res: dict, path: Path) -> None:
     path.write_text(text)
 
 
-def bench(suites=("granular", "bonded", "cutting", "beam"), ns=(1000, 10000, 100000),
+def bench(suites=("granular", "bonded", "cutting", "beam", "runs"), ns=(1000, 10000, 100000),
           precisions=("float32", "float64"), quick=False, repeats=5, peer=None,
           out="bench.json", markdown_path=None, terms=True, log=print, kernels="auto") -> dict:
     """Run the suite; returns the results (also written as JSON to ``out``). ``kernels``:
     "auto" (the fused CPU kernels where they apply), "jax" (pure JAX) or "both"."""
     from datetime import datetime, timezone
     rows = []
-    for suite in suites:
+    for suite in [s for s in suites if s != "runs"]:
         for prec in precisions:
             for n in ns:
                 steps = steps_for(n, quick)
@@ -420,9 +428,15 @@ def bench(suites=("granular", "bonded", "cutting", "beam"), ns=(1000, 10000, 100
     res["scaling"] = scaling([r for r in res["cases"] if r.get("kernels") != "jax" or kernels == "jax"])
     for k, v in res["scaling"].items():
         log(f"scaling {k}: time/step ~ N^{v['exponent']:.2f}")
+    if "runs" in suites:   # the built-in scenes end to end, cold and warm
+        from .end_to_end import end_to_end
+        res["end_to_end"] = end_to_end(log=log)
     if peer == "lammps":
         from .peer import peer_compare
-        res["peer"] = peer_compare([n for n in ns if n <= 100000], quick=quick, log=log)
+        load0 = os.getloadavg()
+        res["peer"] = peer_compare(ns, quick=quick, repeats=repeats, log=log)
+        res["peer_run"] = dict(date=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                               load_before=load0, load_after=os.getloadavg(), ns=list(ns), repeats=repeats)
     if out:
         Path(out).write_text(json.dumps(res, indent=1))
         log(f"wrote {out}")
