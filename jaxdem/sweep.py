@@ -69,9 +69,10 @@ from .io import (ENERGY_KEYS, FORMAT_VERSION, FRAME_KEYS, H5_ERRORS, ResultWrite
                  read_checkpoint)
 from .build import Features, build, model_of
 from .coefficients import MATERIAL_PARAMS
-from .model import Model, State
+from .model import Model
 from .neighbors import ContactList
-from .runner import RunRecord, _check_out, _nonfinite, _plan, _state_arrays, drive, frame_count, held
+from .runner import (RunRecord, _check_out, _nonfinite, _plan, _restore_state, _state_arrays, drive, frame_count,
+                     held)
 from .runner import _attrs as _run_attrs
 from .scene import Scene
 from .timing import PhaseClock
@@ -558,20 +559,10 @@ class Members:
         return _state_arrays(_to_host(state))
 
     def restore(self, arrays, meta):
+        """The checkpointed states of the members (stacked), without the topology."""
         self._programs()
-        m = self.model
-        kw = {f.name: (arrays[f.name] if f.name in arrays else None)
-              for f in dataclasses.fields(State) if f.name not in ("nbrs", "topology")}
-        nbrs = None
-        if m.features.contacts:
-            from .jaxmd import partition
-            base = m.contact_list.allocate(jnp.asarray(m.a["position"], m.dtype))
-            cap = int(meta["nbrs_cell_list_capacity"])
-            nbrs = dataclasses.replace(
-                base, idx=arrays["nbrs_idx"], reference_position=arrays["nbrs_reference_position"],
-                error=partition.PartitionError(arrays["nbrs_error"]),
-                cell_list_capacity=None if cap < 0 else cap, max_occupancy=int(meta["nbrs_max_occupancy"]))
-        return _to_device(State(nbrs=nbrs, topology=None, **kw), self.sharding)
+        state = dataclasses.replace(_restore_state(self.model, arrays, meta), topology=None)
+        return _to_device(state, self.sharding)
 
     def writer(self):
         m = self.model

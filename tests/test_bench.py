@@ -131,20 +131,24 @@ def test_gran_hooke_coefficients_give_jaxdems_contact_and_wall_forces(tmp_path):
 def test_bpm_spring_types_carry_each_bonds_stiffness_and_dashpot():
     """bpm/spring's k of a bond's type is dF/dr of jaxdem's bond force at rest (autodiff
     of Eq. 3-4's force), and its gamma the dashpot 2 lambda_d sqrt(m_eff k) of Eq. 10, to
-    rounding; a cubic lattice with r_infl = 2d has bonds of four lengths, four types."""
+    rounding; a cubic lattice with r_infl = 2d has bonds of four lengths, each at 1, 1.5
+    or 2 times its area where an end lies on the surface (run.surface_correction): one
+    type per distinct stiffness."""
     import jax
     import jaxdem as jd
     from jaxdem import potential
     scene, _ = peer.squeeze_scene(150, "float64")
     m = jd.build(scene)
     kind, k, g, spread = peer.bond_types(m)
-    assert len(k) == 4 and spread < 1e-12 and len(kind) == m.n_bonds
+    assert spread < 1e-12 and len(kind) == m.n_bonds
     with jax.enable_x64(True):
         b = m.derived(m.params()).bond
         mass = float(np.asarray(m.derived(m.params()).mass)[0])
         dfdr = jax.vmap(jax.grad(lambda r, re, rb, a, ae: potential.bond_force(r, re, rb, a, ae)))(
             b.r_e, b.r_e, b.rbar, b.alpha, b.ae)
     np.testing.assert_allclose(k[kind], np.asarray(dfdr), rtol=1e-12)
+    distinct = np.unique(np.round(np.asarray(dfdr) / float(np.max(dfdr)), 9))
+    assert 4 <= len(k) == len(distinct)
     lam = scene.materials[0].damping_ratio
     np.testing.assert_allclose(g[kind], 2 * lam * np.sqrt(mass / 2 * k[kind]), rtol=1e-12)
 
@@ -167,7 +171,8 @@ def test_lammps_inputs_carry_jaxdems_particles_and_bonds(tmp_path):
     sq = peer.squeeze_input(150, 10, tmp_path).read_text()
     m = jd.build(peer.squeeze_scene(150)[0])
     data = (tmp_path / "squeeze.data").read_text()
-    assert f"{m.n} atoms" in data and f"{m.n_bonds} bonds" in data and "4 bond types" in data
+    assert f"{m.n} atoms" in data and f"{m.n_bonds} bonds" in data
+    assert f"{len(peer.bond_types(m)[1])} bond types" in data
     assert "bond_style bpm/spring break no smooth no" in sq and "special_bonds lj 0.0 1.0 1.0" in sq
     bonds = np.array(data.split("Bonds")[1].split(), int).reshape(-1, 4)
     np.testing.assert_array_equal(bonds[:, 2:] - 1, np.asarray(m.a["pairs"]))

@@ -307,15 +307,9 @@ ffi::Error GranularWalls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT
         if (!(h < R[i])) continue;
       }
       const int m = mat[i];
-      const T ep = mp[m], ac = mp[nm + m], alpha = mp[2 * nm + m];
-      const T lam = wl[13] < T(0) ? mp[3 * nm + m] : wl[13];
-      const T zt = wl[14] < T(0) ? mp[4 * nm + m] : wl[14];
-      const T e = T(2) * ep * wl[12] / (ep + wl[12]);   // potential.series_modulus
       const T Ri = R[i];
-      const T a0 = T(M_PI) * (T(4) * Ri) * (T(4) * Ri) / T(8);
-      const T ae = ac * a0 * e;
+      const auto [alpha, ae, lam, zt, sm] = wall_coefficients(mp, nm, m, wl, Ri, M[i]);
       const T kn = ae / Ri;
-      const T sm = std::sqrt(M[i]);
       T dv[3], f[3], g[3];
       for (int k = 0; k < 3; ++k) dv[k] = v[3 * i + k] - wl[9 + k];
       if (rot) {   // the slip of the contact point (granular.wall_slip_velocity)

@@ -545,15 +545,8 @@ ffi::Error Walls(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, 
           h = box_gap(rel, w + 6, nrm);
           if (!(h < R[i])) continue;
         }
-        const int m = mat[i];
-        const T ep = mp[m], ac = mp[nm + m], alpha = mp[2 * nm + m];
-        const T lam = w[13] < T(0) ? mp[3 * nm + m] : w[13];
-        const T zt = w[14] < T(0) ? mp[4 * nm + m] : w[14];
-        const T e = T(2) * ep * w[12] / (ep + w[12]);   // potential.series_modulus
         const T Ri = R[i];
-        const T a0 = T(M_PI) * (T(4) * Ri) * (T(4) * Ri) / T(8);
-        const T ae = ac * a0 * e;
-        const T sm = std::sqrt(M[i]);
+        const auto [alpha, ae, lam, zt, sm] = wall_coefficients(mp, nm, mat[i], w, Ri, M[i]);
         T dv[3], f[3], g[3];
         for (int k = 0; k < 3; ++k) dv[k] = v[3 * i + k] - w[9 + k];
         // the mirror image: Phi_c(2h) / 2 of a pair of radius R

@@ -97,4 +97,23 @@ inline T plane_gap(const T* x0, const T* u, const T* w) {
          ((x0[2] - w[2]) + (u[2] - w[5])) * w[8];
 }
 
+// The coefficients of a particle of material m at a boundary (boundaries.wall_forces):
+// the penetration fraction alpha, A E' with the series modulus of the particle's E'
+// and the boundary's (w[12]) on the reference area pi (4R)^2 / 8, the normal and
+// tangential damping ratios (the boundary's w[13], w[14], or the material's where
+// negative) and sqrt(m). mp: the material table, nm materials per column.
+template <typename T>
+struct WallCoefficients {
+  T alpha, ae, lam, zt, sm;
+};
+
+template <typename T, typename I>
+inline WallCoefficients<T> wall_coefficients(const T* mp, I nm, int m, const T* w, T Ri, T Mi) {
+  const T ep = mp[m], ac = mp[nm + m];
+  const T e = T(2) * ep * w[12] / (ep + w[12]);   // potential.series_modulus
+  const T a0 = T(M_PI) * (T(4) * Ri) * (T(4) * Ri) / T(8);
+  return {mp[2 * nm + m], ac * a0 * e, w[13] < T(0) ? mp[3 * nm + m] : w[13],
+          w[14] < T(0) ? mp[4 * nm + m] : w[14], std::sqrt(Mi)};
+}
+
 }  // namespace jaxdem_law
