@@ -47,7 +47,9 @@ def test_surrogate_force_energy_and_smoothness(x64):
 def pair(band, ft=5e4):
     mat = jd.Material("s", density=1000.0, young=1e7, tensile_strength=ft, r_infl=2.0, damage_band=band)
     body = jd.Body("pair", "s", lattice="cubic", lo=(0, 0, 0), hi=(0.04, 0.02, 0.02), radius=0.01)
-    return jd.build(jd.Scene([mat], [body], run=jd.Run(precision="float64", dt=2e-7)))
+    # plain bonds: the bounds below were measured on the lone bond's own area (the
+    # surface correction would double it: run.surface_correction)
+    return jd.build(jd.Scene([mat], [body], run=jd.Run(precision="float64", dt=2e-7, surface_correction=False)))
 
 
 V0 = np.array([[-1.0, 0, 0], [1.0, 0, 0]])   # 2 m/s apart: the bond breaks after ~250 steps

@@ -55,7 +55,9 @@ def struck_pair(factor=1.1, **run):
     pair = jd.Body("pair", "s", lattice="cubic", lo=(0, 0, 0), hi=(0.04, 0.02, 0.02), radius=r)
     striker = jd.Body("striker", "s", lattice="explicit", positions=[[-1.02 * r, r, r]], radius=r,
                       velocity=(0.1, 0, 0))
-    sc = jd.Scene([mat], [pair, striker], run=jd.Run(contact_coordination=1), name="struck")
+    # plain bonds (the growth above; the surface correction doubles the lone bond's stiffness)
+    sc = jd.Scene([mat], [pair, striker], run=jd.Run(contact_coordination=1, surface_correction=False),
+                  name="struck")
     limit = jd.build(sc).dt_info["limit"]
     kw = dict(dt=factor * limit, force_dt=True, t_end=300 * limit, frame_interval=3 * limit,
               chunk_steps=100)

@@ -25,7 +25,10 @@ def pair_scene(dt=None, force=False):
 def test_single_spring_limit_is_exact(x64):
     model = jd.build(pair_scene())
     m = 1000.0 * 0.02**3               # cubic cell mass
-    k = 1.0 * np.pi * 0.04**2 / 8 * 1e7 / 0.02
+    # A E' / r_e of the one bond, twice its area: each end lacks the bond opposite to it
+    # and counts this one twice (run.surface_correction, jaxdem.bonds.bond_completion);
+    # the leapfrog's growth below checks that the force has this stiffness too
+    k = 2.0 * np.pi * 0.04**2 / 8 * 1e7 / 0.02
     assert model.dt_info["limit"] == pytest.approx(2 / np.sqrt(2 * k / m), rel=1e-12)
     limit = model.dt_info["limit"]
     growth = {}
