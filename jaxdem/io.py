@@ -188,30 +188,37 @@ class ResultWriter(Writer):
     resume_command = "jaxdem run --resume"   # what continues the file, for messages
 
     def __init__(self, path, *, attrs: dict, particles: dict, bonds: dict, boundary_names, group_names=()):
+        self._name(path, boundary_names, group_names)
+
+        def make():
+            self._head(attrs)
+            self._body(particles, bonds)
+        self._create(make)
+
+    def _name(self, path, boundary_names, group_names) -> None:
+        """The file and where each column of the reactions goes (:func:`reaction_paths`)."""
         self.path = Path(path)
         self.boundary_names, self.group_names = list(boundary_names), list(group_names)
         self.reaction_paths = reaction_paths(boundary_names, group_names)
 
-        def make():
-            for k, v in attrs.items():
-                self.f.attrs[k] = v
-            self.f.attrs["format_version"] = FORMAT_VERSION
-            self.f.attrs["complete"] = False
-            self.f.attrs["writing"] = True
-            g = self.f.create_group("particles")
-            for k, v in particles.items():
+    def _head(self, attrs: dict) -> None:
+        """The root attributes of a new file: ``attrs``, the format, not complete, being written."""
+        for k, v in attrs.items():
+            self.f.attrs[k] = v
+        self.f.attrs["format_version"] = FORMAT_VERSION
+        self.f.attrs["complete"] = False
+        self.f.attrs["writing"] = True
+
+    def _body(self, particles: dict, bonds: dict) -> None:
+        """/particles, /bonds and the empty groups the frames and reactions grow in."""
+        for grp, data in (("particles", particles), ("bonds", bonds)):
+            g = self.f.create_group(grp)
+            for k, v in data.items():
                 g.create_dataset(k, data=v)
-            g = self.f.create_group("bonds")
-            for k, v in bonds.items():
-                g.create_dataset(k, data=v)
-            self.f.create_group("frames")
-            self.f.create_group("energy")
-            self.f.create_group("boundaries")
-            if self.group_names:
-                self.f.create_group("groups")
-            for path in self.reaction_paths:
-                self.f.create_group(path)
-        self._create(make)
+        for grp in ("frames", "energy", "boundaries") + (("groups",) if self.group_names else ()):
+            self.f.create_group(grp)
+        for path in self.reaction_paths:
+            self.f.create_group(path)
 
     def _append(self, group, name, data):
         data = np.asarray(data)
@@ -254,10 +261,8 @@ class ResultWriter(Writer):
         reaction samples (what its checkpoint had written). ``writing`` is set, and
         flushed, before anything else is changed."""
         self = cls.__new__(cls)
-        self.path = Path(path)
+        self._name(path, boundary_names, group_names)
         self.f = h5py.File(self.path, "r+")
-        self.boundary_names, self.group_names = list(boundary_names), list(group_names)
-        self.reaction_paths = reaction_paths(boundary_names, group_names)
         with self._writing():
             self.f.attrs.modify("writing", True)
             self.f.flush()

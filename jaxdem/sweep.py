@@ -65,7 +65,7 @@ from .cache import use_compilation_cache
 from .config import apply_override, scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
 from .interrupt import stop_on_interrupt
-from .io import (ENERGY_KEYS, FORMAT_VERSION, FRAME_KEYS, H5_ERRORS, ResultWriter, damaged, reaction_paths,
+from .io import (ENERGY_KEYS, FRAME_KEYS, H5_ERRORS, ResultWriter, damaged, reaction_paths,
                  read_checkpoint)
 from .build import Features, build, model_of
 from .coefficients import MATERIAL_PARAMS
@@ -330,18 +330,10 @@ class SweepWriter(ResultWriter):
 
     def __init__(self, path, *, attrs, names, values, scenes, particles, bonds, boundary_names,
                  group_names=()):
-        self.path = Path(path)
-        self.boundary_names, self.group_names = list(boundary_names), list(group_names)
-        self.reaction_paths = reaction_paths(boundary_names, group_names)
+        self._name(path, boundary_names, group_names)
 
         def make():
-            for k, v in attrs.items():
-                self.f.attrs[k] = v
-            self.f.attrs["format_version"] = FORMAT_VERSION
-            self.f.attrs["kind"] = "sweep"
-            self.f.attrs["n_scenarios"] = len(values)
-            self.f.attrs["complete"] = False
-            self.f.attrs["writing"] = True
+            self._head({**attrs, "kind": "sweep", "n_scenarios": len(values)})
             g = self.f.create_group("parameters")
             g.attrs["names"] = list(names)
             for j, name in enumerate(names):
@@ -349,14 +341,7 @@ class SweepWriter(ResultWriter):
             if all(np.ndim(x) == 0 for v in values for x in v):   # a plain table when all are scalars
                 g.create_dataset("table", data=np.array(values, np.float64).reshape(len(values), len(names)))
             g.create_dataset("scenes", data=np.array(scenes, dtype=h5py.string_dtype()))
-            for grp, data in (("particles", particles), ("bonds", bonds)):
-                h = self.f.create_group(grp)
-                for k, v in data.items():
-                    h.create_dataset(k, data=v)
-            for grp in ("frames", "energy", "boundaries") + (("groups",) if group_names else ()):
-                self.f.create_group(grp)
-            for path in self.reaction_paths:
-                self.f.create_group(path)
+            self._body(particles, bonds)
         self._create(make)
 
     def _append(self, group, name, data, axis):
@@ -397,10 +382,8 @@ class SweepWriter(ResultWriter):
         ``n_reactions`` reaction samples (time along axis 0, the rest along axis 1);
         ``writing`` is set, and flushed, before anything else is changed."""
         self = cls.__new__(cls)
-        self.path = Path(path)
+        self._name(path, boundary_names, group_names)
         self.f = h5py.File(self.path, "r+")
-        self.boundary_names, self.group_names = list(boundary_names), list(group_names)
-        self.reaction_paths = reaction_paths(boundary_names, group_names)
         groups = [("frames", n_frames), ("energy", n_frames)]
         groups += [(path, n_reactions) for path in self.reaction_paths]
         with self._writing():
