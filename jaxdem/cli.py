@@ -28,7 +28,7 @@ def _run(args) -> int:
     _threads_switch(args)
     from .config import load_scene
     from .io import total_energy
-    from .interrupt import Interrupted
+    from .interrupt import Interrupted, exit_at_once
     from .runner import OutputError, SimulationError, simulate, stored_scene
     from .timing import line
     from .build import dt_report
@@ -60,8 +60,9 @@ def _run(args) -> int:
     verb = "resuming" if args.resume else "scene"
     print(f"jaxdem: {verb} {scene.name!r} -> {out}", file=sys.stderr)
     try:
-        res = simulate(scene, out, precision=args.precision, progress=not args.quiet,
-                       resume=bool(args.resume), overwrite=args.overwrite, max_chunks=args.max_chunks)
+        with exit_at_once():
+            res = simulate(scene, out, precision=args.precision, progress=not args.quiet,
+                           resume=bool(args.resume), overwrite=args.overwrite, max_chunks=args.max_chunks)
     except OutputError as e:
         print(f"jaxdem: output error: {e}", file=sys.stderr)
         return 4
@@ -215,7 +216,7 @@ def _sweep(args) -> int:
     import numpy as np
 
     from .config import load_scene
-    from .interrupt import Interrupted
+    from .interrupt import Interrupted, exit_at_once
     from .runner import OutputError, SimulationError
     from .sweep import parse_param, stored_members, sweep
 
@@ -251,8 +252,9 @@ def _sweep(args) -> int:
     print(f"jaxdem: {verb} of scene {scene.name!r} over {', '.join(names)} -> {out}", file=sys.stderr)
     again = f"continue with `jaxdem sweep --resume {out}`"
     try:
-        res = sweep(scene, grid, out, precision=args.precision, progress=not args.quiet,
-                    overwrite=args.overwrite, resume=bool(args.resume), max_chunks=args.max_chunks)
+        with exit_at_once():
+            res = sweep(scene, grid, out, precision=args.precision, progress=not args.quiet,
+                        overwrite=args.overwrite, resume=bool(args.resume), max_chunks=args.max_chunks)
     except OutputError as e:
         print(f"jaxdem: output error: {e}", file=sys.stderr)
         return 4

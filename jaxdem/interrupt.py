@@ -6,9 +6,12 @@ collector callback: JAX and h5py run many) that exception is printed as "Excepti
 ignored" and dropped, and the run carried on to its end. Here the first SIGINT only
 records the request (nothing is raised, so nothing can be dropped); the runner looks
 at it after each chunk, once the chunk's frames and checkpoint are written, stops,
-closes the file and raises :class:`Interrupted`. A second SIGINT calls the handler
-that was there before (Python's: KeyboardInterrupt at once), for a chunk or a
-compilation that takes too long; the file then keeps its last checkpoint.
+closes the file and raises :class:`Interrupted`. A second SIGINT, for a chunk or a
+compilation that takes too long, stops at once: in the command line
+(:func:`exit_at_once`) the process prints what its file keeps and exits with status
+130 on the spot (a KeyboardInterrupt could land in a finalizer and be dropped too);
+called from Python, it goes to the handler that was there before (Python's:
+KeyboardInterrupt). The file then keeps its last checkpoint, as after ``kill -9``.
 """
 from __future__ import annotations
 
@@ -28,9 +31,26 @@ class Interrupted(KeyboardInterrupt):
 
 
 class StopRequest:
-    """Whether a stop was asked for (``requested``), set by the first SIGINT."""
+    """Whether a stop was asked for (``requested``), set by the first SIGINT, and what
+    the run's file keeps should it stop at once (``kept``, kept current by the runner)."""
 
     requested = False
+    kept = "no checkpoint was written yet: start the run again (--overwrite)"
+
+
+_EXIT_AT_ONCE = [False]
+
+
+@contextlib.contextmanager
+def exit_at_once():
+    """Within it, a second SIGINT ends the process at once (status 130), after one line
+    on stderr saying what the file keeps: the command line's choice, where nothing is
+    left to clean up that a later ``--resume`` needs."""
+    before, _EXIT_AT_ONCE[0] = _EXIT_AT_ONCE[0], True
+    try:
+        yield
+    finally:
+        _EXIT_AT_ONCE[0] = before
 
 
 NOTICE = b"jaxdem: Ctrl-C: stopping after this chunk (its checkpoint is written first); Ctrl-C again stops at once\n"
@@ -50,6 +70,10 @@ def stop_on_interrupt():
 
     def handler(signum, frame):
         if stop.requested:
+            if _EXIT_AT_ONCE[0]:
+                with contextlib.suppress(OSError):
+                    os.write(2, f"jaxdem: interrupted at once (second Ctrl-C); {stop.kept}\n".encode())
+                os._exit(130)
             return previous(signum, frame)
         stop.requested = True
         with contextlib.suppress(OSError):   # os.write: no buffered stream to re-enter

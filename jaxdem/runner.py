@@ -749,6 +749,13 @@ class _Loop:
                 if finished:   # the file failed only now: report it (else the first error stands)
                     raise _write_error(writer, e, self.run.resumable) from None
 
+    def kept(self) -> str:
+        """What the file keeps, were the run to stop now (:mod:`jaxdem.interrupt`)."""
+        out = self.out
+        if out is None:
+            return "no file is written"
+        return f"{out} keeps its last checkpoint: continue with `{self.run.resume_command} {out}`"
+
     def interrupted(self) -> Interrupted:
         """The Interrupted of a run stopped by Ctrl-C after a chunk (:mod:`jaxdem.interrupt`)."""
         n, step = self.counts()[0], self.done * self.plan["spf"]
@@ -777,8 +784,10 @@ def drive(run, *, progress, max_reallocations: int, capacity=None, resume: bool 
             loop.check_start()
         while loop.done < n_blocks and (max_chunks is None or loop.chunks < max_chunks):
             loop.step()
-            if stop is not None and stop.requested and loop.done < n_blocks:
-                break   # Ctrl-C: the chunk and its checkpoint are written
+            if stop is not None:
+                stop.kept = loop.kept()
+                if stop.requested and loop.done < n_blocks:
+                    break   # Ctrl-C: the chunk and its checkpoint are written
         if loop.done >= n_blocks:
             loop.last_frame()
         finished = True
