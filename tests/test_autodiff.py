@@ -33,36 +33,37 @@ N_STEPS = 400
 
 
 def final_height(model, p0, nbrs):
+    """E' of the block -> (mean height + the grain's height after N_STEPS, (the
+    grain's height, whether the contact list overflowed))."""
     def f(E):
         p = dataclasses.replace(p0, e_prime=p0.e_prime.at[0].set(E))
         st = model.run(p, model.init_state(p, nbrs=nbrs), N_STEPS)
-        return jnp.mean(st.x[:, 2]) + st.x[-1, 2]
+        return jnp.mean(st.x[:, 2]) + st.x[-1, 2], (st.x[-1, 2], st.nbrs.did_buffer_overflow)
     return f
 
 
 def test_grad_jit_vmap_through_run(x64):
+    """One compiled vmap of value_and_grad over three moduli against one compiled
+    scalar function: the batch's values equal the scalar's (rtol 1e-12: the same
+    float64 arithmetic, batched), and its gradient at E = 2 MPa the central finite
+    difference of the scalar function (h = 1e-4 E: truncation O(h^2) and rounding
+    about 1e-16 / 1e-4 relative, well inside 1e-5)."""
     model = jd.build(scene())
     p0 = model.params()
-    nbrs = model.init_state(p0).nbrs
-    f = final_height(model, p0, nbrs)
-    E = 2e6
-    st = model.run(p0, model.init_state(p0), N_STEPS)
-    assert not bool(st.nbrs.did_buffer_overflow)
+    f = final_height(model, p0, model.init_state(p0).nbrs)
+    Es = jnp.array([1.5e6, 2e6, 3e6])
+    (vals, (z_grain, overflow)), gs = jax.jit(jax.vmap(jax.value_and_grad(f, has_aux=True)))(Es)
+    assert not bool(jnp.any(overflow))
     t = N_STEPS * model.dt
     z_free = 0.058 - 1.0 * t - 0.5 * 9.81 * t * t
-    assert float(st.x[-1, 2]) > z_free + 0.02     # the grain has hit the block and bounced
-    g = jax.grad(f)(E)
+    assert float(jnp.min(z_grain)) > z_free + 0.02     # the grain has hit the block and bounced
+    fj = jax.jit(lambda E: f(E)[0])
+    np.testing.assert_allclose(vals, [float(fj(e)) for e in Es], rtol=1e-12)
+    E = 2e6
     h = 1e-4 * E
-    fj = jax.jit(f)     # one compilation for every scalar evaluation below
     fd = (fj(E + h) - fj(E - h)) / (2 * h)
-    assert abs(float(g)) > 0
-    assert float(g) == pytest.approx(float(fd), rel=1e-5)
-    assert float(fj(E)) == pytest.approx(float(f(E)), rel=1e-12)    # jit against eager
-    Es = jnp.array([1.5e6, 2e6, 3e6])
-    batch = jax.vmap(f)(Es)
-    np.testing.assert_allclose(batch, [float(fj(e)) for e in Es], rtol=1e-12)
-    gb = jax.vmap(jax.grad(f))(Es)
-    assert float(gb[1]) == pytest.approx(float(g), rel=1e-10)
+    assert abs(float(gs[1])) > 0
+    assert float(gs[1]) == pytest.approx(float(fd), rel=1e-5)
 
 
 def test_simulate_accepts_params_and_matches_run(x64):

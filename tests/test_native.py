@@ -555,7 +555,10 @@ def test_run_with_kernels_equals_pure_jax(x64):
 
 def test_gradient_and_vmap_through_kernels(x64):
     """grad and jvp go through the kernels' jvp rule (their pure-JAX reference): the
-    gradient equals the pure-JAX model's; vmap calls the kernel per member."""
+    gradient equals the pure-JAX model's (1e-8 relative: the same derivative, summed
+    in another order); vmap calls the kernel per member, its values the pure-JAX
+    model's (1e-9). The reference is one compiled vmap of value_and_grad of the
+    pure-JAX model (JAX's own batching) over the three scales."""
     fast, ref = _pair()
     p = fast.params()
     s0 = fast.init_state(p)
@@ -564,12 +567,12 @@ def test_gradient_and_vmap_through_kernels(x64):
         q = dataclasses.replace(p, e_prime=p.e_prime * e)
         s = model.run(q, s0, 60)
         return jnp.sum(s.u[:, 2] ** 2)
-    g_fast = jax.grad(lambda e: loss(fast, e))(1.0)
-    g_ref = jax.grad(lambda e: loss(ref, e))(1.0)
-    assert abs(float(g_fast) - float(g_ref)) <= 1e-8 * abs(float(g_ref)) and float(g_ref) != 0
-    batch = jax.jit(jax.vmap(lambda e: loss(fast, e)))(jnp.array([0.9, 1.1]))
-    one = [float(jax.jit(lambda e: loss(ref, e))(e)) for e in (0.9, 1.1)]
-    np.testing.assert_allclose(np.asarray(batch), one, rtol=1e-9)
+    scales = jnp.array([0.9, 1.0, 1.1])
+    v_ref, g_ref = jax.jit(jax.vmap(jax.value_and_grad(lambda e: loss(ref, e))))(scales)
+    g_fast = jax.jit(jax.grad(lambda e: loss(fast, e)))(1.0)
+    assert abs(float(g_fast) - float(g_ref[1])) <= 1e-8 * abs(float(g_ref[1])) and float(g_ref[1]) != 0
+    batch = jax.jit(jax.vmap(lambda e: loss(fast, e)))(scales[::2])
+    np.testing.assert_allclose(np.asarray(batch), np.asarray(v_ref[::2]), rtol=1e-9)
 
 
 def test_gone_lists_the_bonds_that_broke():

@@ -266,9 +266,12 @@ def _lbfgs_step(opt, vg, loss, theta, state):
 
 
 def gradient_check(loss, theta, h: float = 1e-5) -> dict:
-    """jax.grad of ``loss`` against central finite differences (step h) at ``theta``."""
-    g = np.asarray(jax.grad(loss)(theta))
-    fd = np.array([(float(loss(theta + h * e)) - float(loss(theta - h * e))) / (2 * h)
+    """jax.grad of ``loss`` against central finite differences (step h) at ``theta``
+    (each compiled once: run eagerly, every evaluation would compile its solver's
+    loops anew)."""
+    g = np.asarray(jax.jit(jax.grad(loss))(theta))
+    value = jax.jit(loss)
+    fd = np.array([(float(value(theta + h * e)) - float(value(theta - h * e))) / (2 * h)
                    for e in np.eye(len(theta))])
     rel = float(np.max(np.abs(g - fd)) / max(np.max(np.abs(fd)), 1e-300))
     return {"theta": np.asarray(theta).tolist(), "grad": g.tolist(), "fd": fd.tolist(), "max_rel_diff": rel}

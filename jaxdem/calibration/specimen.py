@@ -265,5 +265,5 @@ def tension_to_failure(model, params, v_cell, *, grip: float | None = None, marg
                          f"of a specimen {float(np.ptp(model.a['position'][:, 2])):g} long; make it longer)")
     k = int(np.argmax([h[0] for h in hist]))
     at_peak = lambda p: _event(model, p, v_cell, masks[k], nbrs, breakable, margin)[0]
-    return at_peak(params), at_peak, {"events": [{"stress": h[0], "bonds_broken": h[1], "strain": h[2]} for h in hist],
+    return jnp.asarray(hist[k][0]), at_peak, {"events": [{"stress": h[0], "bonds_broken": h[1], "strain": h[2]} for h in hist],
                       "peak_event": k}
