@@ -200,6 +200,9 @@ class ResultWriter(Writer):
         self.path = Path(path)
         self.boundary_names, self.group_names = list(boundary_names), list(group_names)
         self.reaction_paths = reaction_paths(boundary_names, group_names)
+        # the XDMF of the frames written so far (jaxdem.xdmf.write_xdmf's grids): each
+        # append describes its new frames only
+        self.xdmf_grids = []
 
     def _head(self, attrs: dict) -> None:
         """The root attributes of a new file: ``attrs``, the format, not complete, being written."""
@@ -252,7 +255,7 @@ class ResultWriter(Writer):
                 add_frame_views(self.f, start, stop)
             self.f.flush()
             if stop > start and self.xdmf:
-                write_xdmf(self.f, self.path)
+                write_xdmf(self.f, self.path, self.xdmf_grids)
 
     @classmethod
     def reopen(cls, path, n_frames: int, n_reactions: int, boundary_names, group_names=()) -> "ResultWriter":
@@ -284,7 +287,7 @@ class ResultWriter(Writer):
             self.f.attrs.modify("complete", False)
             self.f.flush()
             if "time" in self.f["frames"]:
-                write_xdmf(self.f, self.path)
+                write_xdmf(self.f, self.path, self.xdmf_grids)
         return self
 
     @classmethod

@@ -52,9 +52,14 @@ def _item(h5name, path, dims, dtype):
             f'Format="HDF">{h5name}:{path}</DataItem>')
 
 
-def write_xdmf(f: h5py.File, h5_path: Path) -> Path:
-    """(Re)write ``<h5 stem>.xdmf`` for the frames the file holds now."""
+def write_xdmf(f: h5py.File, h5_path: Path, grids: list | None = None) -> Path:
+    """(Re)write ``<h5 stem>.xdmf`` for the frames the file holds now. ``grids``: the
+    XML of frames 0, 1, ... as an earlier call made it (a writer's own list, which this
+    call extends), so that a run appending chunk after chunk describes each frame once
+    rather than every frame at every chunk (which grew as frames squared: 1.1 s of the
+    demo's 51 frames)."""
     h5_path = Path(h5_path)
+    grids = [] if grids is None else grids
     name = h5_path.name
     times = f["frames/time"][:]
     n = f["frames/position"].shape[1]
@@ -63,8 +68,9 @@ def write_xdmf(f: h5py.File, h5_path: Path) -> Path:
         f'<Attribute Name="{c}" AttributeType="Scalar" Center="Node">'
         f'{_item(name, f"/particles/{c}", (n,), f["particles"][c].dtype)}</Attribute>'
         for c in CONSTANTS if "particles" in f and c in f["particles"])
-    grids = []
-    for k, t in enumerate(times):
+    del grids[len(times):]   # (a file cut back to fewer frames)
+    for k in range(len(grids), len(times)):
+        t = times[k]
         attrs = [constant]
         for field, kind in FIELDS.items():
             ds = f[f"xdmf/{field}/{k:06d}"]
