@@ -4,10 +4,13 @@ XLA on the CPU runs a pair force as three passes over the pair list (gather the 
 particles, evaluate the law, scatter-add to both), each with its (P, 3) temporaries;
 that is most of the gap to LAMMPS (docs/performance.md). ``kernels.cc`` (the default
 laws) and ``extras.cc`` (the optional granular terms of :mod:`jaxdem.granular`) do
-the same work in one loop per list, with the laws they share in ``law.h``. They are
-compiled into one library with the system C++ compiler on first use (a few seconds;
-cached under ``$JAXDEM_CACHE_DIR`` or ``~/.cache/jaxdem``) and called from inside the
-compiled step through ``jax.ffi.ffi_call``.
+the same work in one loop per list, with the laws they share in ``law.h``. Each
+source is compiled on its own with the system C++ compiler, into one library per
+float type (``-DJAXDEM_PRECISION``), when a run first needs it: the default laws of
+the run's precision when a model is built (:func:`available`), the granular terms
+and the other precision at their first call. Cached under ``$JAXDEM_CACHE_DIR`` or
+``~/.cache/jaxdem``, keyed by the source, the headers, the compiler and its flags;
+called from inside the compiled step through ``jax.ffi.ffi_call``.
 
 Each kernel is the body of a kernel term of :mod:`jaxdem.terms`, whose derivatives
 are those of the pure-JAX term beside it (:func:`jaxdem.terms.with_derivatives_of`):
@@ -44,11 +47,17 @@ import jax
 import jax.numpy as jnp
 
 
-# the translation units of the one shared library, and the headers they include (all
-# of them hashed into the library's cache key): kernels.cc the default laws, extras.cc
-# the granular terms (jaxdem.granular), law.h the laws both use
-SOURCES = tuple(Path(__file__).with_name(name) for name in ("kernels.cc", "extras.cc"))
+#: the kernels of each source (a library of its own per float type): kernels.cc the
+#: default laws and the contact list, extras.cc the granular terms (jaxdem.granular).
+#: The thread count (:func:`set_threads`) is kernels.cc's.
+LIBRARIES = {"kernels": ("Contacts", "Bonds", "Walls", "Pairs", "Gone"),
+             "extras": ("GranularContacts", "GranularWalls")}
+# the sources and the headers they include (hashed into every library's cache key):
+# law.h the laws both use, parallel.h the threads
+SOURCES = tuple(Path(__file__).with_name(f"{name}.cc") for name in LIBRARIES)
 HEADERS = tuple(sorted(Path(__file__).parent.glob("*.h")))
+#: the objects a source is compiled as, in parallel (the JAXDEM_PART of law.h)
+PARTS = 2
 FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC"]
 
 
@@ -90,7 +99,7 @@ class GranularFlag(enum.IntFlag):
 # DAMPING serves both, as BondFlag.DAMPING == ContactFlag.DAMPING (tests/test_native_flags.py)
 DAMPING, FRICTION, EXCLUSIVE = ContactFlag.DAMPING, ContactFlag.FRICTION, ContactFlag.EXCLUSIVE
 FRACTURE = BondFlag.FRACTURE   # the bond kernel makes the fracture test first
-_TARGETS = ("Contacts", "Bonds", "Walls", "Pairs", "Gone", "GranularContacts", "GranularWalls")
+_SOURCE_OF = {name: source for source, names in LIBRARIES.items() for name in names}
 
 
 def _cache_dir() -> Path:
@@ -108,54 +117,83 @@ def _cpu_tag() -> str:
     return platform.processor()
 
 
-def _compile() -> Path:
+def _compile(source: str, tag: str) -> Path:
+    """The library of ``source`` (a key of :data:`LIBRARIES`) for the float type
+    ``tag`` ("F32", "F64"), built unless the cache holds it."""
     cxx = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++") or shutil.which("clang++")
     if cxx is None:
         raise RuntimeError("no C++ compiler (g++, c++, clang++ or $CXX) found")
-    src = b"".join(f.name.encode() + b"\0" + f.read_bytes() for f in SOURCES + HEADERS)
-    key = hashlib.sha256(src + " ".join([cxx, *FLAGS, jax.__version__, _cpu_tag()]).encode()).hexdigest()[:16]
-    out = _cache_dir() / f"jaxdem_kernels_{key}.so"
+    cc = Path(__file__).with_name(f"{source}.cc")
+    flags = [*FLAGS, f"-DJAXDEM_PRECISION={tag[1:]}"]
+    src = b"".join(f.name.encode() + b"\0" + f.read_bytes() for f in (cc, *HEADERS))
+    key = hashlib.sha256(src + " ".join([cxx, *flags, jax.__version__, _cpu_tag()]).encode()).hexdigest()[:16]
+    out = _cache_dir() / f"jaxdem_kernels_{source}_{tag}_{key}.so"
     if out.exists():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
     os.close(fd)
-    cmd = [cxx, *FLAGS, "-w", "-I", jax.ffi.include_dir(), *map(str, SOURCES), "-o", tmp]
-    res = subprocess.run(cmd, capture_output=True, text=True)
-    if res.returncode != 0:
-        os.unlink(tmp)
-        raise RuntimeError(f"compiling {', '.join(f.name for f in SOURCES)} failed:\n{res.stderr[-2000:]}")
-    os.replace(tmp, out)   # atomic: parallel test workers may compile at once
+    # the two parts of the source's handlers (JAXDEM_PART, law.h) compiled at once, as
+    # two objects, then linked: the build takes about half the time on two cores
+    objs = [f"{tmp}.{part}.o" for part in range(PARTS)]
+    try:
+        jobs = [subprocess.Popen([cxx, *flags, f"-DJAXDEM_PART={part}", "-w", "-I", jax.ffi.include_dir(),
+                                  "-c", str(cc), "-o", obj], stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.PIPE, text=True) for part, obj in enumerate(objs)]
+        errors = [job.communicate()[1] for job in jobs]
+        for job, err in zip(jobs, errors):
+            if job.returncode != 0:
+                raise RuntimeError(f"compiling {cc.name} ({tag}) failed:\n{err[-2000:]}")
+        res = subprocess.run([cxx, *flags, *objs, "-o", tmp], capture_output=True, text=True)
+        if res.returncode != 0:
+            raise RuntimeError(f"linking {cc.name} ({tag}) failed:\n{res.stderr[-2000:]}")
+        os.replace(tmp, out)   # atomic: parallel test workers may compile at once
+    finally:
+        for f in (*objs, tmp):
+            with contextlib.suppress(OSError):
+                os.unlink(f)
     return out
 
 
 @functools.cache
-def _load() -> str | None:
-    """Compile (once) and register the kernels; None when they cannot be used (the
-    reason is warned once)."""
-    if os.environ.get("JAXDEM_NATIVE", "1") == "0":
-        return None
-    count = threads()   # first: a bad $JAXDEM_THREADS is an error, not a fallback
-    try:
-        lib = ctypes.cdll.LoadLibrary(str(_compile()))
+def _library(source: str, tag: str):
+    """Compile (once), load and register the library of ``source`` for ``tag``."""
+    lib = ctypes.cdll.LoadLibrary(str(_compile(source, tag)))
+    for name in LIBRARIES[source]:
+        jax.ffi.register_ffi_target(f"jaxdem_{name}_{tag}", jax.ffi.pycapsule(getattr(lib, f"Jaxdem{name}{tag}")),
+                                    platform="cpu")
+    if source == "kernels":   # the threads of its kernels
         lib.JaxdemSetThreads.argtypes = [ctypes.c_int32]
         lib.JaxdemThreads.restype = ctypes.c_int32
         lib.JaxdemPartsFor.argtypes = [ctypes.c_int64]
         lib.JaxdemPartsFor.restype = ctypes.c_int32
-        for name in _TARGETS:
-            for tag in ("F32", "F64"):
-                jax.ffi.register_ffi_target(f"jaxdem_{name}_{tag}",
-                                            jax.ffi.pycapsule(getattr(lib, f"Jaxdem{name}{tag}")),
-                                            platform="cpu")
+        lib.JaxdemSetThreads(threads())
+        _lib.append(lib)
+    return lib
+
+
+def _run_tag() -> str:
+    """The float type of the present precision (float64 where x64 is on)."""
+    return _tag(jax.dtypes.canonicalize_dtype(jnp.float64))
+
+
+@functools.cache
+def _load() -> str | None:
+    """Compile (once) and register the default laws' kernels of the present precision
+    (the others follow at their first call); None when they cannot be used (the
+    reason is warned once)."""
+    if os.environ.get("JAXDEM_NATIVE", "1") == "0":
+        return None
+    threads()   # first: a bad $JAXDEM_THREADS is an error, not a fallback
+    try:
+        _library("kernels", _run_tag())
     except Exception as exc:   # no compiler, no headers: the pure-JAX path still works
         warnings.warn(f"jaxdem native CPU kernels unavailable, using pure JAX ({exc})", RuntimeWarning)
         return None
-    lib.JaxdemSetThreads(count)
-    _lib.append(lib)
     return "ok"
 
 
-_lib: list = []          # the loaded library, once
+_lib: list = []          # the loaded libraries of kernels.cc (one per float type), which hold the thread count
 _threads: list[int] = []  # set_threads's count (none: default_threads())
 
 
@@ -197,8 +235,8 @@ def set_threads(n: int | None) -> int:
     else:
         _threads.clear()
     count = threads()
-    if _lib:
-        _lib[0].JaxdemSetThreads(count)
+    for lib in _lib:
+        lib.JaxdemSetThreads(count)
     return count
 
 
@@ -210,8 +248,8 @@ def using_threads(n: int | None):
         yield set_threads(n)
     finally:
         _threads[:] = before
-        if _lib:
-            _lib[0].JaxdemSetThreads(threads())
+        for lib in _lib:
+            lib.JaxdemSetThreads(threads())
 
 
 def parts(work: int) -> int:
@@ -233,9 +271,11 @@ def _tag(dtype) -> str:
 
 def _call(name, outs, *args, **attrs):
     _load()
+    # the float type of the first argument (a kernel of flags alone: the run's)
+    tag = _tag(args[0].dtype) if jnp.issubdtype(args[0].dtype, jnp.floating) else _run_tag()
+    _library(_SOURCE_OF[name], tag)
     attrs = {k: np.int64(int(v)) for k, v in attrs.items()}   # IntFlag members as plain ints
-    return jax.ffi.ffi_call(f"jaxdem_{name}_{_tag(args[0].dtype)}", outs,
-                            vmap_method="sequential")(*args, **attrs)
+    return jax.ffi.ffi_call(f"jaxdem_{name}_{tag}", outs, vmap_method="sequential")(*args, **attrs)
 
 
 @contextlib.contextmanager

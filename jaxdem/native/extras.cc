@@ -380,7 +380,18 @@ ffi::Error GranularWalls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT
           ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT) ARG_T(DT) ARG_T(DT) RET_T(DT) RET_T(DT) RET_T(DT) \
               RET_T(DT) RET_T(DT) RET_T(DT) RET_T(DT));
 
+
+// the handlers of the library's precision and of the object's part (JAXDEM_PRECISION,
+// JAXDEM_PART: law.h): the contacts, then the boundaries
+#if JAXDEM_F32 && JAXDEM_PART0
 JAXDEM_GRANULAR_CONTACTS(JaxdemGranularContactsF32, ffi::F32)
-JAXDEM_GRANULAR_CONTACTS(JaxdemGranularContactsF64, ffi::F64)
+#endif
+#if JAXDEM_F32 && JAXDEM_PART1
 JAXDEM_GRANULAR_WALLS(JaxdemGranularWallsF32, ffi::F32)
+#endif
+#if JAXDEM_F64 && JAXDEM_PART0
+JAXDEM_GRANULAR_CONTACTS(JaxdemGranularContactsF64, ffi::F64)
+#endif
+#if JAXDEM_F64 && JAXDEM_PART1
 JAXDEM_GRANULAR_WALLS(JaxdemGranularWallsF64, ffi::F64)
+#endif

@@ -706,12 +706,14 @@ ffi::Error Gone(ffi::Buffer<ffi::PRED> beforeb, ffi::Buffer<ffi::PRED> afterb,
 
 }  // namespace
 
+#if JAXDEM_PART1   // (once in a library)
 // The number of parts the kernels split their work into (jaxdem.native.set_threads).
 extern "C" void JaxdemSetThreads(int32_t threads) { jaxdem::g_threads.store(threads < 1 ? 1 : threads); }
 extern "C" int32_t JaxdemThreads() { return jaxdem::threads(); }
 // the parts of a kernel's `work` items (pairs, bonds, particles x boundaries / 8, 4 x
 // particles of the list build) at the present count
 extern "C" int32_t JaxdemPartsFor(int64_t work) { return jaxdem::parts_for(work); }
+#endif
 
 // FFI bindings: the argument and result buffers of each kernel, in order (the kernels
 // that split their work first take XLA's intra-op thread pool)
@@ -738,19 +740,10 @@ extern "C" int32_t JaxdemPartsFor(int64_t work) { return jaxdem::parts_for(work)
       ffi::Ffi::Bind() CTX_POOL ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT)       \
           ARG_T(DT) ARG_I RET_T(DT) RET_T(DT) RET_T(DT) RET_T(DT) RET_T(DT));
 
-JAXDEM_CONTACTS(JaxdemContactsF32, ffi::F32)
-JAXDEM_CONTACTS(JaxdemContactsF64, ffi::F64)
-JAXDEM_BONDS(JaxdemBondsF32, ffi::F32)
-JAXDEM_BONDS(JaxdemBondsF64, ffi::F64)
 #define JAXDEM_PAIRS(NAME, DT)                                                                \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, Pairs<DT>,                                              \
                                 ffi::Ffi::Bind() CTX_POOL ARG_T(DT) ARG_T(DT) .Ret<ffi::Buffer<ffi::S32>>() \
                                     .Ret<ffi::Buffer<ffi::S32>>());
-
-JAXDEM_WALLS(JaxdemWallsF32, ffi::F32)
-JAXDEM_WALLS(JaxdemWallsF64, ffi::F64)
-JAXDEM_PAIRS(JaxdemPairsF32, ffi::F32)
-JAXDEM_PAIRS(JaxdemPairsF64, ffi::F64)
 // no float argument: one kernel under both of the names the Python side looks up
 #define JAXDEM_GONE(NAME)                                                                     \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(NAME, Gone,                                                   \
@@ -758,5 +751,24 @@ JAXDEM_PAIRS(JaxdemPairsF64, ffi::F64)
                                     .Arg<ffi::Buffer<ffi::PRED>>()                            \
                                     .Ret<ffi::Buffer<ffi::S32>>()                             \
                                     .Ret<ffi::Buffer<ffi::S32>>());
+
+// the handlers of the library's precision and of the object's part (JAXDEM_PRECISION,
+// JAXDEM_PART: law.h): the contacts, then the rest
+#if JAXDEM_F32 && JAXDEM_PART0
+JAXDEM_CONTACTS(JaxdemContactsF32, ffi::F32)
+#endif
+#if JAXDEM_F32 && JAXDEM_PART1
+JAXDEM_BONDS(JaxdemBondsF32, ffi::F32)
+JAXDEM_WALLS(JaxdemWallsF32, ffi::F32)
+JAXDEM_PAIRS(JaxdemPairsF32, ffi::F32)
 JAXDEM_GONE(JaxdemGoneF32)
+#endif
+#if JAXDEM_F64 && JAXDEM_PART0
+JAXDEM_CONTACTS(JaxdemContactsF64, ffi::F64)
+#endif
+#if JAXDEM_F64 && JAXDEM_PART1
+JAXDEM_BONDS(JaxdemBondsF64, ffi::F64)
+JAXDEM_WALLS(JaxdemWallsF64, ffi::F64)
+JAXDEM_PAIRS(JaxdemPairsF64, ffi::F64)
 JAXDEM_GONE(JaxdemGoneF64)
+#endif
