@@ -753,22 +753,23 @@ extern "C" int32_t JaxdemPartsFor(int64_t work) { return jaxdem::parts_for(work)
                                     .Ret<ffi::Buffer<ffi::S32>>());
 
 // the handlers of the library's precision and of the object's part (JAXDEM_PRECISION,
-// JAXDEM_PART: law.h): the contacts, then the rest
+// JAXDEM_PART: law.h), in two halves of about equal compile time (float32: 5.0 and
+// 4.9 s of g++ at -O3, against 3.8 and 7.3 s with the contacts alone in the first)
 #if JAXDEM_F32 && JAXDEM_PART0
 JAXDEM_CONTACTS(JaxdemContactsF32, ffi::F32)
+JAXDEM_PAIRS(JaxdemPairsF32, ffi::F32)
+JAXDEM_GONE(JaxdemGoneF32)
 #endif
 #if JAXDEM_F32 && JAXDEM_PART1
 JAXDEM_BONDS(JaxdemBondsF32, ffi::F32)
 JAXDEM_WALLS(JaxdemWallsF32, ffi::F32)
-JAXDEM_PAIRS(JaxdemPairsF32, ffi::F32)
-JAXDEM_GONE(JaxdemGoneF32)
 #endif
 #if JAXDEM_F64 && JAXDEM_PART0
 JAXDEM_CONTACTS(JaxdemContactsF64, ffi::F64)
+JAXDEM_PAIRS(JaxdemPairsF64, ffi::F64)
+JAXDEM_GONE(JaxdemGoneF64)
 #endif
 #if JAXDEM_F64 && JAXDEM_PART1
 JAXDEM_BONDS(JaxdemBondsF64, ffi::F64)
 JAXDEM_WALLS(JaxdemWallsF64, ffi::F64)
-JAXDEM_PAIRS(JaxdemPairsF64, ffi::F64)
-JAXDEM_GONE(JaxdemGoneF64)
 #endif
