@@ -193,7 +193,8 @@ class Model:
     def params(self) -> Params:
         """The scene's parameters as a pytree of arrays."""
         self._check_precision()
-        f = lambda v: jnp.asarray(np.asarray(v, np.float64), self.dtype)
+        # cast on the host and put on the device: jnp.asarray compiles a cast per parameter
+        f = lambda v: jax.device_put(np.asarray(v, np.float64).astype(self.dtype))
         return Params(**{k: f(v) for k, v in self.a["params"].items()})
 
     def init_state(self, params: Params, nbrs=None, *, position=None, velocity=None,
