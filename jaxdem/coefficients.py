@@ -58,7 +58,7 @@ MIXING_RULES = {"series": series_modulus, "mean": mean, "min": smallest, "max": 
 @dataclass(frozen=True)
 class MaterialParam:
     """One per-material parameter: ``name`` is the :class:`jaxdem.scene.Material`
-    attribute it is read from and the :class:`jaxdem.model.Params` field it becomes;
+    attribute it is read from and the :class:`jaxdem.state.Params` field it becomes;
     ``scene`` the key a scene file and a sweep name it by; ``mix`` the rule of its pair
     value (:data:`MIXING_RULES`; None: not mixed)."""
 
@@ -72,7 +72,7 @@ class MaterialParam:
 
 
 #: every per-material parameter of a run, declared once: the source of
-#: :class:`jaxdem.model.Params`, the copy list of :func:`jaxdem.build.build` and the
+#: :class:`jaxdem.state.Params`, the copy list of :func:`jaxdem.build.build` and the
 #: sweepable material keys of :mod:`jaxdem.sweep`
 MATERIAL_PARAMS = (
     MaterialParam("density", None),

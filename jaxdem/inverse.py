@@ -21,7 +21,7 @@ reverse mode stores every step's residuals: O(n). Measured in docs/inverse.md.
 
 Outputs are recorded every ``every`` steps by a function
 ``record(params, d, state, aux) -> pytree`` of the state after a step, the step's
-:class:`~jaxdem.model.StepOutput` ``aux`` (the terms at the state before it:
+:class:`~jaxdem.state.StepOutput` ``aux`` (the terms at the state before it:
 ``aux.reaction``, ``aux.totals.elastic``, ...) and ``d = model.derived(params)``; the recorded value is the mean over the ``every`` steps
 (``reduce="mean"``, what the runner does for reactions) or the value at the last of
 them (``reduce="last"``). Ready-made records: :func:`reaction`, :func:`draft`,

@@ -30,7 +30,7 @@ nearly equal at the strains of an elastic solid (1e-6 to 1e-4), and r - r_e of t
 rounded lengths keeps only eps_work / eps of the strain (float32: two digits at 1e-5,
 none at 1e-7). A bond's r - r_e is therefore computed from its reference vector
 d0 = X_i - X_j (the bond vector at bond formation, |d0| = r_e) and the displacement
-difference du = u_i - u_j (:class:`jaxdem.model.State` keeps x0 and u apart):
+difference du = u_i - u_j (:class:`jaxdem.state.State` keeps x0 and u apart):
 
     r - r_e = (|d0 + du|^2 - |d0|^2) / (r + r_e) = (2 d0.du + du.du) / (r + r_e),
 
