@@ -229,7 +229,7 @@ def bonds(scene: Scene, a: dict) -> dict:
 
 
 def parameters(scene: Scene, mt: dict) -> dict:
-    """The host values of every :class:`~jaxdem.model.Params` field but dt."""
+    """The host values of every :class:`~jaxdem.state.Params` field but dt."""
     B, run = scene.boundaries, scene.run
     neg = lambda v: -1.0 if v is None else float(v)
     return dict(
@@ -320,8 +320,23 @@ def time_step(scene: Scene, a: dict, mt: dict, feats: Features) -> tuple[dict, f
     or a load the barrier cannot hold. ``info["dt_rule"]``: "stability", "contacts" or "given";
     ``info["contacts"]``: per kind its name, collision duration, damping ratio, the
     steps it needs and the steps it spans."""
-    B, run, pairs = scene.boundaries, scene.run, a["pairs"]
+    run = scene.run
     mass = mt["density"][a["material"]] * a["volume"]
+    info = _stability_estimate(scene, a, mt, feats, mass)
+    _check_impact_and_loads(scene, a, mt, mass, info)
+    kinds = contact_kinds(scene, a, mass, mt)
+    info["contacts"], info["contact_dt"] = resolve_contacts(kinds, run.contact_steps)
+    dt = _chosen_dt(run, info)
+    for c in info["contacts"]:
+        c["steps"] = c["duration"] / dt
+    _warn_contacts(info["contacts"], run)
+    return info, dt
+
+
+def _stability_estimate(scene: Scene, a: dict, mt: dict, feats: Features, mass) -> dict:
+    """:func:`jaxdem.timestep.stable_dt` of the scene's particles, bonds and walls
+    (with the multibody term's eigenvalue bound where the scene has it)."""
+    B, run, pairs = scene.boundaries, scene.run, a["pairs"]
     walls = [{"young": b.young, "damping_ratio": b.damping_ratio, "friction": b.friction,
               "viscosity_ratio": b.friction_viscosity_ratio} for b in B]
     extra = None
@@ -330,13 +345,19 @@ def time_step(scene: Scene, a: dict, mt: dict, feats: Features) -> tuple[dict, f
         vg = 4.0 / 3.0 * np.pi * a["radius"] ** 3 * mt["multibody_shear"][a["material"]] \
             * mt["e_prime"][a["material"]]
         extra = multibody_lambda(mass, pairs, dX, vg)
-    info = stable_dt(mass, a["radius"], a["material"], pairs, a["r_e"], mt, walls,
+    return stable_dt(mass, a["radius"], a["material"], pairs, a["r_e"], mt, walls,
                      contact_coordination=run.contact_coordination,
                      global_damping=run.global_damping, contacts=feats.contacts,
                      extra_lambda=extra, contact_factor=contact_factor(feats, mt),
                      completion=a["completion"])
-    # the fastest impact of the initial state, and particles too small for the
-    # working precision (jaxdem/extremes.py)
+
+
+def _check_impact_and_loads(scene: Scene, a: dict, mt: dict, mass, info: dict) -> None:
+    """Refuse particles too small for the working precision, an initial impact and a
+    constant force (loads and gravity) the no-penetration barrier cannot hold
+    (:mod:`jaxdem.extremes`); book the impact limit and the load ratio in ``info``,
+    the impact limit lowering ``info["limit"]`` where it is the smaller."""
+    B, run = scene.boundaries, scene.run
     check_scales(scene, a["radius"], mass, a["body"], mt, run.precision)
     imp = impact_limit(mass, a["radius"], a["material"], a["velocity"], mt,
                        [{"young": b.young, "velocity": fastest_velocity(b)} for b in B],
@@ -349,7 +370,6 @@ def time_step(scene: Scene, a: dict, mt: dict, feats: Features) -> tuple[dict, f
                          f"{imp['speed']:.4g} m/s closing speed a pair carries "
                          f"{imp['energy_ratio']:.3g} x the energy the barrier absorbs before the "
                          "centres meet (set run.force_dt = true to run anyway)")
-    # a constant force the barrier cannot hold (loads and gravity), as impacts above
     walls_e = [{"young": b.young} for b in B]
     ld = check_loads(scene, mass, a["radius"], a["material"], a["body"], a["load_body"],
                      a["params"]["load_force"], run.gravity, mt, walls_e, mt["penetration_fraction"],
@@ -357,9 +377,12 @@ def time_step(scene: Scene, a: dict, mt: dict, feats: Features) -> tuple[dict, f
     info["load_ratio"] = ld["ratio"]
     if imp["dt"] < info["limit"]:
         info["limit"], info["limited_by"] = imp["dt"], "impact"
+
+
+def _chosen_dt(run, info: dict) -> float:
+    """run.dt_safety x the stability limit, or the contacts' dt where that is smaller;
+    or run.dt, refused above the limit unless run.force_dt. Sets ``info["dt_rule"]``."""
     limit = info["limit"]
-    kinds = contact_kinds(scene, a, mass, mt)
-    info["contacts"], info["contact_dt"] = resolve_contacts(kinds, run.contact_steps)
     if run.dt is None:
         if not math.isfinite(limit):
             raise SceneError("run.dt", None, "a time step: this scene has no stiffness to estimate one from")
@@ -367,16 +390,13 @@ def time_step(scene: Scene, a: dict, mt: dict, feats: Features) -> tuple[dict, f
         info["dt_rule"] = "stability"
         if info["contact_dt"] < dt:
             dt, info["dt_rule"] = info["contact_dt"], "contacts"
-    else:
-        dt = float(run.dt)
-        info["dt_rule"] = "given"
-        if dt > limit and not run.force_dt:
-            raise SceneError("run.dt", dt, f"at most the estimated stability limit {limit:.4g} s "
-                             f"(limited by {info['limited_by']}); set run.force_dt = true to run anyway")
-    for c in info["contacts"]:
-        c["steps"] = c["duration"] / dt
-    _warn_contacts(info["contacts"], run)
-    return info, dt
+        return dt
+    dt = float(run.dt)
+    info["dt_rule"] = "given"
+    if dt > limit and not run.force_dt:
+        raise SceneError("run.dt", dt, f"at most the estimated stability limit {limit:.4g} s "
+                         f"(limited by {info['limited_by']}); set run.force_dt = true to run anyway")
+    return dt
 
 
 def resolve_contacts(kinds: list[dict], setting) -> tuple[list[dict], float]:

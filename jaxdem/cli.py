@@ -26,12 +26,40 @@ def _threads_switch(args) -> None:
 def _run(args) -> int:
     _cache_switch(args)
     _threads_switch(args)
-    from .config import load_scene
-    from .io import total_energy
     from .interrupt import Interrupted, exit_at_once
-    from .runner import OutputError, SimulationError, simulate, stored_scene
-    from .timing import line
-    from .build import dt_report
+    from .runner import OutputError, SimulationError, simulate
+
+    scene, out = _run_scene(args)
+    if args.max_chunks is not None and args.max_chunks < 1:
+        raise SceneError("--max-chunks", args.max_chunks, "an integer >= 1")
+    verb = "resuming" if args.resume else "scene"
+    print(f"jaxdem: {verb} {scene.name!r} -> {out}", file=sys.stderr)
+    try:
+        with exit_at_once():
+            res = simulate(scene, out, precision=args.precision, progress=not args.quiet,
+                           resume=bool(args.resume), overwrite=args.overwrite, max_chunks=args.max_chunks)
+    except OutputError as e:
+        print(f"jaxdem: output error: {e}", file=sys.stderr)
+        return 4
+    except SimulationError as e:
+        print(f"jaxdem: run stopped: {e}", file=sys.stderr)
+        return 3
+    except Interrupted as e:
+        print(f"jaxdem: {e}", file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:   # a second Ctrl-C: at once, the file as of its last checkpoint
+        print(f"jaxdem: interrupted at once (second Ctrl-C); {_resumable(out)}", file=sys.stderr)
+        return 130
+    _report_run(args, res, out)
+    return 0
+
+
+def _run_scene(args):
+    """(the scene, the result file) of ``jaxdem run``: the scene given (with its
+    ``--set`` overrides) or, with ``--resume`` alone, the one stored in the file;
+    refuses the options that do not go with ``--resume``."""
+    from .config import load_scene
+    from .runner import stored_scene
 
     if args.resume:
         from .sweep import is_sweep_file
@@ -55,32 +83,21 @@ def _run(args) -> int:
             raise SceneError("scene", None, "a .toml file or a built-in scene (or --resume FILE.h5)")
         scene = load_scene(args.scene, args.set or [])
         out = Path(args.out) if args.out else Path(f"{scene.name}.h5")
-    if args.max_chunks is not None and args.max_chunks < 1:
-        raise SceneError("--max-chunks", args.max_chunks, "an integer >= 1")
-    verb = "resuming" if args.resume else "scene"
-    print(f"jaxdem: {verb} {scene.name!r} -> {out}", file=sys.stderr)
-    try:
-        with exit_at_once():
-            res = simulate(scene, out, precision=args.precision, progress=not args.quiet,
-                           resume=bool(args.resume), overwrite=args.overwrite, max_chunks=args.max_chunks)
-    except OutputError as e:
-        print(f"jaxdem: output error: {e}", file=sys.stderr)
-        return 4
-    except SimulationError as e:
-        print(f"jaxdem: run stopped: {e}", file=sys.stderr)
-        return 3
-    except Interrupted as e:
-        print(f"jaxdem: {e}", file=sys.stderr)
-        return 130
-    except KeyboardInterrupt:   # a second Ctrl-C: at once, the file as of its last checkpoint
-        print(f"jaxdem: interrupted at once (second Ctrl-C); {_resumable(out)}", file=sys.stderr)
-        return 130
+    return scene, out
+
+
+def _report_run(args, res, out) -> None:
+    """The summary lines of a finished (or, after ``--max-chunks``, stopped) run."""
+    from .build import dt_report
+    from .io import total_energy
+    from .timing import line
+
     if not res.complete:
         print(f"jaxdem: stopped after {args.max_chunks} chunks ({len(res.frames['time'])} frames); "
               f"continue with `jaxdem run --resume {out}`", file=sys.stderr)
         print(f"wrote {out} (incomplete)")
         print(line(res.timings))
-        return 0
+        return
     m = res.model
     e = res.energy
     broken = int(m.n_bonds - res.frames["bond_intact"][-1].sum()) if m.n_bonds else 0
@@ -102,7 +119,6 @@ def _run(args) -> int:
                                                  if "health_message" in h else ""))
     print(f"wrote {out}")
     print(line(res.timings))
-    return 0
 
 
 def _resumable(out) -> str:
@@ -213,15 +229,49 @@ def _bench(args) -> int:
 def _sweep(args) -> int:
     _cache_switch(args)
     _threads_switch(args)
-    import numpy as np
-
-    from .config import load_scene
     from .interrupt import Interrupted, exit_at_once
     from .runner import OutputError, SimulationError
-    from .sweep import parse_param, stored_members, sweep
+    from .sweep import sweep
 
     if args.max_chunks is not None and args.max_chunks < 1:
         raise SceneError("--max-chunks", args.max_chunks, "an integer >= 1")
+    scene, grid, names, out = _sweep_members(args)
+    verb = "resuming the sweep" if args.resume else "sweep"
+    print(f"jaxdem: {verb} of scene {scene.name!r} over {', '.join(names)} -> {out}", file=sys.stderr)
+    again = f"continue with `jaxdem sweep --resume {out}`"
+    try:
+        with exit_at_once():
+            res = sweep(scene, grid, out, precision=args.precision, progress=not args.quiet,
+                        overwrite=args.overwrite, resume=bool(args.resume), max_chunks=args.max_chunks)
+    except OutputError as e:
+        print(f"jaxdem: output error: {e}", file=sys.stderr)
+        return 4
+    except SimulationError as e:
+        print(f"jaxdem: sweep stopped: {e}", file=sys.stderr)
+        return 3
+    except Interrupted as e:
+        print(f"jaxdem: {e}", file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:   # a second Ctrl-C: at once, the file as of its last checkpoint
+        print(f"jaxdem: interrupted at once (second Ctrl-C); {again}", file=sys.stderr)
+        return 130
+    if not res.complete:
+        print(f"jaxdem: stopped after {args.max_chunks} chunks ({len(res.frames['time'])} frames); {again}",
+              file=sys.stderr)
+        print(f"wrote {out} (incomplete)")
+        return 0
+    _report_sweep(res, out)
+    return 0
+
+
+def _sweep_members(args):
+    """(the scene, the grid {key: values}, its keys, the sweep file) of ``jaxdem
+    sweep``: the scene and ``--param`` lists given or, with ``--resume``, the ones
+    stored in the file; refuses a key given twice and the options that do not go with
+    ``--resume``."""
+    from .config import load_scene
+    from .sweep import parse_param, stored_members
+
     if args.resume:
         for flag, given in (("--param", args.param), ("--set", args.set), ("--overwrite", args.overwrite),
                             ("scene", args.scene)):
@@ -248,30 +298,13 @@ def _sweep(args) -> int:
             grid[key], given[key] = values, item
         names = list(grid)
         out = Path(args.out) if args.out else Path(f"{scene.name}-sweep.h5")
-    verb = "resuming the sweep" if args.resume else "sweep"
-    print(f"jaxdem: {verb} of scene {scene.name!r} over {', '.join(names)} -> {out}", file=sys.stderr)
-    again = f"continue with `jaxdem sweep --resume {out}`"
-    try:
-        with exit_at_once():
-            res = sweep(scene, grid, out, precision=args.precision, progress=not args.quiet,
-                        overwrite=args.overwrite, resume=bool(args.resume), max_chunks=args.max_chunks)
-    except OutputError as e:
-        print(f"jaxdem: output error: {e}", file=sys.stderr)
-        return 4
-    except SimulationError as e:
-        print(f"jaxdem: sweep stopped: {e}", file=sys.stderr)
-        return 3
-    except Interrupted as e:
-        print(f"jaxdem: {e}", file=sys.stderr)
-        return 130
-    except KeyboardInterrupt:   # a second Ctrl-C: at once, the file as of its last checkpoint
-        print(f"jaxdem: interrupted at once (second Ctrl-C); {again}", file=sys.stderr)
-        return 130
-    if not res.complete:
-        print(f"jaxdem: stopped after {args.max_chunks} chunks ({len(res.frames['time'])} frames); {again}",
-              file=sys.stderr)
-        print(f"wrote {out} (incomplete)")
-        return 0
+    return scene, grid, names, out
+
+
+def _report_sweep(res, out) -> None:
+    """The summary lines of a finished sweep: each member's values and peak reactions."""
+    import numpy as np
+
     m = res.model
     print(f"scenarios {len(res.values)} on {res.devices} device(s), particles {m.n}, bonds {m.n_bonds}, "
           f"steps {res.n_steps}, dt {m.dt:.3g} s, frames {len(res.frames['time'])}, "
@@ -282,19 +315,14 @@ def _sweep(args) -> int:
                           for n, r in res.reactions.items() if r["force"].shape[1])
         print(f"  [{k}] " + ", ".join(f"{n} = {x}" for n, x in zip(res.names, v)) + (f": peak reaction {peaks}" if peaks else ""))
     print(f"wrote {out}")
-    return 0
 
 
 THREADS_HELP = ("threads of the fused CPU kernels (default: $JAXDEM_THREADS, else the CPUs the "
                 "process may use)")
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="jaxdem", description="Differentiable particle simulator "
-                                "(Brighenti, Carpinteri & Corbari 2015) in JAX.")
-    from . import __version__
-    p.add_argument("--version", action="version", version=f"jaxdem {__version__}")
-    sub = p.add_subparsers(dest="cmd", required=True)
+def _add_run(sub) -> None:
+    """The ``run`` subcommand and its options."""
     r = sub.add_parser("run", help="run a scene (a .toml file or a built-in scene name)")
     r.add_argument("scene", nargs="?", help="omit with --resume to use the scene stored in the file")
     r.add_argument("--out", help="HDF5 result file (default: <scene name>.h5)")
@@ -311,6 +339,10 @@ def main(argv=None) -> int:
     r.add_argument("--no-compilation-cache", action="store_true",
                    help="compile every program anew: no persistent compilation cache "
                         "(default: on, in $JAXDEM_CACHE_DIR/xla or ~/.cache/jaxdem/xla)")
+
+
+def _add_sweep(sub) -> None:
+    """The ``sweep`` subcommand and its options."""
     sw = sub.add_parser("sweep", help="run many variants of a scene as one batched, sharded program")
     sw.add_argument("scene", nargs="?", help="omit with --resume to use the scene stored in the file")
     sw.add_argument("--param", action="append", metavar="KEY=V1,V2,...",
@@ -329,6 +361,10 @@ def main(argv=None) -> int:
                     help="stop after N chunks, leaving a file to --resume")
     sw.add_argument("--no-compilation-cache", action="store_true",
                     help="no persistent compilation cache (as for run)")
+
+
+def _add_bench(sub) -> None:
+    """The ``bench`` subcommand and its options."""
     bn = sub.add_parser("bench", help="the performance suite (docs/performance.md)")
     bn.add_argument("--n", help="comma-separated particle counts (default 1e3,1e4,1e5; quick: 1e3,1e4)")
     bn.add_argument("--precision", choices=("float32", "float64", "both"), default="both")
@@ -353,6 +389,10 @@ def main(argv=None) -> int:
                     help="with --cores: fresh processes per case and CPU count (the best is kept)")
     bn.add_argument("--out", default="bench.json", help="JSON results (default bench.json)")
     bn.add_argument("--markdown", help="write the table into this markdown file (e.g. docs/performance.md)")
+
+
+def _add_results(sub) -> None:
+    """The ``scenes``, ``info`` and ``plot`` subcommands and their options."""
     sub.add_parser("scenes", help="list the built-in scenes")
     i = sub.add_parser("info", help="summarise a result file (a run or a sweep, .h5) or a "
                        "calibration file (.toml of jaxdem calibrate)")
@@ -365,6 +405,10 @@ def main(argv=None) -> int:
     pl.add_argument("--animate", action="store_true", help="write an MP4 (ffmpeg) or a GIF")
     pl.add_argument("--out", help="animation file (default: beside the result)")
     pl.add_argument("--out-dir", help="folder of the figures (default: beside the result)")
+
+
+def _add_calibrate(sub) -> None:
+    """The ``calibrate`` subcommand and its options."""
     c = sub.add_parser("calibrate", help="fit a, the bond-area exponent and f_t to E, nu, f_t")
     c.add_argument("--lattice", choices=("cubic", "fcc", "random"), default="cubic")
     c.add_argument("--r-infl", type=float, default=4.0, help="influence radius in units of R")
@@ -380,6 +424,16 @@ def main(argv=None) -> int:
     c.add_argument("--out", default="params.toml")
     c.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     c.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="jaxdem", description="Differentiable particle simulator "
+                                "(Brighenti, Carpinteri & Corbari 2015) in JAX.")
+    from . import __version__
+    p.add_argument("--version", action="version", version=f"jaxdem {__version__}")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    for add in (_add_run, _add_sweep, _add_bench, _add_results, _add_calibrate):
+        add(sub)
     args = p.parse_args(argv)
     try:
         if args.cmd == "run":

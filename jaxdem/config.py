@@ -165,43 +165,52 @@ def apply_override(d: dict, item: str) -> str:
     parts = key.split(".")
     if len(parts) < 2:
         raise SceneError("--set", item, "a dotted key such as run.t_end=0.1")
+    table, field, full = _override_target(d, key, parts)
+    old = table.get(field)
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and isinstance(old, list) and len(old) == 3:
+        value = _along(key, value, old)
+    table[field] = value
+    return full
+
+
+def _override_target(d: dict, key: str, parts: list[str]) -> tuple[dict, str, str]:
+    """(the table of scene dict ``d`` that the dotted ``key`` names (the run's, a
+    material's, or the first body, boundary or group of that name), the field, the key
+    in full)."""
     head = parts[0]
     if head == "run" and len(parts) == 2:
-        table = d.setdefault("run", {})
-        full = key
-    elif head == "materials" and len(parts) == 3:
+        return d.setdefault("run", {}), parts[-1], key
+    if head == "materials" and len(parts) == 3:
         table = d.get("materials", {}).get(parts[1])
         if table is None:
             raise SceneError("--set", key, "a material of the scene: " + ", ".join(d.get("materials", {})))
-        parts = parts[1:]
-        full = key
+        return table, parts[-1], key
+    if head in ("bodies", "boundaries", "groups") and len(parts) == 3:
+        groups, parts = [head], parts[1:]
+    elif len(parts) == 2:
+        groups = ["bodies", "boundaries", "groups"]
     else:
-        if head in ("bodies", "boundaries", "groups") and len(parts) == 3:
-            groups, parts = [head], parts[1:]
-        elif len(parts) == 2:
-            groups = ["bodies", "boundaries", "groups"]
-        else:
-            raise SceneError("--set", key, "run.<field>, materials.<m>.<field>, or <name>.<field>")
-        hits = [(g, t) for g in groups for t in d.get(g, []) if isinstance(t, dict) and t.get("name") == parts[0]]
-        if not hits:
-            names = [t.get("name") for g in groups for t in d.get(g, []) if isinstance(t, dict)]
-            raise SceneError("--set", key, "a body, boundary or group name: " + ", ".join(map(str, names)))
-        group, table = hits[0]
-        full = f"{group}.{parts[0]}.{parts[-1]}"
-    field = parts[-1]
-    old = table.get(field)
-    if isinstance(value, (int, float)) and not isinstance(value, bool) and isinstance(old, list) and len(old) == 3:
-        v = np.asarray(old, float)
-        nrm = np.linalg.norm(v)
-        if not value >= 0:
-            raise SceneError(key, value, f"a list of 3 numbers [x, y, z], or a magnitude >= 0 (a speed) "
-                             f"along the current direction {old} (a negative number would reverse "
-                             "it: give the vector)")
-        if nrm == 0:
-            raise SceneError(key, value, "a vector [x, y, z]: the current value has no direction")
-        value = (v / nrm * float(value)).tolist()
-    table[field] = value
-    return full
+        raise SceneError("--set", key, "run.<field>, materials.<m>.<field>, or <name>.<field>")
+    hits = [(g, t) for g in groups for t in d.get(g, []) if isinstance(t, dict) and t.get("name") == parts[0]]
+    if not hits:
+        names = [t.get("name") for g in groups for t in d.get(g, []) if isinstance(t, dict)]
+        raise SceneError("--set", key, "a body, boundary or group name: " + ", ".join(map(str, names)))
+    group, table = hits[0]
+    return table, parts[-1], f"{group}.{parts[0]}.{parts[-1]}"
+
+
+def _along(key: str, value, old: list) -> list:
+    """A magnitude ``value`` >= 0 given for the vector field ``key``: the vector of that
+    length along its current value ``old``."""
+    v = np.asarray(old, float)
+    nrm = np.linalg.norm(v)
+    if not value >= 0:
+        raise SceneError(key, value, f"a list of 3 numbers [x, y, z], or a magnitude >= 0 (a speed) "
+                         f"along the current direction {old} (a negative number would reverse "
+                         "it: give the vector)")
+    if nrm == 0:
+        raise SceneError(key, value, "a vector [x, y, z]: the current value has no direction")
+    return (v / nrm * float(value)).tolist()
 
 
 def scene_to_dict(scene: Scene) -> dict:

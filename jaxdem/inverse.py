@@ -137,14 +137,31 @@ def rollout(model, params, state, n_steps: int, *, record: Record | None = None,
     The forward values are those of ``model.run`` whatever the options (the same
     steps in the same order; to round-off, as XLA may fuse the nested scan
     differently)."""
+    _check_rollout(n_steps, every, reduce, truncate)
+    d = model.derived(params, state)
+    n_samples = n_steps // every
+    sample = _sampler(model, params, d, record, every, reduce, truncate)
+    L = segment_length(n_steps, every, checkpoint)
+    if L is None or L >= n_steps:
+        return lax.scan(sample, state, jnp.arange(n_samples))
+    return _segmented(sample, state, n_samples, L // every)
+
+
+def _check_rollout(n_steps: int, every: int, reduce: str, truncate) -> None:
+    """Refuse a step count or a truncation window that is not a multiple of ``every``
+    and an unknown ``reduce``."""
     if n_steps % every:
         raise ValueError(f"n_steps ({n_steps}) must be a multiple of every ({every})")
     if reduce not in ("mean", "last"):
         raise ValueError(f"reduce: 'mean' or 'last', got {reduce!r}")
     if isinstance(truncate, (int, np.integer)) and (truncate < every or truncate % every):
         raise ValueError(f"truncate ({truncate}) must be a multiple of every ({every})")
-    d = model.derived(params, state)
-    n_samples = n_steps // every
+
+
+def _sampler(model, params, d, record: Record | None, every: int, reduce: str, truncate):
+    """The scan body of one record interval of :func:`rollout`: ``every`` steps, the
+    gradient of the carried state cut at a ``truncate`` window's start, and the
+    interval's record (its mean or its last value)."""
     step = lambda s: model.step(params, d, s)
 
     def sample(s, g):
@@ -165,11 +182,13 @@ def rollout(model, params, state, n_steps: int, *, record: Record | None = None,
             return c2, record(params, d, c2, aux)
         s, ys = lax.scan(body, s, None, length=every)
         return s, jax.tree_util.tree_map(lambda y: jnp.mean(y, axis=0), ys)
+    return sample
 
-    L = segment_length(n_steps, every, checkpoint)
-    if L is None or L >= n_steps:
-        return lax.scan(sample, state, jnp.arange(n_samples))
-    q = L // every                      # samples per segment
+
+def _segmented(sample, state, n_samples: int, q: int):
+    """``n_samples`` of ``sample`` in checkpointed segments of ``q`` samples (an outer
+    scan over segments whose body, ``jax.checkpoint``-ed, scans one segment), the
+    remainder in one more; returns (final state, the stacked history)."""
     n_seg, rem = divmod(n_samples, q)
 
     def segment(s, k, length):

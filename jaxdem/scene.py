@@ -817,6 +817,15 @@ class Scene:
 
     def validate(self) -> None:
         """Check every field; raise :class:`SceneError` on the first bad one."""
+        self._check_types()
+        self._check_parts()
+        self.run.validate()
+        self._check_combinations()
+        self._check_particles()
+
+    def _check_types(self) -> None:
+        """The scene's lists hold what they name: materials and bodies (at least one
+        of each), boundaries, loads; run a Run, name a string."""
         if not isinstance(self.materials, list) or not self.materials:
             raise SceneError("materials", self.materials, "at least one material")
         if not isinstance(self.bodies, list) or not self.bodies:
@@ -833,6 +842,10 @@ class Scene:
             raise SceneError("run", self.run, "a Run")
         if not isinstance(self.name, str):
             raise SceneError("name", self.name, "a string")
+
+    def _check_parts(self) -> None:
+        """Each material, body, boundary, load and group valid, and named once
+        (bodies, boundaries and groups share names)."""
         seen = set()
         for k, m in enumerate(self.materials):
             m.validate(f"materials.{getattr(m, 'name', k)}")
@@ -864,7 +877,10 @@ class Scene:
                 raise SceneError(f"groups[{k}].name", g.name,
                                  "a name used once (bodies, boundaries and groups share names)")
             names.add(g.name)
-        self.run.validate()
+
+    def _check_combinations(self) -> None:
+        """Settings that go together: rolling friction and initial spins only where the
+        grains rotate (run.rotations); the cell mass model only for lattice bodies."""
         if not self.run.rotations:
             for m in self.materials:
                 if m.rolling_friction > 0:
@@ -878,7 +894,12 @@ class Scene:
             if b.lattice in ("explicit", "random") and b.mass_model == "cell":
                 raise SceneError(f"bodies[{k}].mass_model", "cell",
                                  f"'sphere' or 'auto' for an {b.lattice} body (it has no lattice cell)")
-        # counted, not made: a scene too large for memory is refused before allocation
+
+    def _check_particles(self) -> None:
+        """Every body has particles, the scene fits in memory (counted, not made: a
+        scene too large is refused before allocation), its geometry is sound and its
+        groups select particles."""
+        mats = self.material_map()
         from .checks import check_geometry, check_memory, particle_counts
         counts = particle_counts(self)
         for k, b in enumerate(self.bodies):

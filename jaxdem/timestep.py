@@ -126,24 +126,45 @@ def stable_dt(mass, radius, material, pairs, r_e, mat_table, walls, *,
     lam = np.zeros(n) if extra_lambda is None else np.asarray(extra_lambda, np.float64).copy()
     zeta = float(np.max(mat_table["damping_ratio"]))
     visc = np.zeros(n)
-    if len(pairs):
-        i, j = pairs[:, 0], pairs[:, 1]
-        k = bond_stiffness(R, mat, pairs, r_e, mat_table, completion)
-        g = 1.0 / np.sqrt(m[i] * m[j])
-        np.add.at(lam, i, k * (1 / m[i] + g))
-        np.add.at(lam, j, k * (1 / m[j] + g))
-        touching = r_e <= (R[i] + R[j]) * (1 + 1e-6)
-        nb = np.bincount(np.concatenate([i[touching], j[touching]]), minlength=n)
-    else:
-        nb = np.zeros(n, int)
+    nb = _add_bond_rows(lam, m, R, mat, pairs, r_e, mat_table, completion)
     zt_m = mat_table["friction_viscosity_ratio"][mat]
     if contacts and n > 1:
-        kc = np.max(contact_stiffness(R, mat, mat_table), axis=1)
-        z = np.maximum(contact_coordination - nb, 0)
-        lam += z * kc * 2 / m * contact_factor[0]
-        fric = mat_table["friction"][mat] > 0
-        eta = K.dashpot(zt_m, 0.5 * m, kc)
-        visc += np.where(fric, z * eta * 2 / m * contact_factor[1], 0.0)
+        _add_contact_rows(lam, visc, m, R, mat, mat_table, np.maximum(contact_coordination - nb, 0),
+                          zt_m, contact_factor)
+    zeta = _add_wall_rows(lam, visc, m, R, mat, mat_table, walls, zt_m, contact_factor, zeta)
+    return _limits(lam, visc, zeta, global_damping)
+
+
+def _add_bond_rows(lam, m, R, mat, pairs, r_e, mat_table, completion):
+    """Add each bond's rows k (1/m_i + 1/sqrt(m_i m_j)) to ``lam`` (in place); return
+    the number of bonds between touching spheres of every particle (those take the
+    place of contacts)."""
+    n = len(m)
+    if not len(pairs):
+        return np.zeros(n, int)
+    i, j = pairs[:, 0], pairs[:, 1]
+    k = bond_stiffness(R, mat, pairs, r_e, mat_table, completion)
+    g = 1.0 / np.sqrt(m[i] * m[j])
+    np.add.at(lam, i, k * (1 / m[i] + g))
+    np.add.at(lam, j, k * (1 / m[j] + g))
+    touching = r_e <= (R[i] + R[j]) * (1 + 1e-6)
+    return np.bincount(np.concatenate([i[touching], j[touching]]), minlength=n)
+
+
+def _add_contact_rows(lam, visc, m, R, mat, mat_table, z, zt_m, contact_factor):
+    """Add the rows of ``z`` contacts per particle, each of the stiffest pair's
+    stiffness, to ``lam``, and their friction dashpots to ``visc`` (in place)."""
+    kc = np.max(contact_stiffness(R, mat, mat_table), axis=1)
+    lam += z * kc * 2 / m * contact_factor[0]
+    fric = mat_table["friction"][mat] > 0
+    eta = K.dashpot(zt_m, 0.5 * m, kc)
+    visc += np.where(fric, z * eta * 2 / m * contact_factor[1], 0.0)
+
+
+def _add_wall_rows(lam, visc, m, R, mat, mat_table, walls, zt_m, contact_factor, zeta) -> float:
+    """Add the rows of the three stiffest walls (a sphere touches at most three mutually
+    orthogonal walls at once) to ``lam`` and their friction dashpots to ``visc`` (in
+    place); return the largest damping ratio, ``zeta`` or a wall's."""
     wall_lam, wall_visc = [], []
     for w in walls:
         kw = wall_stiffness(R, mat, mat_table, w["young"])
@@ -151,10 +172,17 @@ def stable_dt(mass, radius, material, pairs, r_e, mat_table, walls, *,
         if w["damping_ratio"] is not None:
             zeta = max(zeta, w["damping_ratio"])
         zt = zt_m if w["viscosity_ratio"] is None else w["viscosity_ratio"]
-        wall_visc.append(K.dashpot(zt, m, kw) / m * contact_factor[1] if w["friction"] > 0 else np.zeros(n))
-    if walls:  # a sphere touches at most three mutually orthogonal walls at once
+        wall_visc.append(K.dashpot(zt, m, kw) / m * contact_factor[1] if w["friction"] > 0 else np.zeros(len(m)))
+    if walls:
         lam += np.sort(np.stack(wall_lam), axis=0)[-3:].sum(axis=0)
         visc += np.sort(np.stack(wall_visc), axis=0)[-3:].sum(axis=0)
+    return zeta
+
+
+def _limits(lam, visc, zeta: float, global_damping: float) -> dict:
+    """The step limits of the largest eigenvalue bound ``lam`` (elastic, with damping
+    ratio ``zeta``), of the friction dashpots ``visc`` and of the global damping; the
+    smallest of them, what sets it and the particle of the largest bound."""
     out = {"elastic": np.inf, "viscous": np.inf, "global_damping": np.inf}
     if np.max(lam) > 0:
         out["elastic"] = 2.0 / np.sqrt(np.max(lam)) * (np.sqrt(1 + zeta**2) - zeta)

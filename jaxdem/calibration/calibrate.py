@@ -79,19 +79,10 @@ def calibrate(lattice: str, r_infl: float, young: float, poisson: float | None =
     print to stderr) hears each stage and the fits' iterations. Returns a dict with
     "material" (Material fields) and "calibration" (targets, achieved values,
     iterations, checks)."""
-    if tensile_strength is not None and not (np.isfinite(tensile_strength) and tensile_strength > 0):
-        raise SceneError("tensile_strength", tensile_strength, "a tensile strength > 0 [Pa]")
-    if not isinstance(n, (int, np.integer)) or n < r_infl + 2:
-        raise SceneError("size", n, f"a specimen edge of at least r_infl + 2 = {r_infl + 2:g} particles, "
-                         "so that its core (the bond reach from every face) holds particles")
+    _check_input(tensile_strength, n, r_infl)
     t0 = time.perf_counter()
     say = (lambda line: log(f"{line} ({time.perf_counter() - t0:.0f} s)")) if log is not None else None
-    n_z = n_z or (2 * n if tensile_strength else n)
-    if n * n * n_z > MAX_SPECIMEN:   # before its lattice is made (2**31 hung here)
-        raise SceneError("size", n, f"a specimen of at most {MAX_SPECIMEN} particles (the virtual "
-                         f"tests run it many times): {n} x {n} x {n_z} is {n * n * n_z}")
-    packing = make_cell("random", n_random=n ** 3, seed=0) if lattice == "random" else None
-    check_size(lattice, n, n_z, r_infl, cell=packing, tension=tensile_strength is not None)
+    n_z, packing = _specimen_shape(lattice, n, n_z, r_infl, tensile_strength)
     if cell is None and lattice == "random":   # the packing the specimen is cut from
         cell = packing
     if say:
@@ -112,6 +103,44 @@ def calibrate(lattice: str, r_infl: float, young: float, poisson: float | None =
     spec = jax.jit(lambda p: uniaxial(model, p, v_cell, nbrs=nb))(params)
     if say:
         say(f"specimen: E = {float(spec['E']):.6g} Pa, nu = {float(spec['nu']):.5f}")
+    cal = _elastic_record(lattice, r_infl, fit, young, poisson, f, model.n, [n, n, n_z], spec)
+    out = {"r_infl": float(r_infl), "young": float(young), "bar_modulus": f.bar_modulus,
+           "area_factor": f.area_factor, "area_exponent": f.area_exponent}
+    if multibody:
+        out["multibody_shear"] = f.multibody_shear
+    if density is not None:
+        out["density"] = float(density)
+    if tensile_strength is not None:
+        out["tensile_strength"] = _strength_stage(model, params, v_cell, tensile_strength, young, cal, say)
+    return {"name": name, "material": out, "calibration": cal}
+
+
+def _check_input(tensile_strength, n, r_infl) -> None:
+    """Refuse a tensile strength that is not a finite positive number and a specimen
+    edge too short for its core (the bond reach from every face) to hold particles."""
+    if tensile_strength is not None and not (np.isfinite(tensile_strength) and tensile_strength > 0):
+        raise SceneError("tensile_strength", tensile_strength, "a tensile strength > 0 [Pa]")
+    if not isinstance(n, (int, np.integer)) or n < r_infl + 2:
+        raise SceneError("size", n, f"a specimen edge of at least r_infl + 2 = {r_infl + 2:g} particles, "
+                         "so that its core (the bond reach from every face) holds particles")
+
+
+def _specimen_shape(lattice: str, n: int, n_z, r_infl: float, tensile_strength):
+    """(the specimen's height n_z in particles (default: 2 n for a tension test, else
+    n), the random packing it is cut from (None on a lattice)), its size checked
+    before its lattice is made (:func:`.specimen.check_size`)."""
+    n_z = n_z or (2 * n if tensile_strength else n)
+    if n * n * n_z > MAX_SPECIMEN:   # before its lattice is made (2**31 hung here)
+        raise SceneError("size", n, f"a specimen of at most {MAX_SPECIMEN} particles (the virtual "
+                         f"tests run it many times): {n} x {n} x {n_z} is {n * n * n_z}")
+    packing = make_cell("random", n_random=n ** 3, seed=0) if lattice == "random" else None
+    check_size(lattice, n, n_z, r_infl, cell=packing, tension=tensile_strength is not None)
+    return n_z, packing
+
+
+def _elastic_record(lattice, r_infl, fit, young, poisson, f, particles: int, shape: list, spec) -> dict:
+    """The "calibration" record of the elastic stage: targets, the periodic cell's
+    moduli, the fit's iterations and checks, the specimen's E and nu."""
     cal = {"lattice": lattice, "r_infl": float(r_infl), "fit": fit,
            "target": {"young": float(young)},
            "periodic": {"young": f.young, "poisson": f.poisson, "zener": f.moduli["zener"],
@@ -120,35 +149,34 @@ def calibrate(lattice: str, r_infl: float, young: float, poisson: float | None =
            "reachable_poisson": list(f.reachable),
            "elastic_fit": {"iterations": f.iterations, "final_loss": f.loss_history[-1] if f.loss_history else 0.0,
                            "young_rel_error": f.young_rel_error, "gradient_check": f.grad_check},
-           "specimen": {"particles": model.n, "shape": [n, n, n_z], "young": float(spec["E"]),
+           "specimen": {"particles": particles, "shape": shape, "young": float(spec["E"]),
                         "poisson": float(spec["nu"])}}
     if poisson is not None:
         cal["target"]["poisson"] = float(poisson)
         cal["elastic_fit"]["poisson_error"] = f.poisson_error
-    out = {"r_infl": float(r_infl), "young": float(young), "bar_modulus": f.bar_modulus,
-           "area_factor": f.area_factor, "area_exponent": f.area_exponent}
-    if multibody:
-        out["multibody_shear"] = f.multibody_shear
-    if density is not None:
-        out["density"] = float(density)
-    if tensile_strength is not None:
-        cal["target"]["tensile_strength"] = float(tensile_strength)
-        if say:
-            say("strength fit: tension to failure of the specimen")
-        ft, it, gc, rec0 = fit_strength(model, params, v_cell, tensile_strength, log=say)
-        p2 = dataclasses.replace(params, tensile_strength=jnp.asarray([ft]))
-        if say:
-            say(f"strength fit: {it} iterations, bond tensile_strength {ft:.6g} Pa; tension to failure again")
-        achieved, _, rec = tension_to_failure(model, p2, v_cell, log=say)
-        if say:
-            say(f"specimen: f_t = {float(achieved):.6g} Pa")
-        cal["strength_fit"] = {"iterations": it, "start_strength": rec0["events"][rec0["peak_event"]]["stress"],
-                               "gradient_check": gc, "bond_critical_strain": ft / young}
-        cal["specimen"]["tensile_strength"] = float(achieved)
-        cal["specimen"]["failure_events"] = len(rec["events"])
-        cal["specimen"]["peak_event"] = rec["peak_event"]
-        out["tensile_strength"] = ft
-    return {"name": name, "material": out, "calibration": cal}
+    return cal
+
+
+def _strength_stage(model, params, v_cell, tensile_strength: float, young: float, cal: dict, say) -> float:
+    """Fit the bond tensile strength to the target f_t (:func:`fit_strength`), run the
+    tension test to failure again with it and book both in ``cal``; returns the fitted
+    tensile_strength [Pa]."""
+    cal["target"]["tensile_strength"] = float(tensile_strength)
+    if say:
+        say("strength fit: tension to failure of the specimen")
+    ft, it, gc, rec0 = fit_strength(model, params, v_cell, tensile_strength, log=say)
+    p2 = dataclasses.replace(params, tensile_strength=jnp.asarray([ft]))
+    if say:
+        say(f"strength fit: {it} iterations, bond tensile_strength {ft:.6g} Pa; tension to failure again")
+    achieved, _, rec = tension_to_failure(model, p2, v_cell, log=say)
+    if say:
+        say(f"specimen: f_t = {float(achieved):.6g} Pa")
+    cal["strength_fit"] = {"iterations": it, "start_strength": rec0["events"][rec0["peak_event"]]["stress"],
+                           "gradient_check": gc, "bond_critical_strain": ft / young}
+    cal["specimen"]["tensile_strength"] = float(achieved)
+    cal["specimen"]["failure_events"] = len(rec["events"])
+    cal["specimen"]["peak_event"] = rec["peak_event"]
+    return ft
 
 
 def _plain(v):

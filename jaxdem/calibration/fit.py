@@ -148,25 +148,8 @@ def fit_elastic(kind: str, r_infl: float, young: float, poisson: float | None = 
     pb = periodic_bonds(cell, r_infl)
     fixed = float(bar_modulus if bar_modulus is not None else young) if fit == "area_factor" \
         else float(area_factor)
-    if multibody:
-        if poisson is None:
-            raise SceneError("poisson", None, "a target nu for the multibody term to fit")
-        lo, hi, g_max = reachable_nu_multibody(pb, measure, area_exponent)
-        _check_target(kind, r_infl, measure, young, poisson, lo, hi, multibody=True,
-                      central=lambda: reachable_nu(pb, measure)[:2])
-    else:
-        lo, hi, pg, nug = reachable_nu(pb, measure)
-        _check_target(kind, r_infl, measure, young, poisson, lo, hi)
-
-    def unpack(theta):
-        scale = jnp.exp(theta[0])
-        a, ep = (scale, fixed) if fit == "area_factor" else (fixed, scale)
-        if multibody:
-            return a, area_exponent, ep, jnp.exp(theta[1])
-        return a, theta[1], ep, None
-
-    def forward(theta):
-        return response(pb, *unpack(theta)[:3], measure, multibody_shear=unpack(theta)[3])
+    lo, hi, pg, nug, g_max = _reachable(kind, r_infl, measure, young, poisson, pb, multibody, area_exponent)
+    unpack, forward = _parametrisation(pb, measure, fit, fixed, multibody, area_exponent)
 
     def residual(theta):
         E, nu = forward(theta)
@@ -188,28 +171,13 @@ def fit_elastic(kind: str, r_infl: float, young: float, poisson: float | None = 
         p0 = 0.0 if poisson is None else _nearest_root(pg, nug, poisson)
         E1, _ = forward(jnp.array([0.0, p0]))
         start = (float(young / E1), p0)
-    if multibody:
-        theta = jnp.array([np.log(start[0]), np.log(start[1])])
-    else:
-        theta = jnp.array([np.log(start[0]), start[1] if poisson is not None else 0.0])
+    theta = _theta_of(start, multibody, poisson)
     if poisson is None:  # the exponent stays where it is: fit the scale only
         mask = jnp.array([1.0, 0.0])
         loss_m = lambda th: loss(th * mask + theta * (1 - mask))
     else:
         loss_m = loss
-    opt = optax.lbfgs()
-    state = opt.init(theta)
-    vg = optax.value_and_grad_from_state(loss_m)
-    step = jax.jit(lambda th, st: _lbfgs_step(opt, vg, loss_m, th, st))
-    hist = []
-    it = 0
-    for it in range(1, max_iter + 1):
-        theta, state, value = step(theta, state)
-        hist.append(float(value))
-        if float(loss_m(theta)) < tol:
-            break
-        if log is not None and it % 10 == 0:
-            log(f"elastic fit: iteration {it}, loss {hist[-1]:.3g}")
+    theta, hist, it = _minimise(loss_m, theta, max_iter, tol, log)
     E, nu = (float(v) for v in forward(theta))
     a, p, ep, g = (float(v) if v is not None else None for v in unpack(theta))
     m = {k: float(v) for k, v in moduli(elastic_tensor(pb, a, p, ep, multibody_shear=g)).items()}
@@ -218,6 +186,65 @@ def fit_elastic(kind: str, r_infl: float, young: float, poisson: float | None = 
                target_young=young, target_poisson=np.nan if poisson is None else poisson,
                iterations=it, loss_history=hist, grad_check=gradient_check(loss_m, theta + 0.05),
                reachable=(lo, hi), moduli=m)
+
+
+def _reachable(kind, r_infl, measure, young, poisson, pb, multibody: bool, area_exponent: float):
+    """(nu_min, nu_max, the central bonds' grid of p and its nu (None with the
+    multibody term), the multibody term's g_max (None without)), the targets refused
+    where the range does not hold them (:func:`_check_target`)."""
+    if multibody:
+        if poisson is None:
+            raise SceneError("poisson", None, "a target nu for the multibody term to fit")
+        lo, hi, g_max = reachable_nu_multibody(pb, measure, area_exponent)
+        _check_target(kind, r_infl, measure, young, poisson, lo, hi, multibody=True,
+                      central=lambda: reachable_nu(pb, measure)[:2])
+        return lo, hi, None, None, g_max
+    lo, hi, pg, nug = reachable_nu(pb, measure)
+    _check_target(kind, r_infl, measure, young, poisson, lo, hi)
+    return lo, hi, pg, nug, None
+
+
+def _parametrisation(pb, measure, fit: str, fixed: float, multibody: bool, area_exponent: float):
+    """(unpack, forward) of the fit's variables theta = (log scale, p) or, with the
+    multibody term, (log scale, log g): unpack gives (a, p, E', g), forward the
+    arrangement's (E, nu)."""
+    def unpack(theta):
+        scale = jnp.exp(theta[0])
+        a, ep = (scale, fixed) if fit == "area_factor" else (fixed, scale)
+        if multibody:
+            return a, area_exponent, ep, jnp.exp(theta[1])
+        return a, theta[1], ep, None
+
+    def forward(theta):
+        return response(pb, *unpack(theta)[:3], measure, multibody_shear=unpack(theta)[3])
+    return unpack, forward
+
+
+def _theta_of(start: tuple, multibody: bool, poisson) -> jnp.ndarray:
+    """The fit's variables at ``start`` = (scale, p) or, with the multibody term,
+    (scale, g): (log scale, p) (p = 0 without a target nu) or (log scale, log g)."""
+    if multibody:
+        return jnp.array([np.log(start[0]), np.log(start[1])])
+    return jnp.array([np.log(start[0]), start[1] if poisson is not None else 0.0])
+
+
+def _minimise(loss, theta, max_iter: int, tol: float, log):
+    """optax L-BFGS on ``loss`` from ``theta`` until it falls below ``tol`` or after
+    ``max_iter`` iterations; returns (theta, the loss of every iteration, iterations)."""
+    opt = optax.lbfgs()
+    state = opt.init(theta)
+    vg = optax.value_and_grad_from_state(loss)
+    step = jax.jit(lambda th, st: _lbfgs_step(opt, vg, loss, th, st))
+    hist = []
+    it = 0
+    for it in range(1, max_iter + 1):
+        theta, state, value = step(theta, state)
+        hist.append(float(value))
+        if float(loss(theta)) < tol:
+            break
+        if log is not None and it % 10 == 0:
+            log(f"elastic fit: iteration {it}, loss {hist[-1]:.3g}")
+    return theta, hist, it
 
 
 def _central_shear(pb, measure, p):
