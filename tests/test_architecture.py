@@ -1,7 +1,10 @@
 """The extension points of docs/architecture.md, exercised as a user would use them:
 a force term of one's own added to a scene, and the one declaration of the material
-parameters that Params, the build and the sweep derive from."""
+parameters that Params, the build and the sweep derive from; and the size rule of the
+run path's functions."""
+import ast
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -70,3 +73,22 @@ def test_mixing_rules(name, a, b, want):
     assert K.mixed(name, a, b) == pytest.approx(want, rel=1e-15)
     tab = K.pair_table(name, np.array([a, b]))
     assert tab[0, 1] == tab[1, 0] == pytest.approx(want, rel=1e-15)
+
+
+#: the longest function of the run path (lines from ``def`` to its end, docstring included)
+MAX_FUNCTION_LINES = 60
+
+
+def test_run_path_functions_are_short():
+    """No function under jaxdem/ (but the benchmark tooling of jaxdem/benchmarks/) is
+    longer than MAX_FUNCTION_LINES, so that each says one thing and its name says
+    what. Reference: the source itself, parsed (ast: a function's lines run from its
+    ``def`` to its last statement)."""
+    root = Path(jd.__file__).parent
+    files = [f for f in sorted(root.rglob("*.py")) if "benchmarks" not in f.relative_to(root).parts]
+    assert len(files) > 30   # the package's modules, not an empty glob
+    long = [f"{f.relative_to(root)}: {n.name} ({n.end_lineno - n.lineno + 1} lines)"
+            for f in files for n in ast.walk(ast.parse(f.read_text()))
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))
+            and n.end_lineno - n.lineno + 1 > MAX_FUNCTION_LINES]
+    assert not long, "split into helpers that say what they do: " + "; ".join(long)
