@@ -50,6 +50,26 @@ class Topology:
     constraint_mask: Any = None
 
 
+def topology_of(a: dict, features, dtype) -> Topology:
+    """The :class:`Topology` of a model's host arrays ``a`` (:attr:`jaxdem.model.Model.a`)
+    as JAX arrays, with the fields its ``features`` need (floats in ``dtype``)."""
+    t = Topology(material=jnp.asarray(a["material"]), radius=jnp.asarray(a["radius"], dtype),
+                 volume=jnp.asarray(a["volume"], dtype))
+    if features.loads:
+        t = dataclasses.replace(t, body=jnp.asarray(a["body"]), load_body=jnp.asarray(a["load_body"]))
+    if features.group_loads:
+        t = dataclasses.replace(t, group_share=jnp.asarray(a["group_share"], dtype))
+    if features.constraints:
+        t = dataclasses.replace(t, constraint_group=jnp.asarray(a["constraint_group"]),
+                                constraint_mask=jnp.asarray(a["constraint_mask"]))
+    if features.bonds:
+        t = dataclasses.replace(t, pairs=jnp.asarray(a["pairs"]), r_e=jnp.asarray(a["r_e"], dtype),
+                                position=jnp.asarray(a["position"], dtype),
+                                bond_type=jnp.asarray(a["bond_type"]),
+                                completion=jnp.asarray(a["completion"], dtype))
+    return t
+
+
 @pytree_dataclass
 class PairCoefficients:
     """[M, M] tables of the pair values of the material parameters (the mixing rules

@@ -26,7 +26,7 @@ from . import fracture
 from . import granular as G
 from . import terms as T
 from .contacts import relative_position
-from .derive import Derived, Topology, derive
+from .derive import Derived, Topology, derive, topology_of
 from .errors import SceneError
 from .motion import tables_motion
 from .state import Params, Slots, State, StepOutput
@@ -125,22 +125,7 @@ class Model:
     def topology(self) -> Topology:
         """The scene's arrays that the step reads and never changes, as JAX arrays
         (:class:`jaxdem.derive.Topology`, :attr:`State.topology`)."""
-        a, dt_ = self.a, self.dtype
-        t = Topology(material=jnp.asarray(a["material"]), radius=jnp.asarray(a["radius"], dt_),
-                     volume=jnp.asarray(a["volume"], dt_))
-        if self.features.loads:
-            t = dataclasses.replace(t, body=jnp.asarray(a["body"]), load_body=jnp.asarray(a["load_body"]))
-        if self.features.group_loads:
-            t = dataclasses.replace(t, group_share=jnp.asarray(a["group_share"], dt_))
-        if self.features.constraints:
-            t = dataclasses.replace(t, constraint_group=jnp.asarray(a["constraint_group"]),
-                                    constraint_mask=jnp.asarray(a["constraint_mask"]))
-        if self.features.bonds:
-            t = dataclasses.replace(t, pairs=jnp.asarray(a["pairs"]), r_e=jnp.asarray(a["r_e"], dt_),
-                                    position=jnp.asarray(a["position"], dt_),
-                                    bond_type=jnp.asarray(a["bond_type"]),
-                                    completion=jnp.asarray(a["completion"], dt_))
-        return t
+        return topology_of(self.a, self.features, self.dtype)
 
     def _topology(self, state) -> Topology:
         """The topology ``state`` carries where it does, else the model's (as constants)."""
