@@ -4,16 +4,19 @@ theory with Timoshenko's shear correction (docs/examples.md, "Clamped cantilever
 The bar of examples/cantilever.toml (a [[groups]] clamp of its first two layers, a
 [[groups]] load on its last) is damped to rest under its tip load F. Its effective
 modulus is not the bars' E': a lattice's E follows from its bond stiffnesses, and a
-member a few particles thick, with its softer surface particles, is softer than the
-bulk. So the example measures the section's own stiffness by a static axial stretch of
-the same bar (x held at the root by a roller group, velocity = [0, nan, nan]; the same
-load along x at the tip), from the strains of the middle half of the bar: E =
-(F / A) / eps_x, nu = -(eps_y + eps_z) / (2 eps_x), and the bending stiffness of the
+section a few particles across differs from the bulk (the edges and corners the surface
+completion of the bonds cannot restore, and a bending stiffness below E b h^3 / 12:
+docs/calibration.md, "Members"). So the example measures the section's own stiffness
+by a static axial stretch of the same bar (x held at the root by a roller group,
+velocity = [0, nan, nan]; the same load along x at the tip), from the strains of the
+middle half of the bar: E = (F / A) / eps_x, nu = -(eps_y + eps_z) / (2 eps_x), and the bending stiffness of the
 section as it is, EI = sum_i E_i d^2 (z_i - z_c)^2 over one layer, E_i = sigma_xx,i /
 eps_x each particle's own modulus (Eq. 9's virial stress); for a uniform section of
-continuous material it is E b h^3 / 12. With them, the tip deflection of a cantilever
-of length L (from the last clamped layer's centres, which hold the bar, to the loaded
-layer's),
+continuous material it is E b h^3 / 12. The virial puts each bond's force at its two end
+rows, while bending strains a bond with a lateral offset as its midpoint, so this EI
+reads a few per cent above the bar's bending stiffness (docs/examples.md gives the
+measured excess). With them, the tip deflection of a cantilever of length L (from the
+last clamped layer's centres, which hold the bar, to the loaded layer's),
 
     delta = F L^3 / (3 EI) + F L / (kappa G A),   G = E / (2 (1 + nu)), A = b h,
     kappa = 10 (1 + nu) / (12 + 11 nu) (Cowper, rectangle),
@@ -21,7 +24,8 @@ layer's),
 and the deflection along the bar, w(x) = F x^2 (3 L - x) / (6 EI) + F x / (kappa G A).
 It also reports delta with EI = E b h^3 / 12 (the axial E times the continuum I).
 
-Writes docs/figures/cantilever_deflection.png and docs/figures/cantilever_summary.json.
+Writes docs/figures/cantilever_deflection.png and docs/figures/cantilever_summary.json
+(with --quick: cantilever_deflection_quick.png, cantilever_summary_quick.json).
 
     python examples/cantilever.py [--quick]   # --quick: a 20 x 4 x 4 bar
 """
