@@ -97,8 +97,9 @@ def test_specimen_gradient_matches_finite_differences(x64):
     f = lambda q: uniaxial(model, dataclasses.replace(p0, area_exponent=jnp.atleast_1d(q)), vc,
                            nbrs=nb, margin=0.0, tol=1e-14)["nu"]
     q, h = 0.5, 1e-4
-    g = float(jax.grad(f)(q))
-    fd = (float(f(q + h)) - float(f(q - h))) / (2 * h)
+    g = float(jax.jit(jax.grad(f))(q))
+    fj = jax.jit(f)                              # one compilation for both FD points
+    fd = (float(fj(q + h)) - float(fj(q - h))) / (2 * h)
     assert abs(g - fd) < 1e-5 * abs(fd)  # FD truncation O(h^2) ~ 1e-8 relative; cg tol 1e-14
 
 

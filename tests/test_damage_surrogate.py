@@ -57,10 +57,11 @@ V0 = np.array([[-1.0, 0, 0], [1.0, 0, 0]])   # 2 m/s apart: the bond breaks afte
 
 def final_speed(model, n=600):
     p0 = model.params()
+    nbrs = model.init_state(p0).nbrs   # the contact list, allocated outside jit
 
     def f(ft):
         p = dataclasses.replace(p0, tensile_strength=jnp.atleast_1d(ft))
-        st = model.run(p, model.init_state(p, velocity=V0), n)
+        st = model.run(p, model.init_state(p, nbrs, velocity=V0), n)
         return st.v[1, 0] - st.v[0, 0]
     return f
 
@@ -70,10 +71,11 @@ def test_gradient_through_fracture_matches_finite_differences(x64):
     # the gradient exists and equals central FD (h = 5 Pa of 5e4, truncation ~1e-8);
     # the sharp criterion gives no gradient (the break is a step function)
     f = final_speed(pair(0.2))
-    g = float(jax.grad(f)(5e4))
-    fd = (float(f(5e4 + 5.0)) - float(f(5e4 - 5.0))) / 10.0
+    g = float(jax.jit(jax.grad(f))(5e4))
+    fj = jax.jit(f)                              # one compilation for both FD points
+    fd = (float(fj(5e4 + 5.0)) - float(fj(5e4 - 5.0))) / 10.0
     assert g < 0 and abs(g - fd) < 1e-4 * abs(fd)      # a stronger bond absorbs more
-    assert float(jax.grad(final_speed(pair(0.0)))(5e4)) == 0.0
+    assert float(jax.jit(jax.grad(final_speed(pair(0.0))))(5e4)) == 0.0
 
 
 def test_bias_shrinks_with_the_band_and_energy_balances(x64):

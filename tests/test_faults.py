@@ -313,8 +313,14 @@ def test_an_interrupt_that_lands_in_a_finalizer_still_stops_the_run(tmp_path, mo
             Finalized()   # made and dropped at once
     monkeypatch.setattr(jaxdem.io.ResultWriter, "append", append_then_finalize)
     out = tmp_path / "int.h5"
-    with pytest.raises(Interrupted) as e:
-        jd.simulate(tiny(), out)
+    # Python's own SIGINT handler, whatever this process inherited (a background job
+    # starts with SIGINT ignored, which jaxdem leaves as it is)
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(Interrupted) as e:
+            jd.simulate(tiny(), out)
+    finally:
+        signal.signal(signal.SIGINT, inherited)
     assert e.value.frames_kept == 2 and f"continue with `jaxdem run --resume {out}`" in str(e.value)
     with h5py.File(out) as f:
         assert read_checkpoint(f, arrays=False)["meta"]["n_frames"] == 2 and not f.attrs["writing"]

@@ -255,7 +255,7 @@ def test_grad_through_history_rotations_and_rolling(x64):
         p = dataclasses.replace(p0, friction=jnp.atleast_1d(mu), wall_friction=jnp.stack([mu, mu]))
         st = model.run(p, model.init_state(p, nbrs=nbrs), 250)
         return jnp.sum(st.x[:, 0]) + R * jnp.sum(st.omega[:, 1])
-    g = float(jax.grad(f)(0.5))
+    g = float(jax.jit(jax.grad(f))(0.5))
     h = 5e-7
     fj = jax.jit(f)                              # one compilation for both FD points
     fd = float((fj(0.5 + h) - fj(0.5 - h)) / (2 * h))

@@ -44,7 +44,7 @@ def test_forces_are_minus_gradient_and_objective(x64):
 
     u = jnp.asarray(rng.normal(size=x0.shape) * 2e-4)
     F = model.forces(p, d, jnp.asarray(x0), jnp.zeros_like(st.x), 0.0, st.intact, st.nbrs, u=u)[0]
-    G = -jax.grad(energy)(u)
+    G = -jax.jit(jax.grad(energy))(u)
     scale = float(jnp.max(jnp.abs(G)))
     assert float(jnp.max(jnp.abs(F - G))) < 1e-10 * scale
     # the energy is objective, so its forces carry no net force or torque
@@ -123,7 +123,7 @@ def test_stable_dt_bound_holds_with_multibody(x64, g=0.5):
         return model.forces(p, d, xf.reshape(-1, 3), jnp.zeros_like(st.x), 0.0, st.intact,
                             st.nbrs)[1].elastic
 
-    K = np.asarray(jax.hessian(energy)(st.x.reshape(-1)))
+    K = np.asarray(jax.jit(jax.hessian(energy))(st.x.reshape(-1)))
     mi = np.repeat(1 / np.sqrt(np.asarray(d.mass)), 3)
     exact = 2 / np.sqrt(np.linalg.eigvalsh(mi[:, None] * K * mi[None, :]).max())
     est = model.dt_info["limit"]

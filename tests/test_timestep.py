@@ -59,7 +59,7 @@ def test_block_estimate_is_safe_and_not_wasteful(x64):
         _, aux = model.forces(p, d, xf.reshape(-1, 3), jnp.zeros_like(st.x), 0.0, st.intact, st.nbrs)
         return aux.elastic
 
-    K = np.asarray(jax.hessian(energy)(st.x.reshape(-1)))
+    K = np.asarray(jax.jit(jax.hessian(energy))(st.x.reshape(-1)))
     minv = np.repeat(1 / np.sqrt(np.asarray(d.mass)), 3)
     w_max = np.sqrt(np.linalg.eigvalsh(minv[:, None] * K * minv[None, :]).max())
     exact = 2 / w_max
