@@ -58,7 +58,7 @@ def test_calibrated_concrete_reproduces_targets(x64):
     assert abs(float(m["E_axis"]) / 30e9 - 1) < 0.02 and abs(float(m["nu_axis"]) - 0.18) < 0.01
     model, vc = specimen_model("cubic", 6, mat, n_z=12)
     nb = specimen_neighbors(model)
-    r = uniaxial(model, model.params(), vc, nbrs=nb)
+    r = jax.jit(lambda p: uniaxial(model, p, vc, nbrs=nb))(model.params())   # compiled: eager cg is slow
     assert abs(float(r["E"]) / 30e9 - 1) < 0.02 and abs(float(r["nu"]) - 0.18) < 0.01
     s, _, _ = tension_to_failure(model, model.params(), vc)
     assert abs(float(s) / 2.7e6 - 1) < 0.05

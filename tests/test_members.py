@@ -79,5 +79,6 @@ def test_bar_axial_modulus_is_the_calibrated_young_modulus(x64, n):
     # 0.998 at n = 4, 1.002 at n = 6; with plain bonds 0.912 and 0.940, calibration/members.json)
     mat = read_material(CALIBRATION / "concrete.toml", "concrete")
     model, vc = specimen_model("cubic", n, mat, n_z=12, surface_correction=True)
-    E = float(uniaxial(model, model.params(), vc, nbrs=specimen_neighbors(model), margin=0.0)["E"])
+    nb = specimen_neighbors(model)
+    E = float(jax.jit(lambda p: uniaxial(model, p, vc, nbrs=nb, margin=0.0))(model.params())["E"])
     assert abs(E / mat.young - 1) < 0.02

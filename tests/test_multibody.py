@@ -151,7 +151,8 @@ def test_specimen_with_multibody_matches_the_periodic_tensor(x64):
     mat = jd.Material("m", density=2300.0, young=3e10, area_factor=a, multibody_shear=g,
                       tensile_strength=1e6, r_infl=4.0)
     model, vc = specimen_model("cubic", 6, mat)
-    r = uniaxial(model, model.params(), vc, nbrs=specimen_neighbors(model))
+    nb = specimen_neighbors(model)
+    r = jax.jit(lambda p: uniaxial(model, p, vc, nbrs=nb))(model.params())   # compiled: eager cg is slow
     assert abs(float(r["E"]) / float(ref["E_axis"]) - 1) < 0.01
     assert abs(float(r["nu"]) - float(ref["nu_axis"])) < 0.005
     # and the term matters here: central bonds alone give nu = 0.2217 on this lattice
