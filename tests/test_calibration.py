@@ -76,8 +76,8 @@ def test_specimen_approaches_periodic_tensor_as_it_grows(x64):
     errs = []
     for n in (4, 5, 6):
         model, vc = specimen_model("cubic", n, mat, surface_correction=False)
-        p = model.params()
-        u, setup = solve(model, p, nbrs=specimen_neighbors(model))
+        p, nb = model.params(), specimen_neighbors(model)
+        u, setup = jax.jit(lambda p: solve(model, p, nbrs=nb))(p)   # compiled: eager cg is slow
         sig, eps = measure(model, p, u, setup, vc)  # whole cross-section
         errs.append(abs(float(sig[2, 2] / eps[2, 2]) / E0 - 1))
     assert errs[0] > errs[1] > errs[2]
