@@ -159,7 +159,7 @@ def simulate(scene: Scene, out: str | Path | None = None, *, precision: str | No
     checkpoint of the whole state. After each chunk
     the contact neighbour list is checked for overflow; on overflow it is reallocated
     with more room and the chunk is redone from its saved start, so no interaction is
-    dropped. ``params`` (a :class:`~jaxdem.model.Params`) replaces the scene's
+    dropped. ``params`` (a :class:`~jaxdem.state.Params`) replaces the scene's
     parameters; ``precision`` overrides ``run.precision``; ``neighbor_capacity`` sets
     the initial room of the contact list in pairs (default: capacity_multiplier x the
     pairs found at the start, and at least one per particle).
