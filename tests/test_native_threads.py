@@ -82,9 +82,10 @@ def _same(a, b, tol=TOL):
     assert np.max(np.abs(a - b), initial=0.0) <= tol * scale, (np.max(np.abs(a - b)), scale)
 
 
-def _compare(call, work):
+def _compare(call, work, tol=TOL, exact=()):
     """``call()`` at 1 thread against 2 and 3 threads (each split into that many parts:
-    ``work`` items), and twice at each count, bitwise."""
+    ``work`` items), and twice at each count, bitwise. The outputs at the positions
+    ``exact`` (of the result's leaves) must equal the one-thread ones bitwise too."""
     with NV.using_threads(1):
         one = jax.device_get(call())
     for t in THREADS:
@@ -92,8 +93,10 @@ def _compare(call, work):
             assert NV.parts(work) == t, (t, work)
             got = jax.device_get(call())
             again = jax.device_get(call())
-        for a, b, c in zip(jax.tree.leaves(got), jax.tree.leaves(one), jax.tree.leaves(again)):
-            _same(a, b)
+        for k, (a, b, c) in enumerate(zip(jax.tree.leaves(got), jax.tree.leaves(one), jax.tree.leaves(again))):
+            _same(a, b, tol)
+            if k in exact:
+                np.testing.assert_array_equal(a, b)
             np.testing.assert_array_equal(a, c)   # the same count: the same bits
     return one
 
@@ -173,6 +176,77 @@ def test_walls_kernel_threaded_equals_one_thread(x64):
                                     f(R), f(mass), f(mat), f(mp), f(wp), virial=True))
     F, Fd, react, sc, W = _compare(call, n * len(cfg) // 8)
     assert np.all(np.max(np.abs(react), axis=1) > 0)   # every boundary pushes
+
+
+@pytestmark_native
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_granular_kernels_threaded_equal_one_thread(precision):
+    """The granular kernels (extras.cc: tangential springs with history, spins, rolling
+    springs; dashpots, bond-masked slots, padding) on a packed bed of 17576 grains, the
+    contacts over its sorted list (about 1.6e5 slots) and six boundaries (five planes,
+    one of them with Eq. 5 friction instead of the spring, and a moving box), from
+    springs of random length, some past their Coulomb cap and some within it. The
+    springs of each slot and of each particle at each boundary are computed by the one
+    part that owns them: equal bitwise at every count. Forces, torques, energies and
+    reactions are regrouped sums: float64 to 1e-12 of the largest value (as above),
+    float32 to 1e-5 (a regrouped float32 sum differs by a few ulps, 6e-8 each, of its
+    largest term)."""
+    with jax.enable_x64(precision == "float64"):
+        _granular_kernels(precision)
+
+
+def _granular_kernels(precision):
+    dt_ = jnp.float64 if precision == "float64" else jnp.float32
+    tol = TOL if precision == "float64" else 1e-5
+    G = NV.GranularFlag
+    x, pairs, rng = _cloud(n=17576)
+    n, P = len(x), len(pairs)
+    cap = P + 100
+    mat = rng.integers(0, 2, n).astype(np.int32)
+    R = np.where(mat == 0, 0.01, 0.0095)
+    mass = 2500 * 4 / 3 * np.pi * R ** 3 * (1 + mat)
+    full = lambda a: np.broadcast_to(np.asarray(a, float), (2, 2))
+    tab = np.stack([full([[1e7, 2e7], [2e7, 5e7]]), full(0.6), full(0.25), full(0.2), full(0.1),
+                    full([[0.5, 0.3], [0.3, 0.4]]), full(0.3), full(0.2), full(0.05)]).reshape(9, 4)
+    nb = P // 3
+    slot = np.where(np.arange(cap) < nb, np.arange(cap), -1).astype(np.int32)
+    intact = rng.integers(0, 2, nb).astype(bool)
+    idx = np.full((2, cap), n, np.int32)
+    idx[:, :P] = pairs.T
+    # spring lengths 1e-5..1e-1 m: the Coulomb cap of a pair is reached near 1e-3 m
+    spring = lambda *shape: rng.normal(0, 1, shape) * 10.0 ** rng.uniform(-5, -1, shape[:-1] + (1,))
+    f = lambda a: jnp.asarray(a, dt_)
+    x0, u, v, om = f(x), f(rng.normal(0, 1e-4, (n, 3))), f(rng.normal(0, 0.1, (n, 3))), f(rng.normal(0, 10, (n, 3)))
+    rest = (f(R), f(mass), jnp.asarray(mat))
+    flags = G.DAMPING | G.FRICTION | G.EXCLUSIVE | G.HISTORY | G.ROTATIONS | G.ROLLING
+    contacts = jax.jit(lambda: NV.granular_contacts(flags, x0, u, v, om, jnp.asarray(idx), *rest, f(tab),
+                                                    jnp.asarray(slot), jnp.asarray(intact), f(spring(cap, 3)),
+                                                    f(spring(cap, 3)), 1e-5))
+    F, Fd, Tq, e, es, st, sr = _compare(contacts, P, tol, exact=(5, 6))
+    held = lambda s: np.any(s != 0, axis=-1)
+    assert held(st).sum() > n and held(sr).sum() > n and not held(st)[P:].any()   # in touch; padding none
+    assert float(e) > 0 and float(es) > 0 and np.max(np.abs(Tq)) > 0
+
+    lo, hi = x.min(0) + 0.004, x.max(0) - 0.004   # the outer layers overlap the planes
+    planes = [(lo, (0.02, 0.0, 1.0)), (lo, (1.0, 0.03, 0.0)), (hi, (-1.0, 0.0, 0.02)),
+              (lo, (0.0, 1.0, -0.02)), (hi, (0.01, -1.0, 0.0))]
+    B = len(planes) + 1
+    wp = np.zeros((B, 16))
+    for b, (point, normal) in enumerate(planes):
+        wp[b, 0:3], wp[b, 6:9] = point, np.asarray(normal) / np.linalg.norm(normal)
+    wp[5, 0:3], wp[5, 6:9] = 0.5 * (lo + hi), (0.05, 0.04, 0.06)
+    wp[:, 9:12] = rng.normal(0, 0.2, (B, 3))
+    wp[:, 12:16] = [1e8, -1.0, -1.0, 0.3]
+    every = int(G.DAMPING | G.FRICTION | G.HISTORY | G.ROTATIONS | G.ROLLING)
+    wf = np.array([every, int(G.DAMPING | G.FRICTION | G.ROTATIONS), every, every, every, every | int(G.BOX)],
+                  np.int32)
+    mp = np.array([[1e7, 3e7], [0.6, 0.8], [0.25, 0.2], [0.2, 0.1], [0.1, 0.2], [0.3, 0.25], [0.2, 0.3],
+                   [0.05, 0.1]])
+    walls = jax.jit(lambda: NV.granular_walls(wf, x0, u, v, om, *rest, f(mp), f(wp), f(spring(B, n, 3)),
+                                              f(spring(B, n, 3)), 1e-5))
+    F, Fd, Tq, react, sc, st, sr = _compare(walls, n * B // 8, tol, exact=(5, 6))
+    assert all(held(st[b]).any() for b in (0, 2, 3, 4, 5)) and not held(st[1]).any()   # plane 1: Eq. 5
+    assert np.all(np.max(np.abs(react), axis=1) > 0) and np.max(np.abs(Tq)) > 0 and float(sc[3]) > 0
 
 
 @pytestmark_native

@@ -19,9 +19,10 @@ the kernel once per batch member. The kernels are used only on the CPU backend
 (:func:`available`; the choice is :func:`jaxdem.build.build`'s), and the pure-JAX
 terms where no compiler is found or ``JAXDEM_NATIVE=0``; tests compare the two.
 
-Threads: the contact, bond, boundary and list kernels split their work into
+Threads: every kernel but ``Gone`` (contacts, bonds, boundaries, the list build,
+the granular contacts and boundaries) splits its work into
 :func:`threads` parts (``JAXDEM_THREADS``, default the CPUs the process may use;
-:func:`set_threads`) and run them on XLA's own intra-op thread pool, the pair passes
+:func:`set_threads`) and runs them on XLA's own intra-op thread pool, the pair passes
 with a private halo per part summed in part order (``parallel.h``): results are
 deterministic for a given thread count and equal to the one-thread results to
 round-off. Below a few thousand items a kernel stays on one thread.
@@ -49,7 +50,7 @@ import jax.numpy as jnp
 
 #: the kernels of each source (a library of its own per float type): kernels.cc the
 #: default laws and the contact list, extras.cc the granular terms (jaxdem.granular).
-#: The thread count (:func:`set_threads`) is kernels.cc's.
+#: Each library holds the thread count of its kernels (:func:`set_threads` sets all).
 LIBRARIES = {"kernels": ("Contacts", "Bonds", "Walls", "Pairs", "Gone"),
              "extras": ("GranularContacts", "GranularWalls")}
 # the sources and the headers they include (hashed into every library's cache key):
@@ -162,13 +163,13 @@ def _library(source: str, tag: str):
     for name in LIBRARIES[source]:
         jax.ffi.register_ffi_target(f"jaxdem_{name}_{tag}", jax.ffi.pycapsule(getattr(lib, f"Jaxdem{name}{tag}")),
                                     platform="cpu")
-    if source == "kernels":   # the threads of its kernels
-        lib.JaxdemSetThreads.argtypes = [ctypes.c_int32]
-        lib.JaxdemThreads.restype = ctypes.c_int32
-        lib.JaxdemPartsFor.argtypes = [ctypes.c_int64]
-        lib.JaxdemPartsFor.restype = ctypes.c_int32
-        lib.JaxdemSetThreads(threads())
-        _lib.append(lib)
+    # the thread count, which each library holds for its own kernels
+    lib.JaxdemSetThreads.argtypes = [ctypes.c_int32]
+    lib.JaxdemThreads.restype = ctypes.c_int32
+    lib.JaxdemPartsFor.argtypes = [ctypes.c_int64]
+    lib.JaxdemPartsFor.restype = ctypes.c_int32
+    lib.JaxdemSetThreads(threads())
+    _lib.append(lib)
     return lib
 
 
@@ -193,7 +194,7 @@ def _load() -> str | None:
     return "ok"
 
 
-_lib: list = []          # the loaded libraries of kernels.cc (one per float type), which hold the thread count
+_lib: list = []          # the loaded libraries (kernels.cc first), each holding its kernels' thread count
 _threads: list[int] = []  # set_threads's count (none: default_threads())
 
 

@@ -14,14 +14,27 @@
 // -k s - g v capped at the Coulomb limit, s = -F / k when it slides, forgotten when
 // the contact opens), the torques -R n x F of the contact force and the rolling couple
 // R_eff n x F_r.
+//
+// Threads: both kernels split their work over XLA's intra-op pool as kernels.cc's
+// contact and walls kernels do (parallel.h): the contact slots into runs cut where i
+// changes, the particles into blocks. A spring (of a slot, of a particle at a
+// boundary) is computed and written by the one part that owns it, so the springs are
+// the same for any thread count; the per-particle sums and the energies are regrouped
+// by part, in part order (deterministic, equal to one thread to round-off).
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <utility>
+#include <vector>
 
 #include "xla/ffi/api/ffi.h"
 #include "law.h"
+#include "parallel.h"
 
 namespace ffi = xla::ffi;
+using jaxdem::PairParts;
+using jaxdem::PartRows;
 
 namespace {
 
@@ -88,66 +101,56 @@ inline T spring_slider(const T* s0, const T* n, const T* vel, T dt, T k, T g, T 
   return T(0.5) * k * dot(s, s);
 }
 
-// Granular contacts over the slots of a contact list (terms.contacts_granular).
-// flags: granular_flag. omega (N, 3) with kRotations, else empty; tables: (9, nm * nm)
-// pair-type coefficients e, ac, alpha, lam, zt, mu (derive.CONTACT_TABLE) and
-// k_t / k_n, k_r / k_n, mu_r (zeros where unused); st, sr: the tangential (with
-// kHistory and kFriction) and rolling (kRolling) springs of each slot (capacity, 3),
-// else empty; dt (1). Returns the force and its dissipative part, the torques (with
-// kRotations), (elastic energy of the normal law, the springs' energy) and the
-// springs after the step (zero in every slot not in touch).
-template <ffi::DataType DT>
-ffi::Error GranularContacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
-                            ffi::Buffer<DT> wb, ffi::Buffer<ffi::S32> idxb, ffi::Buffer<DT> radb,
-                            ffi::Buffer<DT> massb, ffi::Buffer<ffi::S32> matb, ffi::Buffer<DT> tabb,
-                            ffi::Buffer<ffi::S32> slotb, ffi::Buffer<ffi::PRED> intactb,
-                            ffi::Buffer<DT> stb, ffi::Buffer<DT> srb, ffi::Buffer<DT> dtb,
-                            ffi::ResultBuffer<DT> Fb, ffi::ResultBuffer<DT> Fdb,
-                            ffi::ResultBuffer<DT> Tb, ffi::ResultBuffer<DT> eb,
-                            ffi::ResultBuffer<DT> stnb, ffi::ResultBuffer<DT> srnb, int64_t flags) {
-  using T = ffi::NativeType<DT>;
-  const int64_t n = radb.element_count();
-  const int64_t cap = idxb.element_count() / 2;
-  const int64_t nt = tabb.element_count() / 9;
-  const int nm = static_cast<int>(std::lround(std::sqrt(double(nt))));
-  const bool damping = flags & granular_flag::kDamping, friction = flags & granular_flag::kFriction,
-             exclusive = flags & granular_flag::kExclusive, rot = flags & granular_flag::kRotations,
-             rolling = flags & granular_flag::kRolling;
-  const bool hist = (flags & granular_flag::kHistory) && friction;
-  const T *__restrict x0 = x0b.typed_data(), *__restrict u = ub.typed_data(),
-          *__restrict v = vb.typed_data(), *__restrict w = wb.typed_data();
-  const int32_t *__restrict I = idxb.typed_data(), *__restrict J = I + cap;
-  const T *__restrict R = radb.typed_data(), *__restrict M = massb.typed_data(),
-          *__restrict tab = tabb.typed_data();
-  const int32_t* __restrict mat = matb.typed_data();
-  const int32_t* __restrict slot = slotb.typed_data();
-  const bool* __restrict intact = intactb.typed_data();
-  const T *__restrict st = stb.typed_data(), *__restrict sr = srb.typed_data();
-  const T dt = dtb.typed_data()[0];
-  T* F = Fb->typed_data();
-  T* Fd = Fdb->typed_data();
-  T* Tq = Tb->typed_data();
-  T* stn = stnb->typed_data();
-  T* srn = srnb->typed_data();
-  std::memset(F, 0, sizeof(T) * 3 * n);
-  std::memset(Fd, 0, sizeof(T) * 3 * n);
-  if (rot) std::memset(Tq, 0, sizeof(T) * 3 * n);
-  if (hist) std::memset(stn, 0, sizeof(T) * 3 * cap);
-  if (rolling) std::memset(srn, 0, sizeof(T) * 3 * cap);
+// The inputs of the granular contact kernel (GranularContacts).
+template <typename T>
+struct GranularInputs {
+  const T *x0, *u, *v, *w, *R, *M, *tab, *st, *sr;
+  const int32_t *I, *J, *mat, *slot;
+  const bool* intact;
+  T dt;
+  int64_t n, nt;
+  int nm;
+  bool damping, friction, exclusive, rot, rolling, hist;
+};
+
+// The slots [p0, p1) of the granular contact kernel (one part of it): the force, its
+// dissipative part and (with rotations) the torque added into the rows F, Fd, Tq
+// (jaxdem::PartRows: the part's own rows in place, the others in its halo), the
+// springs of these slots written to stn, srn (zero where not in touch: each slot is
+// the part's alone). Returns (elastic energy of the normal law, springs' energy).
+template <typename T, typename Rows>
+std::pair<double, double> granular_contacts_part(const GranularInputs<T>& in, int64_t p0, int64_t p1,
+                                                 const Rows F, const Rows Fd, const Rows Tq, T* stn,
+                                                 T* srn) {
+  const T *__restrict x0 = in.x0, *__restrict u = in.u, *__restrict v = in.v, *__restrict w = in.w;
+  const T *__restrict R = in.R, *__restrict M = in.M, *__restrict tab = in.tab;
+  const T *__restrict st = in.st, *__restrict sr = in.sr;
+  const int32_t *__restrict I = in.I, *__restrict J = in.J, *__restrict mat = in.mat, *__restrict slot = in.slot;
+  const bool* __restrict intact = in.intact;
+  const int64_t n = in.n, nt = in.nt;
+  const int nm = in.nm;
+  const bool damping = in.damping, friction = in.friction, exclusive = in.exclusive, rot = in.rot,
+             rolling = in.rolling, hist = in.hist;
+  const T dt = in.dt;
+  if (hist) std::memset(stn + 3 * p0, 0, sizeof(T) * 3 * (p1 - p0));
+  if (rolling) std::memset(srn + 3 * p0, 0, sizeof(T) * 3 * (p1 - p0));
   // particle i's force, dissipative part and torque as running sums, flushed when i
   // changes (the list is sorted by i)
   int64_t cur = -1;
   T fi[3] = {0, 0, 0}, gi[3] = {0, 0, 0}, ti[3] = {0, 0, 0};
   auto flush = [&]() {
-    if (cur >= 0)
-      for (int q = 0; q < 3; ++q) {
-        F[3 * cur + q] += fi[q], Fd[3 * cur + q] += gi[q];
-        if (rot) Tq[3 * cur + q] += ti[q];
+    if (cur >= 0) {
+      T *a = F.row(cur), *b = Fd.row(cur);
+      for (int q = 0; q < 3; ++q) a[q] += fi[q], b[q] += gi[q];
+      if (rot) {
+        T* c = Tq.row(cur);
+        for (int q = 0; q < 3; ++q) c[q] += ti[q];
       }
+    }
     for (int q = 0; q < 3; ++q) fi[q] = gi[q] = ti[q] = T(0);
   };
   double energy = 0.0, spring = 0.0;
-  for (int64_t p = 0; p < cap; ++p) {
+  for (int64_t p = p0; p < p1; ++p) {
     const int64_t i = I[p], j = J[p];
     if (i >= n || j >= n) continue;
     if (exclusive && slot[p] >= 0 && intact[slot[p]]) continue;   // the bond acts instead
@@ -192,9 +195,12 @@ ffi::Error GranularContacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer
       flush();
       cur = i;
     }
-    for (int k = 0; k < 3; ++k) {
-      fi[k] += f[k], gi[k] += g[k];
-      F[3 * j + k] -= f[k], Fd[3 * j + k] -= g[k];
+    {
+      T *a = F.row(j), *b = Fd.row(j);
+      for (int k = 0; k < 3; ++k) {
+        fi[k] += f[k], gi[k] += g[k];
+        a[k] -= f[k], b[k] -= g[k];
+      }
     }
     if (rot) {   // -R n x f on both grains, the rolling couple +-R_eff n x F_r
       T c[3], tq_i[3], tq_j[3];
@@ -212,10 +218,76 @@ ffi::Error GranularContacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer
         cross(nrm, fr, cp);
         for (int k = 0; k < 3; ++k) tq_i[k] = tq_i[k] + reff * cp[k], tq_j[k] = tq_j[k] - reff * cp[k];
       }
-      for (int k = 0; k < 3; ++k) ti[k] += tq_i[k], Tq[3 * j + k] += tq_j[k];
+      T* c_j = Tq.row(j);
+      for (int k = 0; k < 3; ++k) ti[k] += tq_i[k], c_j[k] += tq_j[k];
     }
   }
   flush();
+  return {energy, spring};
+}
+
+// Granular contacts over the slots of a contact list (terms.contacts_granular).
+// flags: granular_flag. omega (N, 3) with kRotations, else empty; tables: (9, nm * nm)
+// pair-type coefficients e, ac, alpha, lam, zt, mu (derive.CONTACT_TABLE) and
+// k_t / k_n, k_r / k_n, mu_r (zeros where unused); st, sr: the tangential (with
+// kHistory and kFriction) and rolling (kRolling) springs of each slot (capacity, 3),
+// else empty; dt (1). Returns the force and its dissipative part, the torques (with
+// kRotations), (elastic energy of the normal law, the springs' energy) and the
+// springs after the step (zero in every slot not in touch). The slots are split into
+// parts as kernels.cc's contact kernel splits them (parallel.h): each part owns its
+// slots' springs and its rows, the other rows it touches summed in part order after.
+template <ffi::DataType DT>
+ffi::Error GranularContacts(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub,
+                            ffi::Buffer<DT> vb, ffi::Buffer<DT> wb, ffi::Buffer<ffi::S32> idxb,
+                            ffi::Buffer<DT> radb, ffi::Buffer<DT> massb, ffi::Buffer<ffi::S32> matb,
+                            ffi::Buffer<DT> tabb, ffi::Buffer<ffi::S32> slotb,
+                            ffi::Buffer<ffi::PRED> intactb, ffi::Buffer<DT> stb, ffi::Buffer<DT> srb,
+                            ffi::Buffer<DT> dtb, ffi::ResultBuffer<DT> Fb, ffi::ResultBuffer<DT> Fdb,
+                            ffi::ResultBuffer<DT> Tb, ffi::ResultBuffer<DT> eb,
+                            ffi::ResultBuffer<DT> stnb, ffi::ResultBuffer<DT> srnb, int64_t flags) {
+  using T = ffi::NativeType<DT>;
+  const int64_t n = radb.element_count();
+  const int64_t cap = idxb.element_count() / 2;
+  const int64_t nt = tabb.element_count() / 9;
+  const bool friction = flags & granular_flag::kFriction, rot = flags & granular_flag::kRotations,
+             rolling = flags & granular_flag::kRolling;
+  const bool hist = (flags & granular_flag::kHistory) && friction;
+  const int32_t* I = idxb.typed_data();
+  const GranularInputs<T> in{x0b.typed_data(), ub.typed_data(), vb.typed_data(), wb.typed_data(),
+                             radb.typed_data(), massb.typed_data(), tabb.typed_data(), stb.typed_data(),
+                             srb.typed_data(), I, I + cap, matb.typed_data(), slotb.typed_data(),
+                             intactb.typed_data(), dtb.typed_data()[0], n, nt,
+                             static_cast<int>(std::lround(std::sqrt(double(nt)))),
+                             bool(flags & granular_flag::kDamping), friction,
+                             bool(flags & granular_flag::kExclusive), rot, rolling, hist};
+  T* stn = stnb->typed_data();
+  T* srn = srnb->typed_data();
+  const PairParts parts(in.I, in.J, cap, n);
+  // the trailing empty slots no part takes: no spring
+  const int64_t tail = parts.begin[parts.parts];
+  if (hist) std::memset(stn + 3 * tail, 0, sizeof(T) * 3 * (cap - tail));
+  if (rolling) std::memset(srn + 3 * tail, 0, sizeof(T) * 3 * (cap - tail));
+  std::vector<PartRows<T>> rF(parts.parts), rFd(parts.parts), rT(parts.parts);
+  std::vector<std::pair<double, double>> sums(parts.parts);
+  jaxdem::parallel_for(pool, parts.parts, [&](int t) {
+    const int64_t p0 = parts.begin[t], p1 = parts.begin[t + 1], lo = parts.lo[t], hi = parts.lo[t + 1];
+    int64_t hlo = lo, hhi = hi;
+    if (parts.parts > 1) jaxdem::touched_rows(in.I, in.J, p0, p1, n, hlo, hhi);
+    rF[t].init(Fb->typed_data(), 3, lo, hi, hlo, hhi);
+    rFd[t].init(Fdb->typed_data(), 3, lo, hi, hlo, hhi);
+    rT[t].init(rot ? Tb->typed_data() : nullptr, 3, lo, hi, hlo, hhi);
+    if (parts.parts > 1)   // own rows in place, the others in the halos
+      sums[t] = granular_contacts_part<T>(in, p0, p1, rF[t].template view<3>(), rFd[t].template view<3>(),
+                                          rT[t].template view<3>(), stn, srn);
+    else   // one part owns every row: the serial loop
+      sums[t] = granular_contacts_part<T>(in, p0, p1, rF[t].template whole<3>(), rFd[t].template whole<3>(),
+                                          rT[t].template whole<3>(), stn, srn);
+  });
+  jaxdem::reduce(pool, rF, n);
+  jaxdem::reduce(pool, rFd, n);
+  jaxdem::reduce(pool, rT, n);
+  double energy = 0.0, spring = 0.0;
+  for (const auto& [e, s] : sums) energy += e, spring += s;
   eb->typed_data()[0] = T(energy);
   eb->typed_data()[1] = T(spring);
   return ffi::Error::Success();
@@ -233,16 +305,18 @@ ffi::Error GranularContacts(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer
 // boundary's reaction, (elastic energy, sum f . V_b, sum f_d . V_b, the springs'
 // energy) and the springs after the step. A plane's gaps are computed for blocks of
 // kBlock particles in one vectorised pass, and a block none of which touches it is
-// skipped (as kernels.cc's walls kernel).
+// skipped. The particles are split into parts of whole blocks as kernels.cc's walls
+// kernel splits them (parallel.h): each part owns its particles' rows and springs;
+// the energies, powers and reactions are per-part sums in double, added in part order.
 template <ffi::DataType DT>
-ffi::Error GranularWalls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT> vb,
-                         ffi::Buffer<DT> wb, ffi::Buffer<DT> radb, ffi::Buffer<DT> massb,
-                         ffi::Buffer<ffi::S32> matb, ffi::Buffer<DT> mpb, ffi::Buffer<DT> wpb,
-                         ffi::Buffer<ffi::S32> wfb, ffi::Buffer<DT> stb, ffi::Buffer<DT> srb,
-                         ffi::Buffer<DT> dtb, ffi::ResultBuffer<DT> Fb, ffi::ResultBuffer<DT> Fdb,
-                         ffi::ResultBuffer<DT> Tb, ffi::ResultBuffer<DT> reb,
-                         ffi::ResultBuffer<DT> scb, ffi::ResultBuffer<DT> stnb,
-                         ffi::ResultBuffer<DT> srnb) {
+ffi::Error GranularWalls(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub,
+                         ffi::Buffer<DT> vb, ffi::Buffer<DT> wb, ffi::Buffer<DT> radb,
+                         ffi::Buffer<DT> massb, ffi::Buffer<ffi::S32> matb, ffi::Buffer<DT> mpb,
+                         ffi::Buffer<DT> wpb, ffi::Buffer<ffi::S32> wfb, ffi::Buffer<DT> stb,
+                         ffi::Buffer<DT> srb, ffi::Buffer<DT> dtb, ffi::ResultBuffer<DT> Fb,
+                         ffi::ResultBuffer<DT> Fdb, ffi::ResultBuffer<DT> Tb,
+                         ffi::ResultBuffer<DT> reb, ffi::ResultBuffer<DT> scb,
+                         ffi::ResultBuffer<DT> stnb, ffi::ResultBuffer<DT> srnb) {
   using T = ffi::NativeType<DT>;
   const int64_t n = radb.element_count();
   const int64_t nm = mpb.element_count() / 8;
@@ -258,125 +332,154 @@ ffi::Error GranularWalls(ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, ffi::Buffer<DT
   T* F = Fb->typed_data();
   T* Fd = Fdb->typed_data();
   T* Tq = Tb->typed_data();
-  T* react = reb->typed_data();
   T* stn = stnb->typed_data();
   T* srn = srnb->typed_data();
-  std::memset(F, 0, sizeof(T) * 3 * n);
-  std::memset(Fd, 0, sizeof(T) * 3 * n);
-  if (Tb->element_count()) std::memset(Tq, 0, sizeof(T) * 3 * n);
-  if (stnb->element_count()) std::memset(stn, 0, sizeof(T) * stnb->element_count());
-  if (srnb->element_count()) std::memset(srn, 0, sizeof(T) * srnb->element_count());
-  double energy = 0.0, p_bound = 0.0, p_diss = 0.0, spring = 0.0;
-  alignas(64) T hb[kBlock];   // a plane: the gaps of a block of particles
-  for (int64_t b = 0; b < nw; ++b) {
-    T wl[16];   // a local copy: the stores to F cannot alias it
-    std::memcpy(wl, wp + 16 * b, sizeof(wl));
-    const int fl = wf[b];
-    const bool damping = fl & granular_flag::kDamping, friction = fl & granular_flag::kFriction,
-               box = fl & granular_flag::kBox, rot = fl & granular_flag::kRotations,
-               rolling = fl & granular_flag::kRolling;
-    const bool hist = (fl & granular_flag::kHistory) && friction;
-    const T* st_b = st + 3 * n * b;
-    const T* sr_b = sr + 3 * n * b;
-    T* stn_b = stn + 3 * n * b;
-    T* srn_b = srn + 3 * n * b;
-    double rx = 0.0, ry = 0.0, rz = 0.0;
-    for (int64_t i = 0; i < n; ++i) {
-      T nrm[3], h;
-      if (!box) {
-        if (i % kBlock == 0) {   // the gaps of the next block, vectorised
-          const int64_t m = n - i < kBlock ? n - i : kBlock;
-          T touch = T(0);   // 1 where a particle of the block touches
-#pragma omp simd reduction(max : touch)
-          for (int64_t q = 0; q < m; ++q) {
-            hb[q] = plane_gap(x0 + 3 * (i + q), u + 3 * (i + q), wl);
-            touch = hb[q] < R[i + q] ? T(1) : touch;
-          }
-          if (touch == T(0)) {   // none touches: the next block
-            i += m - 1;
-            continue;
-          }
-        }
-        h = hb[i % kBlock];
-        if (!(h < R[i])) continue;
-        nrm[0] = wl[6], nrm[1] = wl[7], nrm[2] = wl[8];
-      } else {
-        T rel[3];
-        for (int k = 0; k < 3; ++k) rel[k] = (x0[3 * i + k] - wl[k]) + (u[3 * i + k] - wl[3 + k]);
-        h = box_gap(rel, wl + 6, nrm);
-        if (!(h < R[i])) continue;
-      }
-      const int m = mat[i];
-      const T Ri = R[i];
-      const auto [alpha, ae, lam, zt, sm] = wall_coefficients(mp, nm, m, wl, Ri, M[i]);
-      const T kn = ae / Ri;
-      T dv[3], f[3], g[3];
-      for (int k = 0; k < 3; ++k) dv[k] = v[3 * i + k] - wl[9 + k];
-      if (rot) {   // the slip of the contact point (granular.wall_slip_velocity)
-        T a[3], c[3];
-        for (int k = 0; k < 3; ++k) a[k] = Ri * om[3 * i + k];
-        cross(a, nrm, c);
-        for (int k = 0; k < 3; ++k) dv[k] = dv[k] - c[k];
-      }
-      // the mirror image: Phi_c(2h) / 2 of a pair of radius R
-      energy += double(T(0.5) * contact_law(T(2) * h, Ri, alpha, ae, kn, T(2) * lam * sm, T(2) * zt * sm,
-                                            wl[15], nrm, dv, damping, friction && !hist, f, g));
-      const T pn = dot(f, nrm);
-      if (hist) {
-        const T kt = mp[5 * nm + m] * kn;
-        T vt[3], ft[3];
-        tangential(dv, nrm, vt);
-        spring += double(spring_slider(st_b + 3 * i, nrm, vt, dt, kt, T(2) * lam * std::sqrt(M[i] * kt),
-                                       wl[15] * pn, ft, stn_b + 3 * i));
-        for (int k = 0; k < 3; ++k) f[k] = f[k] + ft[k], g[k] = g[k] + ft[k];
-      }
-      if (rot) {   // -R n x f, and the rolling couple R n x F_r
-        T c[3], tq[3];
-        cross(nrm, f, c);
-        for (int k = 0; k < 3; ++k) tq[k] = Ri * -c[k];
-        if (rolling) {
-          const T kr = mp[6 * nm + m] * kn;
-          T vr[3], fr[3], cp[3];
-          cross(om + 3 * i, nrm, vr);
-          for (int k = 0; k < 3; ++k) vr[k] = Ri * vr[k];
-          spring += double(spring_slider(sr_b + 3 * i, nrm, vr, dt, kr, T(2) * lam * std::sqrt(M[i] * kr),
-                                         mp[7 * nm + m] * pn, fr, srn_b + 3 * i));
-          cross(nrm, fr, cp);
-          for (int k = 0; k < 3; ++k) tq[k] = tq[k] + Ri * cp[k];
-        }
-        for (int k = 0; k < 3; ++k) Tq[3 * i + k] += tq[k];
-      }
-      for (int k = 0; k < 3; ++k) {
-        F[3 * i + k] += f[k];
-        Fd[3 * i + k] += g[k];
-        p_bound += double(f[k] * wl[9 + k]);
-        p_diss += double(g[k] * wl[9 + k]);
-      }
-      rx -= double(f[0]), ry -= double(f[1]), rz -= double(f[2]);
+  const bool has_T = Tb->element_count(), has_st = stnb->element_count(), has_sr = srnb->element_count();
+  // a particle against a boundary, mostly the vectorised gap test: about 1/8 of a
+  // pair's work (the measure of kernels.cc's walls kernel)
+  const int parts = jaxdem::parts_for(n * std::max<int64_t>(nw, 1) / 8);
+  const int64_t blocks = (n + kBlock - 1) / kBlock;
+  const int64_t width = 4 + 3 * nw;   // energy, p_bound, p_diss, springs, reactions
+  std::vector<double> sums(parts * width, 0.0);
+  jaxdem::parallel_for(pool, parts, [&](int t) {
+    const int64_t i0 = std::min(n, kBlock * (blocks * t / parts)),
+                  i1 = std::min(n, kBlock * (blocks * (t + 1) / parts));
+    std::memset(F + 3 * i0, 0, sizeof(T) * 3 * (i1 - i0));
+    std::memset(Fd + 3 * i0, 0, sizeof(T) * 3 * (i1 - i0));
+    if (has_T) std::memset(Tq + 3 * i0, 0, sizeof(T) * 3 * (i1 - i0));
+    for (int64_t b = 0; b < nw; ++b) {   // the part's particles' springs at every boundary
+      if (has_st) std::memset(stn + 3 * (n * b + i0), 0, sizeof(T) * 3 * (i1 - i0));
+      if (has_sr) std::memset(srn + 3 * (n * b + i0), 0, sizeof(T) * 3 * (i1 - i0));
     }
-    react[3 * b] = T(rx), react[3 * b + 1] = T(ry), react[3 * b + 2] = T(rz);
-  }
+    double* sum = sums.data() + t * width;
+    double energy = 0.0, p_bound = 0.0, p_diss = 0.0, spring = 0.0;
+    alignas(64) T hb[kBlock];   // a plane: the gaps of a block of particles
+    for (int64_t b = 0; b < nw; ++b) {
+      T wl[16];   // a local copy: the stores to F cannot alias it
+      std::memcpy(wl, wp + 16 * b, sizeof(wl));
+      const int fl = wf[b];
+      const bool damping = fl & granular_flag::kDamping, friction = fl & granular_flag::kFriction,
+                 box = fl & granular_flag::kBox, rot = fl & granular_flag::kRotations,
+                 rolling = fl & granular_flag::kRolling;
+      const bool hist = (fl & granular_flag::kHistory) && friction;
+      const T* st_b = st + 3 * n * b;
+      const T* sr_b = sr + 3 * n * b;
+      T* stn_b = stn + 3 * n * b;
+      T* srn_b = srn + 3 * n * b;
+      double rx = 0.0, ry = 0.0, rz = 0.0;
+      for (int64_t i = i0; i < i1; ++i) {
+        T nrm[3], h;
+        if (!box) {
+          if ((i - i0) % kBlock == 0) {   // the gaps of the next block, vectorised
+            const int64_t m = i1 - i < kBlock ? i1 - i : kBlock;
+            T touch = T(0);   // 1 where a particle of the block touches
+#pragma omp simd reduction(max : touch)
+            for (int64_t q = 0; q < m; ++q) {
+              hb[q] = plane_gap(x0 + 3 * (i + q), u + 3 * (i + q), wl);
+              touch = hb[q] < R[i + q] ? T(1) : touch;
+            }
+            if (touch == T(0)) {   // none touches: the next block
+              i += m - 1;
+              continue;
+            }
+          }
+          h = hb[(i - i0) % kBlock];
+          if (!(h < R[i])) continue;
+          nrm[0] = wl[6], nrm[1] = wl[7], nrm[2] = wl[8];
+        } else {
+          T rel[3];
+          for (int k = 0; k < 3; ++k) rel[k] = (x0[3 * i + k] - wl[k]) + (u[3 * i + k] - wl[3 + k]);
+          h = box_gap(rel, wl + 6, nrm);
+          if (!(h < R[i])) continue;
+        }
+        const int m = mat[i];
+        const T Ri = R[i];
+        const auto [alpha, ae, lam, zt, sm] = wall_coefficients(mp, nm, m, wl, Ri, M[i]);
+        const T kn = ae / Ri;
+        T dv[3], f[3], g[3];
+        for (int k = 0; k < 3; ++k) dv[k] = v[3 * i + k] - wl[9 + k];
+        if (rot) {   // the slip of the contact point (granular.wall_slip_velocity)
+          T a[3], c[3];
+          for (int k = 0; k < 3; ++k) a[k] = Ri * om[3 * i + k];
+          cross(a, nrm, c);
+          for (int k = 0; k < 3; ++k) dv[k] = dv[k] - c[k];
+        }
+        // the mirror image: Phi_c(2h) / 2 of a pair of radius R
+        energy += double(T(0.5) * contact_law(T(2) * h, Ri, alpha, ae, kn, T(2) * lam * sm, T(2) * zt * sm,
+                                              wl[15], nrm, dv, damping, friction && !hist, f, g));
+        const T pn = dot(f, nrm);
+        if (hist) {
+          const T kt = mp[5 * nm + m] * kn;
+          T vt[3], ft[3];
+          tangential(dv, nrm, vt);
+          spring += double(spring_slider(st_b + 3 * i, nrm, vt, dt, kt, T(2) * lam * std::sqrt(M[i] * kt),
+                                         wl[15] * pn, ft, stn_b + 3 * i));
+          for (int k = 0; k < 3; ++k) f[k] = f[k] + ft[k], g[k] = g[k] + ft[k];
+        }
+        if (rot) {   // -R n x f, and the rolling couple R n x F_r
+          T c[3], tq[3];
+          cross(nrm, f, c);
+          for (int k = 0; k < 3; ++k) tq[k] = Ri * -c[k];
+          if (rolling) {
+            const T kr = mp[6 * nm + m] * kn;
+            T vr[3], fr[3], cp[3];
+            cross(om + 3 * i, nrm, vr);
+            for (int k = 0; k < 3; ++k) vr[k] = Ri * vr[k];
+            spring += double(spring_slider(sr_b + 3 * i, nrm, vr, dt, kr, T(2) * lam * std::sqrt(M[i] * kr),
+                                           mp[7 * nm + m] * pn, fr, srn_b + 3 * i));
+            cross(nrm, fr, cp);
+            for (int k = 0; k < 3; ++k) tq[k] = tq[k] + Ri * cp[k];
+          }
+          for (int k = 0; k < 3; ++k) Tq[3 * i + k] += tq[k];
+        }
+        for (int k = 0; k < 3; ++k) {
+          F[3 * i + k] += f[k];
+          Fd[3 * i + k] += g[k];
+          p_bound += double(f[k] * wl[9 + k]);
+          p_diss += double(g[k] * wl[9 + k]);
+        }
+        rx -= double(f[0]), ry -= double(f[1]), rz -= double(f[2]);
+      }
+      sum[4 + 3 * b] = rx, sum[5 + 3 * b] = ry, sum[6 + 3 * b] = rz;
+    }
+    sum[0] = energy, sum[1] = p_bound, sum[2] = p_diss, sum[3] = spring;
+  });
+  std::vector<double> total(width, 0.0);
+  for (int t = 0; t < parts; ++t)
+    for (int64_t k = 0; k < width; ++k) total[k] += sums[t * width + k];
+  T* react = reb->typed_data();
+  for (int64_t k = 0; k < 3 * nw; ++k) react[k] = T(total[4 + k]);
   T* sc = scb->typed_data();
-  sc[0] = T(energy), sc[1] = T(p_bound), sc[2] = T(p_diss), sc[3] = T(spring);
+  for (int k = 0; k < 4; ++k) sc[k] = T(total[k]);
   return ffi::Error::Success();
 }
 
 }  // namespace
 
-// FFI bindings: the argument and result buffers of each kernel, in order
+#if JAXDEM_PART1   // (once in a library)
+// The number of parts the kernels of this library split their work into
+// (jaxdem.native.set_threads sets every loaded library's count).
+extern "C" void JaxdemSetThreads(int32_t threads) { jaxdem::g_threads.store(threads < 1 ? 1 : threads); }
+extern "C" int32_t JaxdemThreads() { return jaxdem::threads(); }
+extern "C" int32_t JaxdemPartsFor(int64_t work) { return jaxdem::parts_for(work); }
+#endif
+
+// FFI bindings: the argument and result buffers of each kernel, in order (each first
+// takes XLA's intra-op thread pool)
+#define CTX_POOL .Ctx<ffi::ThreadPool>()
 #define ARG_T(DT) .Arg<ffi::Buffer<DT>>()
 #define ARG_I .Arg<ffi::Buffer<ffi::S32>>()
 #define RET_T(DT) .Ret<ffi::Buffer<DT>>()
 #define JAXDEM_GRANULAR_CONTACTS(NAME, DT)                                                      \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                                \
       NAME, GranularContacts<DT>,                                                               \
-      ffi::Ffi::Bind() ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT) ARG_T(DT) ARG_I   \
+      ffi::Ffi::Bind() CTX_POOL ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT) ARG_T(DT) ARG_I   \
           ARG_T(DT) ARG_I.Arg<ffi::Buffer<ffi::PRED>>() ARG_T(DT) ARG_T(DT) ARG_T(DT) RET_T(DT) \
               RET_T(DT) RET_T(DT) RET_T(DT) RET_T(DT) RET_T(DT).Attr<int64_t>("flags"));
 #define JAXDEM_GRANULAR_WALLS(NAME, DT)                                                         \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                                \
       NAME, GranularWalls<DT>,                                                                  \
-      ffi::Ffi::Bind() ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I        \
+      ffi::Ffi::Bind() CTX_POOL ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_T(DT) ARG_I        \
           ARG_T(DT) ARG_T(DT) ARG_I ARG_T(DT) ARG_T(DT) ARG_T(DT) RET_T(DT) RET_T(DT) RET_T(DT) \
               RET_T(DT) RET_T(DT) RET_T(DT) RET_T(DT));
 
