@@ -293,6 +293,134 @@ ffi::Error GranularContacts(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buff
   return ffi::Error::Success();
 }
 
+// The inputs of the granular walls kernel (GranularWalls).
+template <typename T>
+struct GranularWallInputs {
+  const T *x0, *u, *v, *om, *R, *M, *mp, *wp, *st, *sr;
+  const int32_t *mat, *wf;
+  T dt;
+  int64_t n, nm, nw;
+  T *F, *Fd, *Tq, *stn, *srn;
+  bool has_T, has_st, has_sr;
+};
+
+// The particles [i0, i1) of the granular walls kernel (one part of it, whole blocks of
+// kBlock): their rows of the force, its dissipative part and the torque and their
+// springs at every boundary; into sum (4 + 3 B) the part's elastic energy,
+// sum f . V_b, sum f_d . V_b, the springs' energy and each boundary's reaction. The
+// inputs are read into locals first (restrict: the stores into the rows do not alias
+// them).
+template <typename T>
+void granular_walls_part(const GranularWallInputs<T>& in, int64_t i0, int64_t i1, double* sum) {
+  const T *__restrict x0 = in.x0, *__restrict u = in.u, *__restrict v = in.v, *__restrict om = in.om;
+  const T *__restrict R = in.R, *__restrict M = in.M, *__restrict mp = in.mp, *__restrict wp = in.wp;
+  const T *__restrict st = in.st, *__restrict sr = in.sr;
+  const int32_t *__restrict mat = in.mat, *__restrict wf = in.wf;
+  const T dt = in.dt;
+  const int64_t n = in.n, nm = in.nm, nw = in.nw;
+  T *__restrict F = in.F, *__restrict Fd = in.Fd, *__restrict Tq = in.Tq, *__restrict stn = in.stn,
+    *__restrict srn = in.srn;
+  const bool has_T = in.has_T, has_st = in.has_st, has_sr = in.has_sr;
+  std::memset(F + 3 * i0, 0, sizeof(T) * 3 * (i1 - i0));
+  std::memset(Fd + 3 * i0, 0, sizeof(T) * 3 * (i1 - i0));
+  if (has_T) std::memset(Tq + 3 * i0, 0, sizeof(T) * 3 * (i1 - i0));
+  for (int64_t b = 0; b < nw; ++b) {   // the part's particles' springs at every boundary
+    if (has_st) std::memset(stn + 3 * (n * b + i0), 0, sizeof(T) * 3 * (i1 - i0));
+    if (has_sr) std::memset(srn + 3 * (n * b + i0), 0, sizeof(T) * 3 * (i1 - i0));
+  }
+  double energy = 0.0, p_bound = 0.0, p_diss = 0.0, spring = 0.0;
+  alignas(64) T hb[kBlock];   // a plane: the gaps of a block of particles
+  for (int64_t b = 0; b < nw; ++b) {
+    T wl[16];   // a local copy: the stores to F cannot alias it
+    std::memcpy(wl, wp + 16 * b, sizeof(wl));
+    const int fl = wf[b];
+    const bool damping = fl & granular_flag::kDamping, friction = fl & granular_flag::kFriction,
+               box = fl & granular_flag::kBox, rot = fl & granular_flag::kRotations,
+               rolling = fl & granular_flag::kRolling;
+    const bool hist = (fl & granular_flag::kHistory) && friction;
+    const T* st_b = st + 3 * n * b;
+    const T* sr_b = sr + 3 * n * b;
+    T* stn_b = stn + 3 * n * b;
+    T* srn_b = srn + 3 * n * b;
+    double rx = 0.0, ry = 0.0, rz = 0.0;
+    for (int64_t i = i0; i < i1; ++i) {
+      T nrm[3], h;
+      if (!box) {
+        if ((i - i0) % kBlock == 0) {   // the gaps of the next block, vectorised
+          const int64_t m = i1 - i < kBlock ? i1 - i : kBlock;
+          T touch = T(0);   // 1 where a particle of the block touches
+#pragma omp simd reduction(max : touch)
+          for (int64_t q = 0; q < m; ++q) {
+            hb[q] = plane_gap(x0 + 3 * (i + q), u + 3 * (i + q), wl);
+            touch = hb[q] < R[i + q] ? T(1) : touch;
+          }
+          if (touch == T(0)) {   // none touches: the next block
+            i += m - 1;
+            continue;
+          }
+        }
+        h = hb[(i - i0) % kBlock];
+        if (!(h < R[i])) continue;
+        nrm[0] = wl[6], nrm[1] = wl[7], nrm[2] = wl[8];
+      } else {
+        T rel[3];
+        for (int k = 0; k < 3; ++k) rel[k] = (x0[3 * i + k] - wl[k]) + (u[3 * i + k] - wl[3 + k]);
+        h = box_gap(rel, wl + 6, nrm);
+        if (!(h < R[i])) continue;
+      }
+      const int m = mat[i];
+      const T Ri = R[i];
+      const auto [alpha, ae, lam, zt, sm] = wall_coefficients(mp, nm, m, wl, Ri, M[i]);
+      const T kn = ae / Ri;
+      T dv[3], f[3], g[3];
+      for (int k = 0; k < 3; ++k) dv[k] = v[3 * i + k] - wl[9 + k];
+      if (rot) {   // the slip of the contact point (granular.wall_slip_velocity)
+        T a[3], c[3];
+        for (int k = 0; k < 3; ++k) a[k] = Ri * om[3 * i + k];
+        cross(a, nrm, c);
+        for (int k = 0; k < 3; ++k) dv[k] = dv[k] - c[k];
+      }
+      // the mirror image: Phi_c(2h) / 2 of a pair of radius R
+      energy += double(T(0.5) * contact_law(T(2) * h, Ri, alpha, ae, kn, T(2) * lam * sm, T(2) * zt * sm,
+                                            wl[15], nrm, dv, damping, friction && !hist, f, g));
+      const T pn = dot(f, nrm);
+      if (hist) {
+        const T kt = mp[5 * nm + m] * kn;
+        T vt[3], ft[3];
+        tangential(dv, nrm, vt);
+        spring += double(spring_slider(st_b + 3 * i, nrm, vt, dt, kt, T(2) * lam * std::sqrt(M[i] * kt),
+                                       wl[15] * pn, ft, stn_b + 3 * i));
+        for (int k = 0; k < 3; ++k) f[k] = f[k] + ft[k], g[k] = g[k] + ft[k];
+      }
+      if (rot) {   // -R n x f, and the rolling couple R n x F_r
+        T c[3], tq[3];
+        cross(nrm, f, c);
+        for (int k = 0; k < 3; ++k) tq[k] = Ri * -c[k];
+        if (rolling) {
+          const T kr = mp[6 * nm + m] * kn;
+          T vr[3], fr[3], cp[3];
+          cross(om + 3 * i, nrm, vr);
+          for (int k = 0; k < 3; ++k) vr[k] = Ri * vr[k];
+          spring += double(spring_slider(sr_b + 3 * i, nrm, vr, dt, kr, T(2) * lam * std::sqrt(M[i] * kr),
+                                         mp[7 * nm + m] * pn, fr, srn_b + 3 * i));
+          cross(nrm, fr, cp);
+          for (int k = 0; k < 3; ++k) tq[k] = tq[k] + Ri * cp[k];
+        }
+        for (int k = 0; k < 3; ++k) Tq[3 * i + k] += tq[k];
+      }
+      for (int k = 0; k < 3; ++k) {
+        F[3 * i + k] += f[k];
+        Fd[3 * i + k] += g[k];
+        p_bound += double(f[k] * wl[9 + k]);
+        p_diss += double(g[k] * wl[9 + k]);
+      }
+      rx -= double(f[0]), ry -= double(f[1]), rz -= double(f[2]);
+    }
+    sum[4 + 3 * b] = rx, sum[5 + 3 * b] = ry, sum[6 + 3 * b] = rz;
+  }
+  sum[0] = energy, sum[1] = p_bound, sum[2] = p_diss, sum[3] = spring;
+}
+
 // Rigid boundaries with the granular terms (terms.walls over terms._boundary), all of
 // them in one pass. omega (N, 3) with kRotations, else empty; mp: (8, nm) per material
 // e_prime, contact_area_factor, alpha, damping_ratio, viscosity_ratio,
@@ -321,20 +449,13 @@ ffi::Error GranularWalls(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buffer<
   const int64_t n = radb.element_count();
   const int64_t nm = mpb.element_count() / 8;
   const int64_t nw = wfb.element_count();
-  const T *__restrict x0 = x0b.typed_data(), *__restrict u = ub.typed_data(),
-          *__restrict v = vb.typed_data(), *__restrict om = wb.typed_data();
-  const T *__restrict R = radb.typed_data(), *__restrict M = massb.typed_data();
-  const int32_t* __restrict mat = matb.typed_data();
-  const T *__restrict mp = mpb.typed_data(), *__restrict wp = wpb.typed_data();
-  const int32_t* __restrict wf = wfb.typed_data();
-  const T *__restrict st = stb.typed_data(), *__restrict sr = srb.typed_data();
-  const T dt = dtb.typed_data()[0];
-  T* F = Fb->typed_data();
-  T* Fd = Fdb->typed_data();
-  T* Tq = Tb->typed_data();
-  T* stn = stnb->typed_data();
-  T* srn = srnb->typed_data();
-  const bool has_T = Tb->element_count(), has_st = stnb->element_count(), has_sr = srnb->element_count();
+  const GranularWallInputs<T> in{x0b.typed_data(), ub.typed_data(), vb.typed_data(), wb.typed_data(),
+                                 radb.typed_data(), massb.typed_data(), mpb.typed_data(), wpb.typed_data(),
+                                 stb.typed_data(), srb.typed_data(), matb.typed_data(), wfb.typed_data(),
+                                 dtb.typed_data()[0], n, nm, nw, Fb->typed_data(), Fdb->typed_data(),
+                                 Tb->typed_data(), stnb->typed_data(), srnb->typed_data(),
+                                 Tb->element_count() > 0, stnb->element_count() > 0,
+                                 srnb->element_count() > 0};
   // a particle against a boundary, mostly the vectorised gap test: about 1/8 of a
   // pair's work (the measure of kernels.cc's walls kernel)
   const int parts = jaxdem::parts_for(n * std::max<int64_t>(nw, 1) / 8);
@@ -344,105 +465,7 @@ ffi::Error GranularWalls(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buffer<
   jaxdem::parallel_for(pool, parts, [&](int t) {
     const int64_t i0 = std::min(n, kBlock * (blocks * t / parts)),
                   i1 = std::min(n, kBlock * (blocks * (t + 1) / parts));
-    std::memset(F + 3 * i0, 0, sizeof(T) * 3 * (i1 - i0));
-    std::memset(Fd + 3 * i0, 0, sizeof(T) * 3 * (i1 - i0));
-    if (has_T) std::memset(Tq + 3 * i0, 0, sizeof(T) * 3 * (i1 - i0));
-    for (int64_t b = 0; b < nw; ++b) {   // the part's particles' springs at every boundary
-      if (has_st) std::memset(stn + 3 * (n * b + i0), 0, sizeof(T) * 3 * (i1 - i0));
-      if (has_sr) std::memset(srn + 3 * (n * b + i0), 0, sizeof(T) * 3 * (i1 - i0));
-    }
-    double* sum = sums.data() + t * width;
-    double energy = 0.0, p_bound = 0.0, p_diss = 0.0, spring = 0.0;
-    alignas(64) T hb[kBlock];   // a plane: the gaps of a block of particles
-    for (int64_t b = 0; b < nw; ++b) {
-      T wl[16];   // a local copy: the stores to F cannot alias it
-      std::memcpy(wl, wp + 16 * b, sizeof(wl));
-      const int fl = wf[b];
-      const bool damping = fl & granular_flag::kDamping, friction = fl & granular_flag::kFriction,
-                 box = fl & granular_flag::kBox, rot = fl & granular_flag::kRotations,
-                 rolling = fl & granular_flag::kRolling;
-      const bool hist = (fl & granular_flag::kHistory) && friction;
-      const T* st_b = st + 3 * n * b;
-      const T* sr_b = sr + 3 * n * b;
-      T* stn_b = stn + 3 * n * b;
-      T* srn_b = srn + 3 * n * b;
-      double rx = 0.0, ry = 0.0, rz = 0.0;
-      for (int64_t i = i0; i < i1; ++i) {
-        T nrm[3], h;
-        if (!box) {
-          if ((i - i0) % kBlock == 0) {   // the gaps of the next block, vectorised
-            const int64_t m = i1 - i < kBlock ? i1 - i : kBlock;
-            T touch = T(0);   // 1 where a particle of the block touches
-#pragma omp simd reduction(max : touch)
-            for (int64_t q = 0; q < m; ++q) {
-              hb[q] = plane_gap(x0 + 3 * (i + q), u + 3 * (i + q), wl);
-              touch = hb[q] < R[i + q] ? T(1) : touch;
-            }
-            if (touch == T(0)) {   // none touches: the next block
-              i += m - 1;
-              continue;
-            }
-          }
-          h = hb[(i - i0) % kBlock];
-          if (!(h < R[i])) continue;
-          nrm[0] = wl[6], nrm[1] = wl[7], nrm[2] = wl[8];
-        } else {
-          T rel[3];
-          for (int k = 0; k < 3; ++k) rel[k] = (x0[3 * i + k] - wl[k]) + (u[3 * i + k] - wl[3 + k]);
-          h = box_gap(rel, wl + 6, nrm);
-          if (!(h < R[i])) continue;
-        }
-        const int m = mat[i];
-        const T Ri = R[i];
-        const auto [alpha, ae, lam, zt, sm] = wall_coefficients(mp, nm, m, wl, Ri, M[i]);
-        const T kn = ae / Ri;
-        T dv[3], f[3], g[3];
-        for (int k = 0; k < 3; ++k) dv[k] = v[3 * i + k] - wl[9 + k];
-        if (rot) {   // the slip of the contact point (granular.wall_slip_velocity)
-          T a[3], c[3];
-          for (int k = 0; k < 3; ++k) a[k] = Ri * om[3 * i + k];
-          cross(a, nrm, c);
-          for (int k = 0; k < 3; ++k) dv[k] = dv[k] - c[k];
-        }
-        // the mirror image: Phi_c(2h) / 2 of a pair of radius R
-        energy += double(T(0.5) * contact_law(T(2) * h, Ri, alpha, ae, kn, T(2) * lam * sm, T(2) * zt * sm,
-                                              wl[15], nrm, dv, damping, friction && !hist, f, g));
-        const T pn = dot(f, nrm);
-        if (hist) {
-          const T kt = mp[5 * nm + m] * kn;
-          T vt[3], ft[3];
-          tangential(dv, nrm, vt);
-          spring += double(spring_slider(st_b + 3 * i, nrm, vt, dt, kt, T(2) * lam * std::sqrt(M[i] * kt),
-                                         wl[15] * pn, ft, stn_b + 3 * i));
-          for (int k = 0; k < 3; ++k) f[k] = f[k] + ft[k], g[k] = g[k] + ft[k];
-        }
-        if (rot) {   // -R n x f, and the rolling couple R n x F_r
-          T c[3], tq[3];
-          cross(nrm, f, c);
-          for (int k = 0; k < 3; ++k) tq[k] = Ri * -c[k];
-          if (rolling) {
-            const T kr = mp[6 * nm + m] * kn;
-            T vr[3], fr[3], cp[3];
-            cross(om + 3 * i, nrm, vr);
-            for (int k = 0; k < 3; ++k) vr[k] = Ri * vr[k];
-            spring += double(spring_slider(sr_b + 3 * i, nrm, vr, dt, kr, T(2) * lam * std::sqrt(M[i] * kr),
-                                           mp[7 * nm + m] * pn, fr, srn_b + 3 * i));
-            cross(nrm, fr, cp);
-            for (int k = 0; k < 3; ++k) tq[k] = tq[k] + Ri * cp[k];
-          }
-          for (int k = 0; k < 3; ++k) Tq[3 * i + k] += tq[k];
-        }
-        for (int k = 0; k < 3; ++k) {
-          F[3 * i + k] += f[k];
-          Fd[3 * i + k] += g[k];
-          p_bound += double(f[k] * wl[9 + k]);
-          p_diss += double(g[k] * wl[9 + k]);
-        }
-        rx -= double(f[0]), ry -= double(f[1]), rz -= double(f[2]);
-      }
-      sum[4 + 3 * b] = rx, sum[5 + 3 * b] = ry, sum[6 + 3 * b] = rz;
-    }
-    sum[0] = energy, sum[1] = p_bound, sum[2] = p_diss, sum[3] = spring;
+    granular_walls_part(in, i0, i1, sums.data() + t * width);
   });
   std::vector<double> total(width, 0.0);
   for (int t = 0; t < parts; ++t)
