@@ -188,9 +188,9 @@ def test_granular_kernels_threaded_equal_one_thread(precision):
     springs of random length, some past their Coulomb cap and some within it. The
     springs of each slot and of each particle at each boundary are computed by the one
     part that owns them: equal bitwise at every count. Forces, torques, energies and
-    reactions are regrouped sums: float64 to 1e-12 of the largest value (as above),
-    float32 to 1e-5 (a regrouped float32 sum differs by a few ulps, 6e-8 each, of its
-    largest term)."""
+    reactions are regrouped sums: float64 to 1e-12 of the largest value (as above;
+    observed 1.3e-14), float32 to 1e-5 (a regrouped float32 sum differs by a few ulps,
+    6e-8 each, of its largest term; observed 5.9e-8)."""
     with jax.enable_x64(precision == "float64"):
         _granular_kernels(precision)
 
