@@ -39,6 +39,9 @@ import pytest
 
 import jaxdem as jd
 
+# the module's piles are built once, on one worker
+pytestmark = pytest.mark.xdist_group("test_heap")
+
 R = 0.005
 D = 2 * R
 YOUNG = 5e4           # stiffness ratio k_n d / (m g) ~ 600: overlaps ~0.2 % of d under the pile's weight

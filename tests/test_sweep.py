@@ -33,6 +33,10 @@ from jaxdem.cli import main
 from jaxdem.sweep import load_sweep, resolve_key
 from jaxdem.config import read_scene_dict
 
+# the module's fixtures (the reference sweep, the single runs, the launched
+# subprocesses) are built once, on one worker: split over two, each built its own
+pytestmark = pytest.mark.xdist_group("test_sweep")
+
 TINY = """
 name = "tiny-beam"
 [run]
