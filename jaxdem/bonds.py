@@ -11,7 +11,6 @@ strain eps_c = f_t / E; the pair then interacts as a contact.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 
 def find_bonds(position, radius, body, material, r_infl, bondable, tol=1e-6):
@@ -25,6 +24,7 @@ def find_bonds(position, radius, body, material, r_infl, bondable, tol=1e-6):
     if len(position) < 2:
         return np.zeros((0, 2), np.int64), np.zeros(0)
     reach = float(np.max(r_infl[material] * radius)) * (1.0 + tol)
+    from scipy.spatial import cKDTree   # imported by the scenes that bond (0.2-0.3 s)
     tree = cKDTree(position)
     pairs = tree.query_pairs(reach, output_type="ndarray")
     if len(pairs) == 0:

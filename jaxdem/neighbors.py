@@ -14,7 +14,6 @@ import dataclasses
 import math
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 import jax.numpy as jnp
 from jax import lax
@@ -138,6 +137,7 @@ class ContactList:
         x = np.asarray(x, np.float64)
         if len(x) < 2:
             return 0
+        from scipy.spatial import cKDTree   # imported where used (0.2-0.3 s)
         return len(cKDTree(x).query_pairs(self.cutoff + self.skin, output_type="ndarray"))
 
     def grow(self, nbrs_saved, growth: float = 2.0):

@@ -31,7 +31,6 @@ import os
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .lattice import spatial_order
 
@@ -90,6 +89,7 @@ def random_packing(lo, hi, r_min: float, r_max: float, count: int, seed: int = 0
 
 @functools.lru_cache(maxsize=4)
 def _insert(lo, hi, r_min, r_max, count, seed, attempts_per_grain):
+    from scipy.spatial import cKDTree   # imported by the scenes that use it (0.2-0.3 s)
     rng = np.random.default_rng(seed)
     lo, hi = np.array(lo), np.array(hi)
     if r_max > r_min:
@@ -149,6 +149,7 @@ def _insert(lo, hi, r_min, r_max, count, seed, attempts_per_grain):
 def _first_clear(x, r, grain, cand, reach):
     """The candidates of a round that are placed: in order, a grain's first surviving
     candidate that overlaps no earlier placed candidate of the round."""
+    from scipy.spatial import cKDTree   # imported by the scenes that use it (0.2-0.3 s)
     pairs = cKDTree(x[cand]).query_pairs(reach, output_type="ndarray")
     if len(pairs):
         a, b = cand[pairs[:, 0]], cand[pairs[:, 1]]
