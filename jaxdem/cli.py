@@ -26,32 +26,45 @@ def _threads_switch(args) -> None:
 def _run(args) -> int:
     _cache_switch(args)
     _threads_switch(args)
-    from .interrupt import Interrupted, exit_at_once
-    from .runner import OutputError, SimulationError, simulate
+    from .runner import simulate
 
     scene, out = _run_scene(args)
     if args.max_chunks is not None and args.max_chunks < 1:
         raise SceneError("--max-chunks", args.max_chunks, "an integer >= 1")
     verb = "resuming" if args.resume else "scene"
     print(f"jaxdem: {verb} {scene.name!r} -> {out}", file=sys.stderr)
+    res, code = _outcome(lambda: simulate(scene, out, precision=args.precision, progress=not args.quiet,
+                                          resume=bool(args.resume), overwrite=args.overwrite,
+                                          max_chunks=args.max_chunks),
+                         "run", lambda: _resumable(out))
+    if res is not None:
+        _report_run(args, res, out)
+    return code
+
+
+def _outcome(call, what: str, again) -> tuple:
+    """(result, 0) of ``call`` (a run or a sweep), or (None, exit status) after one
+    line on stderr: 4 an output error, 3 a run stopped by its checks, 130 Ctrl-C (a
+    second Ctrl-C ends the process at once: :func:`jaxdem.interrupt.exit_at_once`).
+    ``again()``: what the file offers, for a KeyboardInterrupt that came outside a
+    run's chunk loop."""
+    from .interrupt import Interrupted, exit_at_once
+    from .runner import OutputError, SimulationError
     try:
         with exit_at_once():
-            res = simulate(scene, out, precision=args.precision, progress=not args.quiet,
-                           resume=bool(args.resume), overwrite=args.overwrite, max_chunks=args.max_chunks)
+            return call(), 0
     except OutputError as e:
         print(f"jaxdem: output error: {e}", file=sys.stderr)
-        return 4
+        return None, 4
     except SimulationError as e:
-        print(f"jaxdem: run stopped: {e}", file=sys.stderr)
-        return 3
+        print(f"jaxdem: {what} stopped: {e}", file=sys.stderr)
+        return None, 3
     except Interrupted as e:
         print(f"jaxdem: {e}", file=sys.stderr)
-        return 130
+        return None, 130
     except KeyboardInterrupt:   # a second Ctrl-C: at once, the file as of its last checkpoint
-        print(f"jaxdem: interrupted at once (second Ctrl-C); {_resumable(out)}", file=sys.stderr)
-        return 130
-    _report_run(args, res, out)
-    return 0
+        print(f"jaxdem: interrupted at once (second Ctrl-C); {again()}", file=sys.stderr)
+        return None, 130
 
 
 def _run_scene(args):
@@ -229,8 +242,6 @@ def _bench(args) -> int:
 def _sweep(args) -> int:
     _cache_switch(args)
     _threads_switch(args)
-    from .interrupt import Interrupted, exit_at_once
-    from .runner import OutputError, SimulationError
     from .sweep import sweep
 
     if args.max_chunks is not None and args.max_chunks < 1:
@@ -239,22 +250,12 @@ def _sweep(args) -> int:
     verb = "resuming the sweep" if args.resume else "sweep"
     print(f"jaxdem: {verb} of scene {scene.name!r} over {', '.join(names)} -> {out}", file=sys.stderr)
     again = f"continue with `jaxdem sweep --resume {out}`"
-    try:
-        with exit_at_once():
-            res = sweep(scene, grid, out, precision=args.precision, progress=not args.quiet,
-                        overwrite=args.overwrite, resume=bool(args.resume), max_chunks=args.max_chunks)
-    except OutputError as e:
-        print(f"jaxdem: output error: {e}", file=sys.stderr)
-        return 4
-    except SimulationError as e:
-        print(f"jaxdem: sweep stopped: {e}", file=sys.stderr)
-        return 3
-    except Interrupted as e:
-        print(f"jaxdem: {e}", file=sys.stderr)
-        return 130
-    except KeyboardInterrupt:   # a second Ctrl-C: at once, the file as of its last checkpoint
-        print(f"jaxdem: interrupted at once (second Ctrl-C); {again}", file=sys.stderr)
-        return 130
+    res, code = _outcome(lambda: sweep(scene, grid, out, precision=args.precision, progress=not args.quiet,
+                                       overwrite=args.overwrite, resume=bool(args.resume),
+                                       max_chunks=args.max_chunks),
+                         "sweep", lambda: again)
+    if res is None:
+        return code
     if not res.complete:
         print(f"jaxdem: stopped after {args.max_chunks} chunks ({len(res.frames['time'])} frames); {again}",
               file=sys.stderr)

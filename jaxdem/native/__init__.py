@@ -54,10 +54,10 @@ import jax.numpy as jnp
 LIBRARIES = {"kernels": ("Contacts", "Bonds", "Walls", "Pairs", "Gone"),
              "extras": ("GranularContacts", "GranularWalls")}
 # the sources and the headers they include (hashed into every library's cache key):
-# law.h the laws both use, parallel.h the threads
+# law.h the laws both use, parallel.h the threads, bindings.h the build split and FFI shorthands
 SOURCES = tuple(Path(__file__).with_name(f"{name}.cc") for name in LIBRARIES)
 HEADERS = tuple(sorted(Path(__file__).parent.glob("*.h")))
-#: the objects a source is compiled as, in parallel (the JAXDEM_PART of law.h)
+#: the objects a source is compiled as, in parallel (the JAXDEM_PART of bindings.h)
 PARTS = 2
 FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC"]
 
@@ -134,7 +134,7 @@ def _compile(source: str, tag: str) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
     os.close(fd)
-    # the two parts of the source's handlers (JAXDEM_PART, law.h) compiled at once, as
+    # the two parts of the source's handlers (JAXDEM_PART, bindings.h) compiled at once, as
     # two objects, then linked: the build takes about half the time on two cores
     objs = [f"{tmp}.{part}.o" for part in range(PARTS)]
     try:

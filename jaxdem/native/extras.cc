@@ -29,6 +29,7 @@
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
+#include "bindings.h"
 #include "law.h"
 #include "parallel.h"
 
@@ -479,20 +480,6 @@ ffi::Error GranularWalls(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buffer<
 
 }  // namespace
 
-#if JAXDEM_PART1   // (once in a library)
-// The number of parts the kernels of this library split their work into
-// (jaxdem.native.set_threads sets every loaded library's count).
-extern "C" void JaxdemSetThreads(int32_t threads) { jaxdem::g_threads.store(threads < 1 ? 1 : threads); }
-extern "C" int32_t JaxdemThreads() { return jaxdem::threads(); }
-extern "C" int32_t JaxdemPartsFor(int64_t work) { return jaxdem::parts_for(work); }
-#endif
-
-// FFI bindings: the argument and result buffers of each kernel, in order (each first
-// takes XLA's intra-op thread pool)
-#define CTX_POOL .Ctx<ffi::ThreadPool>()
-#define ARG_T(DT) .Arg<ffi::Buffer<DT>>()
-#define ARG_I .Arg<ffi::Buffer<ffi::S32>>()
-#define RET_T(DT) .Ret<ffi::Buffer<DT>>()
 #define JAXDEM_GRANULAR_CONTACTS(NAME, DT)                                                      \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                                \
       NAME, GranularContacts<DT>,                                                               \
@@ -508,7 +495,7 @@ extern "C" int32_t JaxdemPartsFor(int64_t work) { return jaxdem::parts_for(work)
 
 
 // the handlers of the library's precision and of the object's part (JAXDEM_PRECISION,
-// JAXDEM_PART: law.h): the contacts, then the boundaries
+// JAXDEM_PART: bindings.h): the contacts, then the boundaries
 #if JAXDEM_F32 && JAXDEM_PART0
 JAXDEM_GRANULAR_CONTACTS(JaxdemGranularContactsF32, ffi::F32)
 #endif

@@ -20,6 +20,7 @@
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
+#include "bindings.h"
 #include "law.h"
 #include "parallel.h"
 
@@ -706,21 +707,6 @@ ffi::Error Gone(ffi::Buffer<ffi::PRED> beforeb, ffi::Buffer<ffi::PRED> afterb,
 
 }  // namespace
 
-#if JAXDEM_PART1   // (once in a library)
-// The number of parts the kernels split their work into (jaxdem.native.set_threads).
-extern "C" void JaxdemSetThreads(int32_t threads) { jaxdem::g_threads.store(threads < 1 ? 1 : threads); }
-extern "C" int32_t JaxdemThreads() { return jaxdem::threads(); }
-// the parts of a kernel's `work` items (pairs, bonds, particles x boundaries / 8, 4 x
-// particles of the list build) at the present count
-extern "C" int32_t JaxdemPartsFor(int64_t work) { return jaxdem::parts_for(work); }
-#endif
-
-// FFI bindings: the argument and result buffers of each kernel, in order (the kernels
-// that split their work first take XLA's intra-op thread pool)
-#define CTX_POOL .Ctx<ffi::ThreadPool>()
-#define ARG_T(DT) .Arg<ffi::Buffer<DT>>()
-#define ARG_I .Arg<ffi::Buffer<ffi::S32>>()
-#define RET_T(DT) .Ret<ffi::Buffer<DT>>()
 #define JAXDEM_CONTACTS(NAME, DT)                                                             \
   XLA_FFI_DEFINE_HANDLER_SYMBOL(                                                              \
       NAME, Contacts<DT>,                                                                     \
@@ -753,7 +739,7 @@ extern "C" int32_t JaxdemPartsFor(int64_t work) { return jaxdem::parts_for(work)
                                     .Ret<ffi::Buffer<ffi::S32>>());
 
 // the handlers of the library's precision and of the object's part (JAXDEM_PRECISION,
-// JAXDEM_PART: law.h), in two halves of about equal compile time (float32: 5.0 and
+// JAXDEM_PART: bindings.h), in two halves of about equal compile time (float32: 5.0 and
 // 4.9 s of g++ at -O3, against 3.8 and 7.3 s with the contacts alone in the first)
 #if JAXDEM_F32 && JAXDEM_PART0
 JAXDEM_CONTACTS(JaxdemContactsF32, ffi::F32)

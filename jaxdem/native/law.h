@@ -5,27 +5,6 @@
 
 #include <cmath>
 
-// The float types a library defines its handlers for: jaxdem.native builds each source
-// once per precision a run uses (-DJAXDEM_PRECISION=32 or 64), which compiles half the
-// code of both; left undefined (a build by hand), both.
-#ifndef JAXDEM_PRECISION
-#define JAXDEM_F32 1
-#define JAXDEM_F64 1
-#else
-#define JAXDEM_F32 (JAXDEM_PRECISION == 32)
-#define JAXDEM_F64 (JAXDEM_PRECISION == 64)
-#endif
-// The part of a source's handlers an object defines: jaxdem.native compiles a source
-// as two objects at once (-DJAXDEM_PART=0 and 1, each with about half of the code to
-// optimise) and links them into the one library; left undefined, every handler.
-#ifndef JAXDEM_PART
-#define JAXDEM_PART0 1
-#define JAXDEM_PART1 1
-#else
-#define JAXDEM_PART0 (JAXDEM_PART == 0)
-#define JAXDEM_PART1 (JAXDEM_PART == 1)
-#endif
-
 namespace jaxdem_law {
 
 constexpr double kBarrierLinear = 1e-2;  // potential.BARRIER_LINEAR_FRACTION
