@@ -271,17 +271,15 @@ ffi::Error GranularContacts(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buff
   std::vector<PartRows<T>> rF(parts.parts), rFd(parts.parts), rT(parts.parts);
   std::vector<std::pair<double, double>> sums(parts.parts);
   jaxdem::parallel_for(pool, parts.parts, [&](int t) {
-    const int64_t p0 = parts.begin[t], p1 = parts.begin[t + 1], lo = parts.lo[t], hi = parts.lo[t + 1];
-    int64_t hlo = lo, hhi = hi;
-    if (parts.parts > 1) jaxdem::touched_rows(in.I, in.J, p0, p1, n, hlo, hhi);
-    rF[t].init(Fb->typed_data(), 3, lo, hi, hlo, hhi);
-    rFd[t].init(Fdb->typed_data(), 3, lo, hi, hlo, hhi);
-    rT[t].init(rot ? Tb->typed_data() : nullptr, 3, lo, hi, hlo, hhi);
+    const auto r = parts.range(t, in.I, in.J, n);
+    rF[t].init(Fb->typed_data(), 3, r);
+    rFd[t].init(Fdb->typed_data(), 3, r);
+    rT[t].init(rot ? Tb->typed_data() : nullptr, 3, r);
     if (parts.parts > 1)   // own rows in place, the others in the halos
-      sums[t] = granular_contacts_part<T>(in, p0, p1, rF[t].template view<3>(), rFd[t].template view<3>(),
+      sums[t] = granular_contacts_part<T>(in, r.p0, r.p1, rF[t].template view<3>(), rFd[t].template view<3>(),
                                           rT[t].template view<3>(), stn, srn);
     else   // one part owns every row: the serial loop
-      sums[t] = granular_contacts_part<T>(in, p0, p1, rF[t].template whole<3>(), rFd[t].template whole<3>(),
+      sums[t] = granular_contacts_part<T>(in, r.p0, r.p1, rF[t].template whole<3>(), rFd[t].template whole<3>(),
                                           rT[t].template whole<3>(), stn, srn);
   });
   jaxdem::reduce(pool, rF, n);

@@ -190,19 +190,17 @@ ffi::Error Contacts(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buffer<DT> u
   std::vector<PartRows<T>> rF(parts.parts), rFd(parts.parts), rW(parts.parts);
   std::vector<double> energies(parts.parts);
   jaxdem::parallel_for(pool, parts.parts, [&](int t) {
-    const int64_t p0 = parts.begin[t], p1 = parts.begin[t + 1], lo = parts.lo[t], hi = parts.lo[t + 1];
-    int64_t hlo = lo, hhi = hi;
-    if (parts.parts > 1) jaxdem::touched_rows(in.I, in.J, p0, p1, n, hlo, hhi);
-    rF[t].init(Fb->typed_data(), 3, lo, hi, hlo, hhi);
-    rFd[t].init(Fdb->typed_data(), 3, lo, hi, hlo, hhi);
-    rW[t].init(W, 9, lo, hi, hlo, hhi);
+    const auto r = parts.range(t, in.I, in.J, n);
+    rF[t].init(Fb->typed_data(), 3, r);
+    rFd[t].init(Fdb->typed_data(), 3, r);
+    rW[t].init(W, 9, r);
     if (parts.parts > 1) {   // own rows in place, the others in the halos
       const auto w = rW[t].template view<9>();
-      energies[t] = contacts_part<T>(in, p0, p1, rF[t].template view<3>(), rFd[t].template view<3>(),
+      energies[t] = contacts_part<T>(in, r.p0, r.p1, rF[t].template view<3>(), rFd[t].template view<3>(),
                                      W ? &w : nullptr);
     } else {   // one part owns every row: the serial loop
       const auto w = rW[t].template whole<9>();
-      energies[t] = contacts_part<T>(in, p0, p1, rF[t].template whole<3>(), rFd[t].template whole<3>(),
+      energies[t] = contacts_part<T>(in, r.p0, r.p1, rF[t].template whole<3>(), rFd[t].template whole<3>(),
                                      W ? &w : nullptr);
     }
   });
@@ -451,18 +449,16 @@ ffi::Error Bonds(ffi::ThreadPool pool, ffi::Buffer<DT> x0b, ffi::Buffer<DT> ub, 
   std::vector<double> energies(parts.parts);
   std::vector<int32_t> brokens(parts.parts);
   jaxdem::parallel_for(pool, parts.parts, [&](int t) {
-    const int64_t lo = parts.lo[t], hi = parts.lo[t + 1];
-    int64_t hlo = lo, hhi = hi;
-    if (parts.parts > 1) jaxdem::touched_rows(I, J, parts.begin[t], parts.begin[t + 1], n, hlo, hhi);
-    rG[t].init(Gb->typed_data(), 8, lo, hi, hlo, hhi);
+    const auto r = parts.range(t, I, J, n);
+    rG[t].init(Gb->typed_data(), 8, r);
     std::unique_ptr<BondBlock<T>> P(new BondBlock<T>{
         x0, u, v, I, J, re, rb, AE, AL, EC, KD, D0, reinterpret_cast<const uint8_t*>(W),
         reinterpret_cast<uint8_t*>(WN), nb});
     if (parts.parts > 1)   // own rows in place, the others in the halo
-      bonds_part(*P, pass1, parts.begin[t], parts.begin[t + 1], rG[t].template view<8>(), damping, has_d0,
+      bonds_part(*P, pass1, r.p0, r.p1, rG[t].template view<8>(), damping, has_d0,
                  energies[t], brokens[t]);
     else   // one part owns every row: the serial loop
-      bonds_part(*P, pass1, parts.begin[t], parts.begin[t + 1], rG[t].template whole<8>(), damping, has_d0,
+      bonds_part(*P, pass1, r.p0, r.p1, rG[t].template whole<8>(), damping, has_d0,
                  energies[t], brokens[t]);
   });
   jaxdem::reduce(pool, rG, n);

@@ -91,6 +91,19 @@ void parallel_for(xla::ffi::ThreadPool& pool, int parts, F&& f) {
   job->cv.wait(lock, [&] { return job->done.load(std::memory_order_acquire) == parts; });
 }
 
+// The rows [hlo, hhi) the valid pairs (both indices < n) of [b0, b1) touch, or the
+// empty range [n, 0) where there are none.
+inline void touched_rows(const int32_t* I, const int32_t* J, int64_t b0, int64_t b1, int64_t n,
+                         int64_t& hlo, int64_t& hhi) {
+  int64_t a = n, z = -1;
+  for (int64_t b = b0; b < b1; ++b) {
+    const int64_t i = I[b], j = J[b];
+    if (i >= n || j >= n || i < 0 || j < 0) continue;
+    a = std::min(a, std::min(i, j)), z = std::max(z, std::max(i, j));
+  }
+  hlo = a, hhi = z + 1;
+}
+
 // The split of a pair list (I, J: m pairs, an index >= n marks an empty slot) into
 // parts: part t takes the pairs [begin[t], begin[t + 1]) and owns the rows
 // [lo[t], lo[t + 1]). Trailing empty slots (the padding of a contact list) are left
@@ -118,6 +131,17 @@ struct PairParts {
       lo[t] = std::max(lo[t - 1], row);
     }
   }
+
+  // part t's pairs [p0, p1), the rows it owns [lo, hi) and the rows its pairs touch
+  // [hlo, hhi) (its own where it is the only part: it has no halo)
+  struct Range {
+    int64_t p0, p1, lo, hi, hlo, hhi;
+  };
+  Range range(int t, const int32_t* I, const int32_t* J, int64_t n) const {
+    Range r{begin[t], begin[t + 1], lo[t], lo[t + 1], lo[t], lo[t + 1]};
+    if (parts > 1) touched_rows(I, J, r.p0, r.p1, n, r.hlo, r.hhi);
+    return r;
+  }
 };
 
 // One per-particle result (n rows of w values) as part t of a pair pass adds to it:
@@ -140,6 +164,8 @@ struct PartRows {
       std::memset(halo.get() + w * (hi - hlo), 0, sizeof(T) * w * (hhi - hi));
     }
   }
+  // the same for part r of a pair pass (PairParts::range)
+  void init(T* out_, int64_t w_, const PairParts::Range& r) { init(out_, w_, r.lo, r.hi, r.hlo, r.hhi); }
   inline T* row(int64_t p) { return p >= lo && p < hi ? out + w * p : halo.get() + w * (p - hlo); }
 
   // The same rows as a small value of W columns, to be held in a local of the loop (in
@@ -167,19 +193,6 @@ struct PartRows {
   }
 };
 
-
-// The rows [hlo, hhi) the valid pairs (both indices < n) of [b0, b1) touch, or the
-// empty range [n, 0) where there are none.
-inline void touched_rows(const int32_t* I, const int32_t* J, int64_t b0, int64_t b1, int64_t n,
-                         int64_t& hlo, int64_t& hhi) {
-  int64_t a = n, z = -1;
-  for (int64_t b = b0; b < b1; ++b) {
-    const int64_t i = I[b], j = J[b];
-    if (i >= n || j >= n || i < 0 || j < 0) continue;
-    a = std::min(a, std::min(i, j)), z = std::max(z, std::max(i, j));
-  }
-  hlo = a, hhi = z + 1;
-}
 
 // Adds the parts' halos into out (n rows of w), each row's in part order, the rows
 // split into blocks over the pool.
