@@ -44,14 +44,14 @@ def _run(args) -> int:
 
 def _outcome(call, what: str, again) -> tuple:
     """(result, 0) of ``call`` (a run or a sweep), or (None, exit status) after one
-    line on stderr: 4 an output error, 3 a run stopped by its checks, 130 Ctrl-C (a
-    second Ctrl-C ends the process at once: :func:`jaxdem.interrupt.exit_at_once`).
-    ``again()``: what the file offers, for a KeyboardInterrupt that came outside a
-    run's chunk loop."""
-    from .interrupt import Interrupted, exit_at_once
+    line on stderr: 4 an output error, 3 a run stopped by its checks, 130 Ctrl-C, 143
+    SIGTERM (both stop the run after its chunk; a second one ends the process at once:
+    :func:`jaxdem.interrupt.command_line`). ``again()``: what the file offers, for a
+    KeyboardInterrupt that came outside a run's chunk loop."""
+    from .interrupt import Interrupted, command_line
     from .runner import OutputError, SimulationError
     try:
-        with exit_at_once():
+        with command_line():
             return call(), 0
     except OutputError as e:
         print(f"jaxdem: output error: {e}", file=sys.stderr)
@@ -61,9 +61,9 @@ def _outcome(call, what: str, again) -> tuple:
         return None, 3
     except Interrupted as e:
         print(f"jaxdem: {e}", file=sys.stderr)
-        return None, 130
-    except KeyboardInterrupt:   # a second Ctrl-C: at once, the file as of its last checkpoint
-        print(f"jaxdem: interrupted at once (second Ctrl-C); {again()}", file=sys.stderr)
+        return None, e.status
+    except KeyboardInterrupt:   # Ctrl-C outside the chunk loop: the file as of its last checkpoint
+        print(f"jaxdem: interrupted at once (Ctrl-C); {again()}", file=sys.stderr)
         return None, 130
 
 

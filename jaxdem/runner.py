@@ -29,7 +29,7 @@ from .io import (ENERGY_KEYS, H5_ERRORS, ResultWriter, damaged, holding, lock_ho
                  read_resumable)
 from .build import build
 from .health import HealthMonitor, describe as describe_violation
-from .interrupt import Interrupted, stop_on_interrupt
+from .interrupt import Interrupted, signal_name, stop_on_interrupt
 from .model import Model, State
 from .scene import Scene
 from .thermo import Thermo
@@ -756,13 +756,15 @@ class _Loop:
             return "no file is written"
         return f"{out} keeps its last checkpoint: continue with `{self.run.resume_command} {out}`"
 
-    def interrupted(self) -> Interrupted:
-        """The Interrupted of a run stopped by Ctrl-C after a chunk (:mod:`jaxdem.interrupt`)."""
+    def interrupted(self, signum: int) -> Interrupted:
+        """The Interrupted of a run stopped after a chunk by the stop signal ``signum``
+        (:mod:`jaxdem.interrupt`)."""
         n, step = self.counts()[0], self.done * self.plan["spf"]
         out = self.out
         where = f" in {out}: continue with `{self.run.resume_command} {out}`" if out is not None else ""
-        return Interrupted(f"interrupted (Ctrl-C) at step {step} (t = {step * self.model.dt:.6g} s); "
-                           f"{n} frames kept{where}", frames_kept=n)
+        return Interrupted(f"interrupted ({signal_name(signum)}) at step {step} "
+                           f"(t = {step * self.model.dt:.6g} s); {n} frames kept{where}",
+                           frames_kept=n, signum=signum)
 
 
 def drive(run, *, progress, max_reallocations: int, capacity=None, resume: bool = False,
@@ -774,8 +776,8 @@ def drive(run, *, progress, max_reallocations: int, capacity=None, resume: bool 
     compiled program serves every chunk and the last frame (``active`` blocks of
     ``plan["chunk_blocks"]`` step). ``resume`` continues ``run.out`` from its
     checkpoint, bit for bit. ``stop`` (:func:`jaxdem.interrupt.stop_on_interrupt`): a
-    Ctrl-C ends the run after the chunk it came in, once its checkpoint is written,
-    with :class:`jaxdem.interrupt.Interrupted`."""
+    stop signal (Ctrl-C; SIGTERM in the command line) ends the run after the chunk it
+    came in, once its checkpoint is written, with :class:`jaxdem.interrupt.Interrupted`."""
     loop = _Loop(run, progress=progress, max_reallocations=max_reallocations, capacity=capacity,
                  resume=resume, max_chunks=max_chunks, clock=clock, label=label)
     n_blocks, finished = run.plan["n_blocks"], False
@@ -787,14 +789,14 @@ def drive(run, *, progress, max_reallocations: int, capacity=None, resume: bool 
             if stop is not None:
                 stop.kept = loop.kept()
                 if stop.requested and loop.done < n_blocks:
-                    break   # Ctrl-C: the chunk and its checkpoint are written
+                    break   # a stop signal: the chunk and its checkpoint are written
         if loop.done >= n_blocks:
             loop.last_frame()
         finished = True
     finally:
         loop.close(finished)
     if not loop.complete and stop is not None and stop.requested:
-        raise loop.interrupted()
+        raise loop.interrupted(stop.signum)
     return Driven(frames=loop.frames, reactions=loop.reac, reaction_times=loop.reac_t, state=loop.state,
                   reallocations=loop.reallocs, overflows=loop.overflows, complete=loop.complete,
                   first_chunk_time=loop.first_chunk, resumed_from=loop.resumed_from,
