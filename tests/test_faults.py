@@ -1,4 +1,4 @@
-"""Faults while a run writes its file: a disk that fills at any write, and Ctrl-C.
+"""Faults while a run writes its file: a disk that fills at any write, Ctrl-C and SIGTERM.
 
 Disk full: every writing call a small run makes to its HDF5 file and XDMF sidecar
 (h5py's file opening for writing, attribute writes, group and dataset creation, link
@@ -16,7 +16,9 @@ every case: the scene's model and chunk program are built once (``cached``).
 Ctrl-C: the first SIGINT stops the run after its chunk (jaxdem.interrupt): in a
 subprocess ``jaxdem run``, interrupted at several moments, exits 130 with the resume
 advice and resumes bit for bit; in process, a SIGINT that lands in a finalizer (where
-Python's KeyboardInterrupt is dropped) still stops the run."""
+Python's KeyboardInterrupt is dropped) still stops the run. SIGTERM (a batch
+scheduler's) stops a subprocess ``jaxdem run`` as Ctrl-C does: exit 143, its lock
+removed, and the resumed run completes bit for bit as the uninterrupted one."""
 import errno
 import gc
 import os
@@ -289,7 +291,7 @@ def test_cli_sweep_on_a_full_disk_is_one_line(tmp_path, monkeypatch, capsys):
         assert not out.exists() or k is None
 
 
-# ---------------------------------------------------------------------------- Ctrl-C
+# -------------------------------------------------------------------- Ctrl-C, SIGTERM
 
 def test_an_interrupt_that_lands_in_a_finalizer_still_stops_the_run(tmp_path, monkeypatch, cached):
     # Python raises KeyboardInterrupt at the next bytecode the main thread runs: here
@@ -337,35 +339,46 @@ def dropped(t_end):
                                               gravity=(0, 0, -9.81), chunk_steps=20), name="dropped")
 
 
+@pytest.fixture(scope="module")
+def dropped_ref(tmp_path_factory, cached):
+    """The uninterrupted run of dropped(0.1): 50 chunks of two frames (its file)."""
+    path = tmp_path_factory.mktemp("dropped") / "ref.h5"
+    jd.simulate(dropped(0.1), path)
+    return path
+
+
 # `jaxdem run` with Python's SIGINT handler whatever the test runner's (a shell's
 # background job inherits SIGINT ignored, which Python and jaxdem leave as it is)
 CLI = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
        "from jaxdem.cli import main; sys.exit(main())")
 
 
-def test_ctrl_c_stops_a_cli_run_within_a_chunk_and_resumes_bitwise(tmp_path, cached):
+def first_checkpoint(p, out, timeout=120):
+    """Wait until the running ``p`` has written its first checkpoint to ``out``."""
+    t0 = time.time()
+    while p.poll() is None and time.time() - t0 < timeout:
+        try:
+            with h5py.File(out, "r", locking=False) as f:
+                if read_checkpoint(f, arrays=False) is not None:
+                    return
+        except (OSError, KeyError, AttributeError, RuntimeError, ValueError):
+            pass
+        time.sleep(0.005)
+
+
+def test_ctrl_c_stops_a_cli_run_within_a_chunk_and_resumes_bitwise(tmp_path, dropped_ref):
     # the interrupted run is a reference's scene made 500 times longer (it cannot end
     # first); SIGINT once its first checkpoint is on disk, then, in a second run, two
     # SIGINTs (the second stops it at once, wherever it is)
-    ref_path = tmp_path / "ref.h5"
-    jd.simulate(dropped(0.1), ref_path)
-    ref = load(ref_path)
+    ref = load(dropped_ref)
     toml = tmp_path / "long.toml"
     toml.write_text(jd.scene_to_toml(dropped(50.0)))
     for trial, signals in enumerate([1, 2]):
         out = tmp_path / f"int{trial}.h5"
         p = subprocess.Popen([sys.executable, "-c", CLI, "run", str(toml), "--out", str(out), "--quiet"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        t0 = time.time()
         try:
-            while p.poll() is None and time.time() - t0 < 120:
-                try:
-                    with h5py.File(out, "r", locking=False) as f:
-                        if read_checkpoint(f, arrays=False) is not None:
-                            break
-                except (OSError, KeyError, AttributeError, RuntimeError, ValueError):
-                    pass
-                time.sleep(0.005)
+            first_checkpoint(p, out)
             sent = time.time()
             for _ in range(signals):
                 p.send_signal(signal.SIGINT)
@@ -386,3 +399,39 @@ def test_ctrl_c_stops_a_cli_run_within_a_chunk_and_resumes_bitwise(tmp_path, cac
         for g in ("frames", "energy"):
             for key, v in got[g].items():
                 assert np.array_equal(v, ref[g][key][:m]), (trial, g, key)
+
+
+# `jaxdem run` whose every append of frames takes 50 ms more (a slow disk), so that the
+# 50 chunks of dropped(0.1) last seconds; SIGTERM left to the system, as a batch job has it
+SLOW_CLI = ("import signal, sys, time; signal.signal(signal.SIGTERM, signal.SIG_DFL); "
+            "import jaxdem.io as io; append = io.ResultWriter.append; "
+            "io.ResultWriter.append = lambda self, *a: (append(self, *a), time.sleep(0.05))[0]; "
+            "from jaxdem.cli import main; sys.exit(main())")
+
+
+def test_sigterm_stops_a_cli_run_after_its_chunk_and_resumes_bitwise(tmp_path, dropped_ref):
+    # a batch scheduler's SIGTERM, once the first checkpoint is on disk, is a stop request
+    # as Ctrl-C is: the chunk in progress is kept, the file closed and its lock removed,
+    # exit 143 (128 + SIGTERM) with the resume advice; resuming completes the run to
+    # every dataset equal to the uninterrupted one's (float32, np.array_equal: the same
+    # steps on the same device)
+    toml, out = tmp_path / "dropped.toml", tmp_path / "term.h5"
+    toml.write_text(jd.scene_to_toml(dropped(0.1)))
+    p = subprocess.Popen([sys.executable, "-c", SLOW_CLI, "run", str(toml), "--out", str(out), "--quiet"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        first_checkpoint(p, out)
+        p.send_signal(signal.SIGTERM)
+        err = p.communicate(timeout=60)[1].decode()
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 143, (p.returncode, err[-2000:])
+    assert "jaxdem: SIGTERM: stopping after this chunk" in err and "Traceback" not in err, err[-2000:]
+    assert "jaxdem: interrupted (SIGTERM) at step " in err, err[-2000:]
+    assert f"frames kept in {out}: continue with `jaxdem run --resume {out}`" in err, err[-2000:]
+    assert not jaxdem.io.lock_path(out).exists()
+    res = runner.resume(out)
+    assert res.complete and 1 <= res.resumed_from < 100
+    assert_same_result(dropped_ref, out)
