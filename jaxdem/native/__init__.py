@@ -59,7 +59,7 @@ SOURCES = tuple(Path(__file__).with_name(f"{name}.cc") for name in LIBRARIES)
 HEADERS = tuple(sorted(Path(__file__).parent.glob("*.h")))
 #: the objects a source is compiled as, in parallel (the JAXDEM_PART of bindings.h)
 PARTS = 2
-FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC"]
+FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC"]
 
 
 class ContactFlag(enum.IntFlag):
