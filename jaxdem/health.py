@@ -392,19 +392,25 @@ def describe(v: Violation) -> str:
     return f"at step {v.step} (t = {v.time:.6g} s): {v.message}"
 
 
+def verdict_line(a) -> str:
+    """The verdict a run or sweep file stores (its root attributes ``a``), as one line;
+    a sweep's names the first member that failed and how many did."""
+    if "health" not in a:
+        return "health: not recorded (a file written before run health checks)"
+    line = f"health: {a['health']} (run.health = {a.get('health_mode', '?')!r})"
+    if "health_message" in a:
+        if "health_scenario" in a:
+            line += (f"; scenario {int(a['health_scenario'])} failed first "
+                     f"({int(a.get('health_scenarios_failed', 1))} of {int(a.get('n_scenarios', 0)) or '?'} failed)")
+        line += f"; first violation {a['health_message']}"
+    return line
+
+
 def report(res: dict) -> list[str]:
     """``jaxdem info``'s health lines of a loaded result: the verdict stored when it was
     written, and the checks recomputed from its frames (energy balance, boundaries,
     extent; the overlaps need the contact list, which the file does not hold)."""
-    a = res["attrs"]
-    lines = []
-    if "health" in a:
-        line = f"health: {a['health']} (run.health = {a.get('health_mode', '?')!r})"
-        if "health_message" in a:
-            line += f"; first violation {a['health_message']}"
-        lines.append(line)
-    else:
-        lines.append("health: not recorded (a file written before run health checks)")
+    lines = [verdict_line(res["attrs"])]
     fr = dict(res["frames"])
     fr.update(res["energy"])
     if not len(fr.get("time", [])):

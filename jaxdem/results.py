@@ -181,8 +181,9 @@ def _value(v) -> str:
 
 
 def _sweep_summary(res: dict) -> str:
-    """A sweep file (jaxdem.sweep): the shared settings, then per scenario its values,
-    energy balance, broken bonds and peak reaction of every boundary."""
+    """A sweep file (jaxdem.sweep): the shared settings, the run-health verdict stored
+    for the sweep, then per scenario its values, energy balance, broken bonds and peak
+    reaction of every boundary."""
     a, fr, e = res["attrs"], res["frames"], res["energy"]
     params = res.get("parameters", {})
     S = int(a["n_scenarios"])
@@ -190,6 +191,9 @@ def _sweep_summary(res: dict) -> str:
     lines = _head(res, f"sweep of scene {res['scene'].get('name', '?')!r} over "
                        f"{', '.join(params) or '?'} ({S} scenarios, {a.get('devices', '?')} device(s))")
     lines += _frames_line(res)
+    from .health import verdict_line
+    lines.append(verdict_line(a) + (" (stored; the checks are not recomputed for a sweep)"
+                                    if "health" in a else ""))
     energy = len(e.get("time", [])) and all(k in e for k in ENERGY_KEYS)
     for k in range(S):
         parts = []

@@ -1,4 +1,4 @@
-"""`jaxdem info` on the files jaxdem writes: a sweep file (one line per scenario) and
+"""`jaxdem info` on the files jaxdem writes: a sweep file (its health verdict, one line per scenario) and
 the calibration TOML of `jaxdem calibrate`; a TOML that is neither is refused by name."""
 from pathlib import Path
 
@@ -36,6 +36,8 @@ def test_info_summarises_a_sweep_file(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "sweep of scene 'drop' over bodies.grain.velocity (2 scenarios" in text
     assert "frames 3, t = 0 .. 0.002 s (20 steps)" in text
+    # the run-health verdict the sweep stored (every member passed)
+    assert "health: ok (run.health = 'stop') (stored; the checks are not recomputed for a sweep)" in text
     lines = [ln for ln in text.splitlines() if ln.startswith("  [")]
     assert len(lines) == 2 and lines[0].startswith("  [0] bodies.grain.velocity = 1: energy balance")
     assert lines[1].startswith("  [1] bodies.grain.velocity = 2: energy balance")

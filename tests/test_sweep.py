@@ -373,7 +373,7 @@ young = 1.0e7
 """
 
 
-def test_a_member_failing_a_health_check_stops_the_sweep_and_is_named(tmp_path):
+def test_a_member_failing_a_health_check_stops_the_sweep_and_is_named(tmp_path, capsys):
     """Run health (jaxdem.health) checks every member of a sweep as it checks a run: a
     grain dropped at 2 m/s onto a floor of E = 1 Pa (member 1; force_dt lets the
     impact past the check before compiling) goes through the floor's barrier, and the
@@ -391,3 +391,8 @@ def test_a_member_failing_a_health_check_stops_the_sweep_and_is_named(tmp_path):
         assert f["frames/position"].shape[:2] == (2, err.frames_kept)
         assert f.attrs["health"] == "stopped" and int(f.attrs["health_scenario"]) == 1
         assert int(f.attrs["health_scenarios_failed"]) == 1   # member 0 passed its checks
+    # jaxdem info names the verdict, the failing member and its violation
+    assert main(["info", str(tmp_path / "fall.h5")]) == 0
+    text = capsys.readouterr().out
+    assert "health: stopped (run.health = 'stop'); scenario 1 failed first (1 of 2 failed); " \
+           "first violation at step " in text and "boundary 'floor'" in text
