@@ -9,6 +9,8 @@ Layout of a scene file (all SI)::
     [[boundaries]]             # type = "plane" | "box", then Plane / Box fields
     [[loads]]                  # jaxdem.scene.Load fields
     [[groups]]                 # jaxdem.scene.Group fields (constraints, loads on particles)
+    include = "concrete.toml"  # (top level, before the tables) [materials.<name>] of other
+                               # files, e.g. what `jaxdem calibrate` writes
 
 ``run.dt = "auto"`` (or no dt) asks for dt_safety x the estimated stability limit.
 """
@@ -25,7 +27,9 @@ import tomli_w
 from .errors import SceneError
 from .scene import Body, Box, Group, Load, Material, Plane, Run, Scene
 
-_TOP = ("name", "run", "materials", "bodies", "boundaries", "loads", "groups")
+_TOP = ("name", "include", "run", "materials", "bodies", "boundaries", "loads", "groups")
+#: what an included file may hold: materials, and the record of their calibration (not read)
+_INCLUDED = ("materials", "calibration")
 _BOUNDARY = {"plane": Plane, "box": Box}
 
 
@@ -64,6 +68,7 @@ def scene_from_dict(d: dict, base: str | Path | None = None) -> Scene:
     for k in d:
         if k not in _TOP:
             raise SceneError(k, d[k], "a known top-level key: " + ", ".join(_TOP))
+    d = resolve_includes(d, base)
     run_t = dict(_make(Run, d.get("run", {}), "run"))
     if run_t.get("dt") == "auto":
         run_t["dt"] = None
@@ -100,6 +105,66 @@ def scene_from_dict(d: dict, base: str | Path | None = None) -> Scene:
     return scene
 
 
+def resolve_includes(d: dict, base: str | Path | None = None) -> dict:
+    """The scene dict ``d`` with its ``include`` (a file name or a list of them,
+    relative to ``base``, the scene file's folder) merged in: each file's
+    ``[materials.<name>]`` tables (a ``[calibration.<name>]`` beside them, the record
+    ``jaxdem calibrate`` writes, is not read). A material the scene also has gets the
+    scene's fields added; a field given twice (by two files, or by a file and the
+    scene) is refused with both values, as is a file that cannot be read or holds
+    other tables. ``d`` is not changed; without ``include`` it is returned as it is."""
+    if "include" not in d:
+        return d
+    names = d["include"]
+    if isinstance(names, str):
+        names = [names]
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names):
+        raise SceneError("include", d["include"], "a file name, or a list of file names, of .toml "
+                         "files with [materials.<name>] tables")
+    d = {k: v for k, v in d.items() if k != "include"}
+    own = d.get("materials", {})
+    if not isinstance(own, dict):
+        raise SceneError("materials", own, "a table of [materials.<name>] tables")
+    merged, source = {}, {}
+    for k, name in enumerate(names):
+        field = f"include[{k}]" if len(names) > 1 else "include"
+        path = Path(name) if base is None else Path(base) / name
+        if path.suffix != ".toml" or not path.is_file():
+            raise SceneError(field, name, f"an existing .toml file ({path} is not one)")
+        try:
+            doc = tomllib.loads(path.read_text())
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError, OSError) as e:
+            raise SceneError(field, name, f"a readable TOML file ({' '.join(str(e).split())})") from None
+        other = [key for key in doc if key not in _INCLUDED]
+        mats = doc.get("materials")
+        if other or not isinstance(mats, dict) or not mats:
+            raise SceneError(field, name, "a file of [materials.<name>] tables (and [calibration.<name>], "
+                             "not read), as jaxdem calibrate writes: "
+                             + (f"it has {', '.join(map(repr, other))}" if other else "it has no materials"))
+        for m, table in mats.items():
+            if not isinstance(table, dict):
+                raise SceneError(f"materials.{m}", table, f"a table (in {name})")
+            into = merged.setdefault(m, {})
+            for key, v in table.items():
+                if key in into:
+                    raise SceneError(f"materials.{m}.{key}", [into[key], v], f"one value: it is given "
+                                     f"by {source[m, key]} and by {name}")
+                into[key], source[m, key] = v, name
+    for m, table in own.items():
+        if m not in merged:
+            merged[m] = table
+            continue
+        if not isinstance(table, dict):
+            raise SceneError(f"materials.{m}", table, "a table")
+        for key, v in table.items():
+            if key in merged[m]:
+                raise SceneError(f"materials.{m}.{key}", [merged[m][key], v], f"one value: it is "
+                                 f"given by {source[m, key]} and by the scene")
+            merged[m][key] = v
+    d["materials"] = merged
+    return d
+
+
 def _list(d, key):
     v = d.get(key, [])
     if not isinstance(v, list):
@@ -131,6 +196,7 @@ def load_scene(source: str | Path, overrides: list[str] | tuple = ()) -> Scene:
     d = read_scene_dict(source)
     p = Path(source)
     base = p.parent if p.suffix == ".toml" and p.exists() else None
+    d = resolve_includes(d, base)   # before the overrides: --set reaches included materials
     seen = {}
     for item in overrides:
         key = apply_override(d, item)

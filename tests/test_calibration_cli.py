@@ -31,6 +31,14 @@ def test_cli_calibrate_writes_a_loadable_material(tmp_path, capsys):
                                   mat.area_exponent, mat.e_prime))
     assert abs(float(m["E_axis"]) / 30e9 - 1) < 0.005 and abs(float(m["nu_axis"]) - 0.2) < 0.005
     assert doc["calibration"]["material"]["specimen"]["young"] > 0
+    # a scene includes the file as written, adding what the calibration does not fix
+    scene = tmp_path / "s.toml"
+    scene.write_text(f'include = "{out.name}"\n[materials.material]\ndensity = 2300.0\n[[bodies]]\n'
+                     'name = "b"\nmaterial = "material"\nlo = [0, 0, 0]\nhi = [0.04, 0.04, 0.04]\n'
+                     'radius = 0.01\n')
+    sm = jd.load_scene(scene).material_map()["material"]
+    assert (sm.area_factor, sm.area_exponent, sm.e_prime, sm.r_infl) == \
+        (mat.area_factor, mat.area_exponent, mat.e_prime, mat.r_infl)
 
 
 def test_cli_unreachable_target_is_a_clear_error(tmp_path, capsys):

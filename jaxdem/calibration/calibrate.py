@@ -196,9 +196,10 @@ def write_toml(records: list[dict], path) -> None:
     doc = {"materials": {r["name"]: _plain(r["material"]) for r in records},
            "calibration": {r["name"]: _plain(r["calibration"]) for r in records}}
     head = ("# jaxdem calibration (jaxdem calibrate / calibration/*.py).\n"
-            "# [materials.<name>]: Material fields to use in a scene's [materials.<name>]\n"
-            "# (add density and the other fields there). [calibration.<name>]: targets and\n"
-            "# the values the virtual tests achieve with these parameters.\n")
+            "# [materials.<name>]: Material fields; a scene takes them with a top-level\n"
+            "# include = \"<this file>\" (its own [materials.<name>] adds density and the other\n"
+            "# fields). [calibration.<name>]: targets and the values the virtual tests\n"
+            "# achieve with these parameters (not read by a scene).\n")
     Path(path).write_text(head + tomli_w.dumps(doc))
 
 
