@@ -129,7 +129,11 @@ def resolve_includes(d: dict, base: str | Path | None = None) -> dict:
     for k, name in enumerate(names):
         field = f"include[{k}]" if len(names) > 1 else "include"
         path = Path(name) if base is None else Path(base) / name
-        if path.suffix != ".toml" or not path.is_file():
+        try:
+            found = path.suffix == ".toml" and path.is_file()
+        except (OSError, ValueError):   # a name the system cannot look up (a NUL, too long)
+            found = False
+        if not found:
             raise SceneError(field, name, f"an existing .toml file ({path} is not one)")
         try:
             doc = tomllib.loads(path.read_text())

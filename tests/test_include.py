@@ -59,6 +59,7 @@ def test_an_included_calibration_is_the_scenes_material(tmp_path):
      "given by mats/concrete.toml and by mats/concrete.toml"),
     (('"mats/concrete.toml"', '"s.toml"'), "include", "it has 'name', 'include', 'bodies'"),
     (('"mats/concrete.toml"', "3"), "include", "a file name, or a list of file names"),
+    (('"mats/concrete.toml"', '"mats/a\\u0000.toml"'), "include", "an existing .toml file"),  # a NUL
 ])
 def test_a_bad_include_is_refused_by_name(tmp_path, edit, field, text):
     _, path = _files(tmp_path, SCENE.replace(*edit))
