@@ -96,6 +96,35 @@ def snapshot(ax, res, k, field, vmin=None, vmax=None, cmap="viridis"):
     return coll
 
 
+def snapshots_figure(res: dict, field: str = "displacement_x"):
+    """Four frames (the first, a third, two thirds, the last) side views in one figure,
+    one colour scale: a domain wider than tall gets them one above the other, a taller
+    one side by side, each panel sized to the domain's aspect (stacked, a tall domain
+    left most of each row empty)."""
+    plt = _mpl()
+    nf = len(res["frames"]["time"])
+    picks = sorted(set([0, nf // 3, 2 * nf // 3, nf - 1]))
+    vals = np.concatenate([field_values(res, k, field) for k in picks])
+    vmin, vmax = np.percentile(vals, [1, 99]) if len(vals) else (0, 1)
+    a, b = view_axes(res)
+    lo, hi = _limits(res, a, b)
+    aspect = (hi[1] - lo[1]) / max(hi[0] - lo[0], 1e-12)   # height / width of a panel
+    n = len(picks)
+    if aspect <= 1:   # wide: a column of panels 7 in wide
+        fig, axes = plt.subplots(n, 1, figsize=(8, min(12, 1.0 + n * 7 * aspect + 0.6 * n)),
+                                 squeeze=False, layout="constrained")
+        axes = axes[:, 0]
+    else:             # tall: a row of panels up to 6 in high
+        h = min(6.0, 14.0 * aspect / n)
+        fig, axes = plt.subplots(1, n, figsize=(1.6 + n * (h / aspect + 0.7), h + 0.9),
+                                 squeeze=False, layout="constrained")
+        axes = axes[0]
+    for ax, k in zip(axes, picks):
+        sc = snapshot(ax, res, k, field, vmin, vmax)
+    fig.colorbar(sc, ax=axes.tolist(), label=_label(field))
+    return fig
+
+
 def standard_figures(res: dict, out_dir: Path, field: str = "displacement_x") -> list[Path]:
     """Write the standard figures of a result as PNG files; returns their paths."""
     plt = _mpl()
@@ -123,19 +152,7 @@ def standard_figures(res: dict, out_dir: Path, field: str = "displacement_x") ->
         ax.set_ylabel("|reaction| [N]")
         ax.legend(fontsize=8)
         paths.append(_save(fig, out_dir / f"{stem}_reactions.png"))
-    nf = len(res["frames"]["time"])
-    picks = sorted(set([0, nf // 3, 2 * nf // 3, nf - 1]))
-    vals = np.concatenate([field_values(res, k, field) for k in picks])
-    vmin, vmax = np.percentile(vals, [1, 99]) if len(vals) else (0, 1)
-    a, b = view_axes(res)
-    lo, hi = _limits(res, a, b)
-    aspect = (hi[1] - lo[1]) / max(hi[0] - lo[0], 1e-12)
-    fig, axes = plt.subplots(len(picks), 1, figsize=(8, min(12, 1.0 + len(picks) * 7 * aspect + 0.6 * len(picks))),
-                             squeeze=False, layout="constrained")
-    for ax, k in zip(axes[:, 0], picks):
-        sc = snapshot(ax, res, k, field, vmin, vmax)
-    fig.colorbar(sc, ax=axes[:, 0].tolist(), label=_label(field))
-    paths.append(_save(fig, out_dir / f"{stem}_snapshots_{field}.png", tight=False))
+    paths.append(_save(snapshots_figure(res, field), out_dir / f"{stem}_snapshots_{field}.png", tight=False))
     if len(res["bonds"].get("pairs", [])):
         fig, ax = plt.subplots(figsize=(7, 3.5))
         ax.plot(res["frames"]["time"], 1 - res["frames"]["bond_intact"].mean(axis=1))
