@@ -165,8 +165,18 @@ class Writer:
     def abandon(self) -> None:
         """Close after a failed write without writing anything more: HDF5 would
         flush its metadata cache half way again (tested: that makes the file
-        unreadable), so its descriptor is first pointed at a read-only /dev/null."""
+        unreadable), so its descriptor is first pointed at a read-only /dev/null. Once
+        only, and not for a file already closed: h5py's get_vfd_handle of a closed
+        file ended the process in a segmentation fault (a rebuild that failed after its
+        writer had abandoned the file, or after its close)."""
+        if self.failed:
+            return
         self.failed = True
+        try:
+            if not self.f.id.valid:
+                return
+        except Exception:  # noqa: BLE001
+            return
         try:
             fd = self.f.id.get_vfd_handle()
             nul = os.open(os.devnull, os.O_RDONLY)

@@ -209,6 +209,68 @@ def test_a_full_disk_at_every_write_site_leaves_a_file_that_resumes_or_is_refuse
     assert "refused" in seen.values() and sum(r == "resumed" for r in seen.values()) == sum(k > ck_done for k in seen)
 
 
+@pytest.mark.parametrize("first_stop", ["max_chunks", "failed write"])
+def test_a_full_disk_while_resuming_leaves_a_file_that_resumes_again(first_stop, tmp_path, monkeypatch,
+                                                                      cached):
+    # the resume's own writes: a file closed cleanly (--max-chunks) is reopened and cut
+    # back in place, one whose write failed is rebuilt beside it (ResultWriter.rebuild)
+    # and moved over it. The disk fills at every line of jaxdem that writes during that
+    # resume (the reopening, the rebuild, the appends, checkpoints and close after it):
+    # the resume ends in a named error, and once there is room the next resume finishes
+    # the run bit for bit as the uninterrupted one: a checkpoint was on disk before the
+    # resume began, and a failed resume must not lose it
+    import shutil
+    ref = tmp_path / "ref.h5"
+    jd.simulate(tiny(), ref)
+    disk = Disk(monkeypatch)
+    spans = checkpoint_spans(disk, monkeypatch)
+    jd.simulate(tiny(), tmp_path / "counted.h5")
+    after_first_checkpoint = spans[0][1] + 1
+    stopped = tmp_path / "stopped.h5"
+    disk.reset()
+    if first_stop == "max_chunks":
+        res = jd.simulate(tiny(), stopped, max_chunks=1)
+        assert not res.complete
+    else:
+        disk.full_at = after_first_checkpoint
+        with pytest.raises(runner.OutputError, match="frames up to its last checkpoint are kept"):
+            jd.simulate(tiny(), stopped)
+        disk.full_at = None
+    gc.collect()
+    with h5py.File(stopped) as f:
+        assert bool(f.attrs["writing"]) == (first_stop == "failed write")
+    counted = tmp_path / "counted-resume.h5"
+    shutil.copy(stopped, counted)
+    opened = []
+    writer_resume = jaxdem.io.ResultWriter.resume.__func__
+
+    def noted(cls, *a):
+        w = writer_resume(cls, *a)
+        opened.append(len(disk.calls))
+        return w
+    monkeypatch.setattr(jaxdem.io.ResultWriter, "resume", classmethod(noted))
+    disk.reset()
+    assert runner.resume(counted).complete
+    kinds = set(disk.calls[:opened[0]])
+    assert ("File(mode='w')" in kinds) == (first_stop == "failed write"), kinds   # rebuilt, or reopened
+    # every line that writes while the file is reopened or rebuilt, and the first write
+    # after it (the appends, checkpoints and close that follow are those of the test above)
+    sites = every_site(disk)
+    chosen = [k for k in sites if k <= opened[0]] + [min(k for k in sites if k > opened[0])]
+    assert len(chosen) >= (20 if first_stop == "failed write" else 8), chosen
+    for k in chosen:
+        out = tmp_path / f"resume{k}.h5"
+        shutil.copy(stopped, out)
+        disk.reset()
+        disk.full_at = k
+        with pytest.raises((runner.OutputError, jd.SceneError)) as e:
+            runner.resume(out)
+        disk.full_at = None
+        assert "No space left on device [errno 28]" in str(e.value), str(e.value)
+        assert outcome_after_resume(out, e.value, ref) == "resumed", (k, disk.sites[k - 1], str(e.value))
+        assert not out.with_name(out.name + ".rebuild").exists()
+
+
 def test_a_full_disk_inside_hdf5_writes(tmp_path, cached):
     # RLIMIT_FSIZE fails every write past a size with EFBIG, in the middle of HDF5's
     # flushes (metadata half written): the file is either resumed (from a checkpoint
