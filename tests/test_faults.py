@@ -333,7 +333,7 @@ def test_cli_full_disk_is_one_line_and_resume_advice_holds(where, tmp_path, monk
 def test_cli_sweep_on_a_full_disk_is_one_line(tmp_path, monkeypatch, capsys):
     # a failed write ends a sweep with one line (exit 4, or 2
     # when the file cannot be made, before anything is compiled); the half-made
-    # file is removed
+    # file is removed; after the first checkpoint, the sweep resumes as advised
     toml = tmp_path / "tiny.toml"
     toml.write_text(jd.scene_to_toml(tiny()))
     out = tmp_path / "sweep.h5"
@@ -351,6 +351,22 @@ def test_cli_sweep_on_a_full_disk_is_one_line(tmp_path, monkeypatch, capsys):
         err = capsys.readouterr().err
         assert line in err and "Traceback" not in err and "Exception ignored" not in err, err
         assert not out.exists() or k is None
+    # a write that fails once the first checkpoint is on disk (the second chunk's
+    # append: after the creation's flush, the first append's and the checkpoint's
+    # three): the advice is to resume, and the resumed sweep completes every frame
+    late = tmp_path / "late.h5"
+    argv[argv.index(str(out))] = str(late)
+    disk.reset()
+    disk.full_after_flushes = 5
+    assert main(argv) == 4
+    disk.full_at = disk.full_after_flushes = None
+    err = capsys.readouterr().err
+    assert "frames up to its last checkpoint are kept" in err and f"jaxdem sweep --resume {late}" in err, err
+    gc.collect()
+    code = main(["sweep", "--resume", str(late), "--quiet"])
+    assert code == 0, (err, capsys.readouterr().err)
+    with h5py.File(late) as f:
+        assert f.attrs["complete"] and f["frames/time"].shape == (4,)
 
 
 # -------------------------------------------------------------------- Ctrl-C, SIGTERM
