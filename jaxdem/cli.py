@@ -194,19 +194,29 @@ def _plot(args) -> int:
     from .results import load
     from .sweep import is_sweep_file, load_sweep, sweep_figures
 
+    if args.out is not None and not args.animate:
+        raise SceneError("--out", args.out, "no --out without --animate (--out is the animation's file); "
+                         "the figures go to --out-dir")
+    if args.out_dir is not None and args.animate:
+        raise SceneError("--out-dir", args.out_dir, "no --out-dir with --animate (the animation goes "
+                         "to --out, default beside the result)")
+    field = args.field or "displacement_x"
     if is_sweep_file(args.result):   # a sweep: one curve per scenario (Fig. 5c for the beam)
         res = load_sweep(args.result)
         if args.animate:
             raise SceneError("--animate", True, "a single-run result (this is a sweep file)")
+        if args.field is not None:
+            raise SceneError("--field", args.field, "no --field for a sweep file (its figures are "
+                             "curves per scenario, no snapshots)")
         for p in sweep_figures(res, Path(args.out_dir) if args.out_dir else res["path"].parent):
             print(f"wrote {p}")
         return 0
     res = load(args.result)
     out_dir = Path(args.out_dir) if args.out_dir else res["path"].parent
     if args.animate:
-        print(f"wrote {animate(res, args.out, field=args.field)}")
+        print(f"wrote {animate(res, args.out, field=field)}")
     else:
-        for p in standard_figures(res, out_dir, field=args.field):
+        for p in standard_figures(res, out_dir, field=field):
             print(f"wrote {p}")
     return 0
 
@@ -400,12 +410,12 @@ def _add_results(sub) -> None:
     i.add_argument("result")
     pl = sub.add_parser("plot", help="standard figures of a result file, or an animation")
     pl.add_argument("result")
-    pl.add_argument("--field", default="displacement_x",
-                    help="colour of the particles: displacement_x|y|z, displacement, speed, "
-                         "broken_bonds, stress_xx|yy|zz, pressure")
+    pl.add_argument("--field",
+                    help="colour of the particles: displacement_x|y|z (default displacement_x), "
+                         "displacement, speed, broken_bonds, stress_xx|yy|zz, pressure")
     pl.add_argument("--animate", action="store_true", help="write an MP4 (ffmpeg) or a GIF")
-    pl.add_argument("--out", help="animation file (default: beside the result)")
-    pl.add_argument("--out-dir", help="folder of the figures (default: beside the result)")
+    pl.add_argument("--out", help="with --animate: the animation file (default: beside the result)")
+    pl.add_argument("--out-dir", help="folder of the figures, not with --animate (default: beside the result)")
 
 
 def _add_calibrate(sub) -> None:

@@ -1,5 +1,5 @@
 """The CLI's handling of its input: --version, a key given twice to --set or --param,
-a negative number for a vector field, and the kernels' thread count. Bad input exits 2 with a message naming
+a negative number for a vector field, plot options that would do nothing, and the kernels' thread count. Bad input exits 2 with a message naming
 the key and the values, before anything is compiled."""
 import subprocess
 import sys
@@ -80,3 +80,13 @@ def test_threads_sets_the_kernels_count_and_refuses_a_bad_one(no_compile, tmp_pa
     assert main(["bench", "--cores", "0,2"]) == 2
     assert "--cores = '0,2': expected comma-separated CPU counts" in capsys.readouterr().err
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_plot_options_that_would_do_nothing_are_refused(tmp_path, capsys):
+    # --out names the animation and --out-dir the figures' folder: each without the
+    # other mode was ignored in silence; refused before the file is read
+    missing = str(tmp_path / "none.h5")
+    assert main(["plot", missing, "--out", str(tmp_path / "a.gif")]) == 2
+    assert "--out = " in capsys.readouterr().err
+    assert main(["plot", missing, "--animate", "--out-dir", str(tmp_path)]) == 2
+    assert "--out-dir = " in capsys.readouterr().err

@@ -41,6 +41,9 @@ def test_info_summarises_a_sweep_file(tmp_path, capsys):
     lines = [ln for ln in text.splitlines() if ln.startswith("  [")]
     assert len(lines) == 2 and lines[0].startswith("  [0] bodies.grain.velocity = 1: energy balance")
     assert lines[1].startswith("  [1] bodies.grain.velocity = 2: energy balance")
+    # jaxdem plot draws a sweep's curves: a --field (the snapshots' colour) is refused
+    assert main(["plot", str(out), "--field", "speed"]) == 2
+    assert "--field = 'speed': expected no --field for a sweep file" in capsys.readouterr().err
 
 
 def test_info_summarises_a_calibration_file(capsys):
