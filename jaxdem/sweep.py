@@ -49,6 +49,7 @@ import dataclasses
 import itertools
 import time
 import tomllib
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -616,6 +617,9 @@ def sweep(scene: Scene, grid, out: str | Path | None = None, *, precision: str |
         scene = dataclasses.replace(scene, run=dataclasses.replace(scene.run, precision=precision))
     scene.validate()
     frame_count(scene.run)
+    if scene.run.log_interval:
+        warnings.warn(f"run.log_interval = {scene.run.log_interval}: a sweep prints no thermo lines (single "
+                      "runs only); its members' energies and contacts are in the file's frames", stacklevel=2)
     if max_chunks is not None and (isinstance(max_chunks, bool) or not isinstance(max_chunks, int)
                                    or max_chunks < 1):
         raise SceneError("max_chunks", max_chunks, "an integer >= 1")

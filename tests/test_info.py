@@ -2,6 +2,8 @@
 the calibration TOML of `jaxdem calibrate`; a TOML that is neither is refused by name."""
 from pathlib import Path
 
+import pytest
+
 from jaxdem.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,7 +32,10 @@ def test_info_summarises_a_sweep_file(tmp_path, capsys):
     toml = tmp_path / "drop.toml"
     toml.write_text(DROP)
     out = tmp_path / "drop-sweep.h5"
-    assert main(["sweep", str(toml), "--param", "grain.velocity=1,2", "--out", str(out), "--quiet"]) == 0
+    # (a thermo interval is not dropped in silence: a sweep prints no thermo lines)
+    with pytest.warns(UserWarning, match="run.log_interval = 5: a sweep prints no thermo lines"):
+        assert main(["sweep", str(toml), "--param", "grain.velocity=1,2", "--set", "run.log_interval=5",
+                     "--out", str(out), "--quiet"]) == 0
     capsys.readouterr()
     assert main(["info", str(out)]) == 0
     text = capsys.readouterr().out
