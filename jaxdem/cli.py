@@ -177,7 +177,12 @@ def _calibrate(args) -> int:
     if "tensile_strength" in sp:
         line += f", f_t = {sp['tensile_strength']:.6g} Pa (bond tensile_strength {m['tensile_strength']:.6g} Pa)"
     print(line)
-    write_toml([rec], args.out)
+    try:
+        write_toml([rec], args.out)
+    except OSError as e:
+        raise SceneError("--out", args.out, f"a path jaxdem can write ({e.strerror or e} [errno {e.errno}]); "
+                         "the fit above is not saved: free space or choose another --out, and run it "
+                         "again") from None
     print(f"wrote {args.out}")
     return 0
 

@@ -56,3 +56,29 @@ def test_poisson_hint_points_the_way_the_range_moves():
     with pytest.raises(SceneError) as e:    # above the multibody top, within the central range
         _check_target("cubic", 4.0, "axis", 30e9, 0.2, 0.1, 0.15, multibody=True, central=lambda: (0.05, 0.25))
     assert "central bonds reach it: fit area_exponent without the multibody term" in str(e.value)
+
+
+def test_a_full_disk_when_the_result_is_written_keeps_the_old_file(monkeypatch, tmp_path, capsys):
+    # the fit's record (a stand-in: no fit runs) written to a disk that is full: one
+    # line naming --out and the reason, exit 2, the file it would replace unchanged
+    # (the TOML is written beside it and moved over it whole), nothing left beside it
+    import errno
+    from pathlib import Path
+    rec = {"name": "material",
+           "material": {"r_infl": 4.0, "young": 3e10, "bar_modulus": 3e10, "area_factor": 0.3, "area_exponent": 0.0},
+           "calibration": {"elastic_fit": {"iterations": 1}, "periodic": {"young": 3e10, "poisson": 0.2, "zener": 1.0},
+                           "reachable_poisson": [0.05, 0.22], "specimen": {"particles": 216, "young": 3e10,
+                                                                           "poisson": 0.2}}}
+    monkeypatch.setattr(jaxdem.calibration, "calibrate", lambda *a, **k: rec)
+
+    def full(self, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(Path, "write_text", full)
+    out = tmp_path / "p.toml"
+    out.write_bytes(b"kept = true\n")
+    rc = main(["calibrate", "--young", "30e9", "--out", str(out), "--overwrite", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith(f"jaxdem: error: --out = '{out}': expected a path jaxdem can write "
+                                      "(No space left on device [errno 28])"), err
+    assert "Traceback" not in err and out.read_bytes() == b"kept = true\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.toml"]

@@ -11,7 +11,9 @@ iterations, gradient checks).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import os
 import time
 import tomllib
 from pathlib import Path
@@ -200,7 +202,15 @@ def write_toml(records: list[dict], path) -> None:
             "# include = \"<this file>\" (its own [materials.<name>] adds density and the other\n"
             "# fields). [calibration.<name>]: targets and the values the virtual tests\n"
             "# achieve with these parameters (not read by a scene).\n")
-    Path(path).write_text(head + tomli_w.dumps(doc))
+    path = Path(path)
+    tmp = path.with_name(path.name + ".part")
+    try:   # written beside it and moved over it whole: a failed write leaves the old file
+        tmp.write_text(head + tomli_w.dumps(doc))
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
 
 
 def read_material(path, name: str, **fields) -> Material:
