@@ -206,6 +206,9 @@ def _plot(args) -> int:
         raise SceneError("--out-dir", args.out_dir, "no --out-dir with --animate (the animation goes "
                          "to --out, default beside the result)")
     field = args.field or "displacement_x"
+    if Path(args.result).suffix == ".toml":
+        raise SceneError("result", args.result, "a run or sweep result (.h5): a calibration or scene "
+                         f".toml has no figures (`jaxdem info {args.result}` summarises a calibration)")
     if is_sweep_file(args.result):   # a sweep: one curve per scenario (Fig. 5c for the beam)
         res = load_sweep(args.result)
         if args.animate:

@@ -57,6 +57,9 @@ def test_info_summarises_a_calibration_file(capsys):
     assert "calibration of 1 material(s): concrete" in text
     assert "[concrete] cubic, r_infl = 4 R, fit area_factor" in text
     assert "area_exponent = -2.76009" in text and "target: young = 3e+10, poisson = 0.18" in text
+    # jaxdem plot of it: refused by name, pointing to info (it has no frames to draw)
+    assert main(["plot", str(ROOT / "calibration" / "concrete.toml")]) == 2
+    assert "a calibration or scene .toml has no figures (`jaxdem info " in capsys.readouterr().err
     # a TOML that is not a calibration (a scene) is refused by name
     assert main(["info", str(ROOT / "examples" / "beam-impact.toml")]) == 2
     assert "no [calibration.<name>] table" in capsys.readouterr().err
