@@ -125,6 +125,25 @@ def resolve_includes(d: dict, base: str | Path | None = None) -> dict:
     own = d.get("materials", {})
     if not isinstance(own, dict):
         raise SceneError("materials", own, "a table of [materials.<name>] tables")
+    merged, source = _included_materials(names, base)
+    for m, table in own.items():
+        if m not in merged:
+            merged[m] = table
+            continue
+        if not isinstance(table, dict):
+            raise SceneError(f"materials.{m}", table, "a table")
+        for key, v in table.items():
+            if key in merged[m]:
+                raise SceneError(f"materials.{m}.{key}", [merged[m][key], v], f"one value: it is "
+                                 f"given by {source[m, key]} and by the scene")
+            merged[m][key] = v
+    d["materials"] = merged
+    return d
+
+
+def _included_materials(names: list, base) -> tuple[dict, dict]:
+    """({material: {field: value}} of the included files ``names``, {(material, field):
+    the file that gave it}); a field two files give is refused."""
     merged, source = {}, {}
     for k, name in enumerate(names):
         field = f"include[{k}]" if len(names) > 1 else "include"
@@ -154,19 +173,7 @@ def resolve_includes(d: dict, base: str | Path | None = None) -> dict:
                     raise SceneError(f"materials.{m}.{key}", [into[key], v], f"one value: it is given "
                                      f"by {source[m, key]} and by {name}")
                 into[key], source[m, key] = v, name
-    for m, table in own.items():
-        if m not in merged:
-            merged[m] = table
-            continue
-        if not isinstance(table, dict):
-            raise SceneError(f"materials.{m}", table, "a table")
-        for key, v in table.items():
-            if key in merged[m]:
-                raise SceneError(f"materials.{m}.{key}", [merged[m][key], v], f"one value: it is "
-                                 f"given by {source[m, key]} and by the scene")
-            merged[m][key] = v
-    d["materials"] = merged
-    return d
+    return merged, source
 
 
 def _list(d, key):

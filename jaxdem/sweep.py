@@ -595,6 +595,13 @@ class Members:
                                   self.model.boundary_names, self.model.group_names)
 
 
+def _warn_no_thermo(run) -> None:
+    """A sweep prints no thermo lines (single runs only): ``run.log_interval`` is not dropped in silence."""
+    if run.log_interval:
+        warnings.warn(f"run.log_interval = {run.log_interval}: a sweep prints no thermo lines (single "
+                      "runs only); its members' energies and contacts are in the file's frames", stacklevel=3)
+
+
 def sweep(scene: Scene, grid, out: str | Path | None = None, *, precision: str | None = None,
           progress: bool | None = None, devices=None, max_reallocations: int = 20,
           neighbor_capacity: int | None = None, overwrite: bool = True, resume: bool = False,
@@ -617,9 +624,7 @@ def sweep(scene: Scene, grid, out: str | Path | None = None, *, precision: str |
         scene = dataclasses.replace(scene, run=dataclasses.replace(scene.run, precision=precision))
     scene.validate()
     frame_count(scene.run)
-    if scene.run.log_interval:
-        warnings.warn(f"run.log_interval = {scene.run.log_interval}: a sweep prints no thermo lines (single "
-                      "runs only); its members' energies and contacts are in the file's frames", stacklevel=2)
+    _warn_no_thermo(scene.run)
     if max_chunks is not None and (isinstance(max_chunks, bool) or not isinstance(max_chunks, int)
                                    or max_chunks < 1):
         raise SceneError("max_chunks", max_chunks, "an integer >= 1")

@@ -1,5 +1,6 @@
 """The CLI's handling of its input: --version, a key given twice to --set or --param,
-a negative number for a vector field, plot options that would do nothing, and the kernels' thread count. Bad input exits 2 with a message naming
+a negative number for a vector field, plot options that would do nothing, and the
+kernels' thread count. Bad input exits 2 with a message naming
 the key and the values, before anything is compiled."""
 import subprocess
 import sys
