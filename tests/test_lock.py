@@ -35,6 +35,9 @@ def test_a_file_another_run_writes_is_refused_and_kept(tmp_path, capsys):
     assert "out" in msg and f"process {os.getppid()}" in msg and "same.h5.lock" in msg
     with pytest.raises(jd.SceneError):
         jd.simulate(_scene(), out, resume=True)
+    with pytest.raises(jd.SceneError) as e:   # a sweep writing the same file: the same lock
+        jd.sweep(_scene(), {"a.velocity": [0.05, 0.1]}, out, overwrite=True)
+    assert f"process {os.getppid()}" in str(e.value)
     scene = tmp_path / "s.toml"
     scene.write_text(jd.scene_to_toml(_scene()))
     assert main(["run", str(scene), "--out", str(out), "--overwrite", "--quiet"]) == 2
