@@ -244,23 +244,26 @@ inline void bond_one(const T* d0, const T* du, const T* ref, const T* w, const T
 
 constexpr int kBlock = 256;
 
-// 8 lanes (f, 0, f_d, 0) of one particle: the bond kernel adds a bond's force and its
-// dissipative part with one vector read-modify-write (one or two instructions)
+// 4 lanes (x, y, z, 0) of a force on one particle, one register for float and double
+// on AVX2: the bond kernel adds a bond's force and its dissipative part to a row
+// (f, 0, f_d, 0) with two vector read-modify-writes. (A vector of 8 doubles, 64 bytes,
+// would live on the stack: the stores of its lanes and the wide load after them
+// stall the loop.)
 template <typename T>
-struct V8T;
+struct V4T;
 template <>
-struct V8T<float> {
-  typedef float type __attribute__((vector_size(32)));
+struct V4T<float> {
+  typedef float type __attribute__((vector_size(16)));
 };
 template <>
-struct V8T<double> {
-  typedef double type __attribute__((vector_size(64)));
+struct V4T<double> {
+  typedef double type __attribute__((vector_size(32)));
 };
 template <typename T>
-using V8 = typename V8T<T>::type;
+using V4 = typename V4T<T>::type;
 template <typename T>
-inline void add8(T* p, V8<T> x) {
-  V8<T> y;
+inline void add4(T* p, V4<T> x) {
+  V4<T> y;
   std::memcpy(&y, p, sizeof(y));
   y += x;
   std::memcpy(p, &y, sizeof(y));
@@ -369,7 +372,7 @@ void bonds_part(BondBlock<T>& P, void (*pass1)(BondBlock<T>&, int64_t, int), int
   T *fx = P.fx, *fy = P.fy, *fz = P.fz, *gx = P.gx, *gy = P.gy, *gz = P.gz, *en = P.en;
   const T *bar = P.bar, *on = P.on;
   // particle i's running sum (the bonds are sorted by i), flushed when i changes
-  V8<T> acc = {};
+  V4<T> acc_f = {}, acc_g = {};
   int64_t cur = -1;
   int32_t broken = 0;
   double energy = 0.0;
@@ -392,17 +395,18 @@ void bonds_part(BondBlock<T>& P, void (*pass1)(BondBlock<T>&, int64_t, int), int
         fx[q] = f[0], fy[q] = f[1], fz[q] = f[2], gx[q] = g[0], gy[q] = g[1], gz[q] = g[2], en[q] = e;
       }
       energy += double(en[q]);
-      const V8<T> fg = {fx[q], fy[q], fz[q], T(0), gx[q], gy[q], gz[q], T(0)};
+      const V4<T> f = {fx[q], fy[q], fz[q], T(0)}, g = {gx[q], gy[q], gz[q], T(0)};
       if (i != cur) {
-        if (cur >= 0) add8(G.row(cur), acc);
-        acc = V8<T>{};
+        if (cur >= 0) add4(G.row(cur), acc_f), add4(G.row(cur) + 4, acc_g);
+        acc_f = V4<T>{}, acc_g = V4<T>{};
         cur = i;
       }
-      acc += fg;
-      add8(G.row(j), -fg);
+      acc_f += f, acc_g += g;
+      T* rj = G.row(j);
+      add4(rj, -f), add4(rj + 4, -g);
     }
   }
-  if (cur >= 0) add8(G.row(cur), acc);
+  if (cur >= 0) add4(G.row(cur), acc_f), add4(G.row(cur) + 4, acc_g);
   energy_out = energy;
   broken_out = broken;
 }
