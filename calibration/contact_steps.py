@@ -83,7 +83,7 @@ def measure(geometry: str, precision: str, cases) -> list[dict]:
         p = dataclasses.replace(p0, damping_ratio=jnp.full_like(p0.damping_ratio, zeta), dt=dt)
         x = jnp.asarray(x0, model.dtype).at[:, axis].add(jnp.asarray(sign, model.dtype) * gap)
         st = model.init_state(p, nbrs, position=x)
-        d = model.run_constants(model.derived(p, st), st)
+        d = model.run_constants(model.derived(p), st)
 
         def body(s, _):
             s2, out = model.step(p, d, s)

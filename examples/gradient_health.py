@@ -48,13 +48,13 @@ def main():
         model = jd.build(small_cutting(mu=MU))
         p0 = model.params()
         x_ref = jnp.asarray(model.a["position"])
-        nbrs = model.init_state(p0, neighbor_capacity=8 * model.n).nbrs
+        nbrs, topo = model.init_state(p0, neighbor_capacity=8 * model.n).nbrs, model.topology()
         xs = x_ref + 1e-6 * jax.random.normal(jax.random.PRNGKey(1), (K,) + x_ref.shape, x_ref.dtype)
         rec = inv.draft(model, "blade")
 
         def history(mu, x, truncate=None):
             p = inv.with_params(p0, friction=mu)
-            st, h = inv.rollout(model, p, model.init_state(p, nbrs=nbrs, position=x), N_MAX, record=rec,
+            st, h = inv.rollout(model, p, model.init_state(p, nbrs=nbrs, position=x), N_MAX, topo, record=rec,
                                 every=EVERY, checkpoint=None, truncate=truncate)
             return h, st.nbrs.did_buffer_overflow
 

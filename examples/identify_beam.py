@@ -44,13 +44,13 @@ def main():
     with jax.enable_x64(True):
         model = jd.build(small_beam())
         p0 = model.params()
-        nbrs = model.init_state(p0, neighbor_capacity=8 * model.n).nbrs
+        nbrs, topo = model.init_state(p0, neighbor_capacity=8 * model.n).nbrs, model.topology()
         rec = inv.draft(model, "support_left", axis=2)       # minus the z reaction: > 0
 
         def signal(theta):
             p = inv.with_params(p0, model, E={"concrete": theta[0]},
                                 tensile_strength={"concrete": theta[1]})
-            st, h = inv.rollout(model, p, model.init_state(p, nbrs=nbrs), N_STEPS, record=rec,
+            st, h = inv.rollout(model, p, model.init_state(p, nbrs=nbrs), N_STEPS, topo, record=rec,
                                 every=EVERY, checkpoint="sqrt")
             return h, st
 

@@ -44,12 +44,12 @@ def main():
     with jax.enable_x64(True):
         model = jd.build(small_cutting(mu=MU))
         p0 = model.params()
-        nbrs = model.init_state(p0, neighbor_capacity=8 * model.n).nbrs
+        nbrs, topo = model.init_state(p0, neighbor_capacity=8 * model.n).nbrs, model.topology()
         rec = inv.draft(model, "blade")
 
         def signal(mu, truncate=args.truncate):
             p = inv.with_params(p0, friction=mu)
-            st, h = inv.rollout(model, p, model.init_state(p, nbrs=nbrs), n_steps, record=rec,
+            st, h = inv.rollout(model, p, model.init_state(p, nbrs=nbrs), n_steps, topo, record=rec,
                                 every=EVERY, checkpoint="sqrt", truncate=truncate)
             return h, st
 

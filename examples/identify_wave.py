@@ -63,13 +63,13 @@ def main():
         c = 2 * R * np.sqrt(A_TRUTH * 1e9 * np.pi * (2 * R) ** 2 / 2 / (2 * R) / (float(p0.density[0]) * model.a["volume"][0]))
         t_travel = (N_PART - 1) * 2 * R / c
         n_steps = int(np.ceil(1.6 * t_travel / model.dt))
-        nbrs = model.init_state(p0).nbrs
+        nbrs, topo = model.init_state(p0).nbrs, model.topology()
         rec = lambda p, d, s, aux: s.u[jnp.asarray(STATIONS), 0]
         times = model.dt * (1 + np.arange(n_steps))
 
         def displacement(a):
             p = inv.with_params(p0, area_factor=a)
-            st, h = inv.rollout(model, p, model.init_state(p, nbrs=nbrs), n_steps, record=rec,
+            st, h = inv.rollout(model, p, model.init_state(p, nbrs=nbrs), n_steps, topo, record=rec,
                                 reduce="last", checkpoint="sqrt")
             return h, st                                      # [steps, stations]
 

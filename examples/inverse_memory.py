@@ -45,13 +45,13 @@ def best_time(f, *args, repeat=3):
 def cutting_problem():
     model = jd.build(small_cutting())
     p0 = model.params()
-    st0 = model.init_state(p0, neighbor_capacity=8 * model.n)
+    st0, topo = model.init_state(p0, neighbor_capacity=8 * model.n), model.topology()
     rec = inv.draft(model, "blade")
 
     def make(n, checkpoint):
         def f(theta, st):
             p = inv.with_params(p0, friction=theta[0], e_prime=theta[1])
-            return jnp.mean(inv.rollout(model, p, st, n, record=rec, every=25, checkpoint=checkpoint)[1])
+            return jnp.mean(inv.rollout(model, p, st, n, topo, record=rec, every=25, checkpoint=checkpoint)[1])
         return f
     theta = jnp.array([0.1, 2.76e6])
     return model, st0, theta, make
@@ -60,13 +60,13 @@ def cutting_problem():
 def beam_problem():
     model = jd.build(small_beam())
     p0 = model.params()
-    st0 = model.init_state(p0, neighbor_capacity=8 * model.n)
+    st0, topo = model.init_state(p0, neighbor_capacity=8 * model.n), model.topology()
     rec = inv.draft(model, "support_left", axis=2)
 
     def make(n, checkpoint):
         def f(theta, st):
             p = inv.with_params(p0, model, E={"concrete": theta[0]}, tensile_strength={"concrete": theta[1]})
-            return jnp.mean(inv.rollout(model, p, st, n, record=rec, every=5, checkpoint=checkpoint)[1] ** 2)
+            return jnp.mean(inv.rollout(model, p, st, n, topo, record=rec, every=5, checkpoint=checkpoint)[1] ** 2)
         return f
     return model, st0, jnp.array([30e9, 2.7e6]), make
 

@@ -3,9 +3,10 @@ with respect to the parameters, in reverse mode with checkpointing and in forwar
 
     from jaxdem import inverse as inv
     nbrs = model.init_state(p0, neighbor_capacity=4 * model.n).nbrs   # allocate once, outside
+    topo = model.topology()          # the scene's fixed arrays (an argument, see rollout)
     def loss(theta):
         p = inv.with_params(p0, model, friction=theta)
-        st, hist = inv.rollout(model, p, model.init_state(p, nbrs=nbrs), 4000,
+        st, hist = inv.rollout(model, p, model.init_state(p, nbrs=nbrs), 4000, topo,
                                record=inv.draft(model, "blade"), every=20, checkpoint="sqrt")
         return jnp.mean(hist)
     g = jax.grad(loss)(0.1)
@@ -22,7 +23,7 @@ reverse mode stores every step's residuals: O(n). Measured in docs/inverse.md.
 Outputs are recorded every ``every`` steps by a function
 ``record(params, d, state, aux) -> pytree`` of the state after a step, the step's
 :class:`~jaxdem.state.StepOutput` ``aux`` (the terms at the state before it:
-``aux.reaction``, ``aux.totals.elastic``, ...) and ``d = model.derived(params)``; the recorded value is the mean over the ``every`` steps
+``aux.reaction``, ``aux.totals.elastic``, ...) and ``d = model.derived(params, topology)``; the recorded value is the mean over the ``every`` steps
 (``reduce="mean"``, what the runner does for reactions) or the value at the last of
 them (``reduce="last"``). Ready-made records: :func:`reaction`, :func:`draft`,
 :func:`energies`, :func:`positions`, :func:`velocities`, :func:`broken_bonds`; combine
@@ -123,10 +124,11 @@ def segment_length(n_steps: int, every: int = 1, checkpoint="sqrt") -> int | Non
     return every * max(1, q // every)
 
 
-def rollout(model, params, state, n_steps: int, *, record: Record | None = None,
+def rollout(model, params, state, n_steps: int, topology, *, record: Record | None = None,
             every: int = 1, reduce: str = "mean", checkpoint="sqrt",
             truncate: int | None = None):
-    """``n_steps`` leapfrog steps (Eq. 11) from ``state``; returns (final state, history).
+    """``n_steps`` leapfrog steps (Eq. 11) from ``state`` with the scene's ``topology``
+    (``model.topology()``, an argument as of ``Model.run``); returns (final state, history).
 
     ``history`` stacks ``record`` (see the module docstring) over the
     n_steps / every samples (None without ``record``); n_steps must be a multiple of
@@ -138,7 +140,7 @@ def rollout(model, params, state, n_steps: int, *, record: Record | None = None,
     steps in the same order; to round-off, as XLA may fuse the nested scan
     differently)."""
     _check_rollout(n_steps, every, reduce, truncate)
-    d = model.derived(params, state)
+    d = model.derived(params, topology)
     n_samples = n_steps // every
     sample = _sampler(model, params, d, record, every, reduce, truncate)
     L = segment_length(n_steps, every, checkpoint)

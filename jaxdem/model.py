@@ -5,8 +5,13 @@
 and which force terms the scene uses, :mod:`jaxdem.terms`) plus the functions
 
     params = model.params()                 # pytree of arrays (differentiable)
+    topology = model.topology()             # the scene's fixed arrays (pytree)
     state = model.init_state(params)        # pytree: positions, velocities, bonds...
-    state = model.run(params, state, n)     # n leapfrog steps, pure (jit/vmap/grad)
+    state = model.run(params, state, n, topology)   # n leapfrog steps, pure (jit/vmap/grad)
+
+The topology (:class:`jaxdem.derive.Topology`, the scene's fixed arrays) is an argument
+of the compiled entry points (:meth:`Model.run`, :meth:`Model.chunk`,
+:func:`jaxdem.inverse.rollout`): as constants, it made compile time and memory grow with N.
 
 The step sums only the terms the scene uses: a scene without friction traces no
 friction code, one without boundaries no boundary code, and so on.
@@ -86,14 +91,17 @@ class Model:
         return Params(**{k: f(v) for k, v in self.a["params"].items()})
 
     def init_state(self, params: Params, nbrs=None, *, position=None, velocity=None,
-                   omega=None, neighbor_capacity: int | None = None) -> State:
+                   omega=None, neighbor_capacity: int | None = None, topology: Topology | None = None) -> State:
         """State at step 0: x_0 and v_{-1/2} = v_0 - dt/2 F_0 / m (leapfrog start).
 
         ``position`` / ``velocity`` / ``omega`` (N, 3) replace the scene's initial values (the bond
         list stays the one made from the scene's configuration); ``nbrs`` reuses an
         allocated neighbour list, which makes this function traceable;
-        ``neighbor_capacity`` sets the room (pairs) of a newly allocated one."""
+        ``neighbor_capacity`` sets the room (pairs) of a newly allocated one.
+        ``topology``: the model's (:meth:`topology`) unless given; a traced call (a
+        vmapped batch of initial states) passes it, else its program holds it as constants."""
         self._check_precision()
+        topo = self.topology() if topology is None else topology
         x = jnp.asarray(self.a["position"] if position is None else position, self.dtype)
         v0 = jnp.asarray(self.a["velocity"] if velocity is None else velocity, self.dtype)
         if nbrs is None:
@@ -117,33 +125,32 @@ class Model:
             if ft.rolling:
                 gran["contact_rolling"] = z3(cap)
             if ft.exclusive:
-                gran["contact_bond"] = _slot_bonds_jit(self, nbrs.idx)
+                gran["contact_bond"] = _slot_bonds_jit(self, nbrs.idx, topo.pairs)
         st = State(x0=x, u=jnp.zeros_like(x), v=v0, t=zero, step=jnp.zeros((), jnp.int32),
                    intact=jnp.ones(self.n_bonds, bool), dissipated=zero, boundary_work=zero,
-                   external_work=zero, fracture=zero, nbrs=nbrs, topology=self.topology(), **gran)
-        return _start_jit(self, params, st)
+                   external_work=zero, fracture=zero, nbrs=nbrs, **gran)
+        return _start_jit(self, params, st, topo)
 
     def topology(self) -> Topology:
         """The scene's arrays that the step reads and never changes, as JAX arrays
-        (:class:`jaxdem.derive.Topology`, :attr:`State.topology`)."""
+        (:class:`jaxdem.derive.Topology`): the argument ``topology`` of :meth:`run`,
+        :meth:`chunk` and :func:`jaxdem.inverse.rollout`. A new copy on the device
+        each call: a caller that runs many programs makes it once."""
         return topology_of(self.a, self.features, self.dtype)
-
-    def _topology(self, state) -> Topology:
-        """The topology ``state`` carries where it does, else the model's (as constants)."""
-        t = getattr(state, "topology", None)
-        return self.topology() if t is None else t
 
     def mass(self, params: Params) -> np.ndarray:
         """The particles' masses [kg] (NumPy) under ``params``, by one compiled program
         (op by op, :func:`jaxdem.derive.derive` compiles a program per operation)."""
-        return np.asarray(_mass_jit(self, params))
+        return np.asarray(_mass_jit(self, params, self.topology()))
 
     # ---------------------------------------------------------------- physics
-    def derived(self, params: Params, state: State | None = None) -> Derived:
-        """:func:`jaxdem.derive.derive` of ``params`` and the topology ``state`` carries
-        (without a state, or one without it, the model's arrays, which a compiled
-        function then holds as constants)."""
-        return derive(params, self._topology(state), self.features, self.n, len(self.scene.materials),
+    def derived(self, params: Params, topology: Topology | None = None) -> Derived:
+        """:func:`jaxdem.derive.derive` of ``params`` and ``topology`` (:meth:`topology`).
+        Without it, the model's arrays: a convenience for eager use (tests, scripts);
+        inside a compiled function they become constants of the program, so compiled
+        code passes the topology as an argument (:meth:`run` does)."""
+        topo = self.topology() if topology is None else topology
+        return derive(params, topo, self.features, self.n, len(self.scene.materials),
                       self.dtype, self.native)
 
     def forces(self, params: Params, d: Derived, x, v, t, intact, nbrs, *, stress: bool = False,
@@ -194,7 +201,7 @@ class Model:
 
     def slot_bonds(self, idx, pairs=None):
         """The bond of each contact-list slot (pairs (2, capacity)), -1 where none.
-        ``pairs``: the bond pairs (n_b, 2) (the state's topology); default the model's."""
+        ``pairs``: the bond pairs (n_b, 2) (the topology's); default the model's."""
         p = jnp.asarray(self.a["pairs"] if pairs is None else pairs).astype(idx.dtype)
         return G.lookup_pairs(p[:, 0], p[:, 1], idx[0], idx[1])   # sorted by (i, j), i < j
 
@@ -257,7 +264,7 @@ class Model:
                     boundary_work=st.boundary_work + dt * full[1],
                     external_work=st.external_work + dt * full[2], fracture=fr, nbrs=nbrs,
                     omega=w_half, wall_tangential=tot.springs.wall_tangential,
-                    wall_rolling=tot.springs.wall_rolling, topology=st.topology, **slots._asdict())
+                    wall_rolling=tot.springs.wall_rolling, **slots._asdict())
         return new, out
 
     def prescribed(self, params: Params, d: Derived, t):
@@ -300,7 +307,7 @@ class Model:
         its per-slot springs carried over by particle pair."""
         slots = Slots.of(st) if self.features.slots else Slots()
         if slots.any():
-            pairs = self._topology(st).pairs if self.features.bonds else None
+            pairs = jnp.asarray(self.a["pairs"]) if self.features.bonds else None
             slots = _carry_jit(self, st.nbrs.idx, nbrs.idx, slots, pairs)
         return dataclasses.replace(st, nbrs=nbrs, **{k: v for k, v in slots._asdict().items() if v is not None})
 
@@ -408,19 +415,21 @@ class Model:
         d0 = jnp.transpose(state.x0[b.i] - state.x0[b.j])
         return dataclasses.replace(d, bond=dataclasses.replace(b, d0=d0))
 
-    def run(self, params: Params, state: State, n_steps: int) -> State:
+    def run(self, params: Params, state: State, n_steps: int, topology: Topology) -> State:
         """``n_steps`` leapfrog steps in one ``lax.scan``: a pure function of
-        (params, state), to jit, vmap or differentiate. Check
-        ``state.nbrs.did_buffer_overflow`` afterwards (the runner does)."""
-        d = self.run_constants(self.derived(params, state), state)
+        (params, state, topology), to jit (``n_steps`` static), vmap or differentiate;
+        ``topology``: :meth:`topology`. Check ``state.nbrs.did_buffer_overflow``
+        afterwards (the runner does)."""
+        d = self.run_constants(self.derived(params, topology), state)
         body = lambda s, _: (self.step(params, d, s)[0], None)
         return lax.scan(body, state, None, length=n_steps)[0]
 
     def chunk(self, params: Params, state: State, n_frames: int, steps_per_frame: int,
-              steps_per_reaction: int, active=None):
+              steps_per_reaction: int, topology: Topology, active=None):
         """``n_frames`` blocks of ``steps_per_frame`` steps; a frame is observed at the
         start of every block and the boundary reactions are averaged over every
         ``steps_per_reaction`` steps. Returns (state, frames, reactions [k, B, 3]).
+        ``topology``: :meth:`topology` (an argument, as of :meth:`run`).
 
         ``active`` (an integer, traced): only the first ``active`` blocks step, and the
         frames of blocks 0 to ``active`` are observed (the last of them is the state
@@ -428,7 +437,7 @@ class Model:
         compiled program serves every chunk of a run: the shorter last one, and the
         run's last frame (``active`` = 0), as the runner uses it. Each frame carries
         :meth:`health_probe` too."""
-        d = self.run_constants(self.derived(params, state), state)
+        d = self.run_constants(self.derived(params, topology), state)
         n_sub = steps_per_frame // steps_per_reaction
 
         def sample(s, _):
@@ -459,9 +468,9 @@ class Model:
         return state, frames, reac.reshape((n_frames * n_sub,) + reac.shape[2:])
 
 
-def _start(model: Model, params: Params, st: State) -> State:
+def _start(model: Model, params: Params, st: State, topology: Topology) -> State:
     """v_{-1/2} = v_0 - dt/2 F(x_0, v_0) / m."""
-    d = model.derived(params, st)
+    d = model.derived(params, topology)
     _, out = model.step(params, d, st)
     # step() gave v_{+1/2} from v_0 passed as v_{-1/2}: dt F_0 / m = v_half - v_0
     st = dataclasses.replace(st, v=st.v - 0.5 * (out.v_half - st.v))
@@ -478,8 +487,8 @@ def _start(model: Model, params: Params, st: State) -> State:
 
 # compiled: op-by-op dispatch of two force evaluations costs seconds in a large scene
 _start_jit = jax.jit(_start, static_argnums=0)
-_slot_bonds_jit = jax.jit(lambda model, idx: model.slot_bonds(idx), static_argnums=0)
-_mass_jit = jax.jit(lambda model, params: model.derived(params).mass, static_argnums=0)
+_slot_bonds_jit = jax.jit(lambda model, idx, pairs: model.slot_bonds(idx, pairs), static_argnums=0)
+_mass_jit = jax.jit(lambda model, params, topo: model.derived(params, topo).mass, static_argnums=0)
 _carry_jit = jax.jit(lambda model, old, new, slots, pairs: model._carry_slots(old, new, slots, pairs),
                      static_argnums=0)
 

@@ -312,7 +312,7 @@ def _state_arrays(state) -> tuple[dict, dict]:
     arrays, meta = {}, {}
     for f in dataclasses.fields(state):
         v = getattr(state, f.name)
-        if f.name in ("nbrs", "topology") or v is None:   # topology: the model's, restored from it
+        if f.name == "nbrs" or v is None:
             continue
         arrays[f.name] = np.asarray(v)
     nb = state.nbrs
@@ -328,7 +328,7 @@ def _state_arrays(state) -> tuple[dict, dict]:
 def _restore_state(model: Model, arrays: dict, meta: dict) -> State:
     """The checkpointed state, bit for bit, with a neighbour list of the saved room."""
     kw = {f.name: (jnp.asarray(arrays[f.name]) if f.name in arrays else None)
-          for f in dataclasses.fields(State) if f.name not in ("nbrs", "topology")}
+          for f in dataclasses.fields(State) if f.name != "nbrs"}
     nbrs = None
     if model.features.contacts:
         from .jaxmd import partition
@@ -340,7 +340,7 @@ def _restore_state(model: Model, arrays: dict, meta: dict) -> State:
             error=partition.PartitionError(jnp.asarray(arrays["nbrs_error"])),
             cell_list_capacity=None if cap < 0 else cap,
             max_occupancy=int(meta["nbrs_max_occupancy"]))
-    return State(nbrs=nbrs, topology=model.topology(), **kw)
+    return State(nbrs=nbrs, **kw)
 
 
 def _nonfinite(x, v):
@@ -355,10 +355,10 @@ def _locate_nonfinite(model: Model, params, state, n_steps: int):
     if bad.any():
         i = int(np.argmax(bad))
         return int(state.step), i, np.asarray(state.x)[i], np.asarray(state.v)[i]
-    step = jax.jit(lambda p, s: model.step(p, model.derived(p, s), s)[0])
-    s = state
+    step = jax.jit(lambda p, s, topo: model.step(p, model.derived(p, topo), s)[0])
+    s, topo = state, model.topology()
     for _ in range(n_steps):
-        s = step(params, s)
+        s = step(params, s, topo)
         bad = _nonfinite(s.x, s.v)
         if bad.any():
             i = int(np.argmax(bad))
@@ -419,11 +419,11 @@ class OneRun:
         if self._chunk is None:
             model, plan, k = self.model, self.plan, self.plan["chunk_blocks"]
 
-            def run_chunk(p, s, active):
-                return model.chunk(p, s, k, plan["spf"], plan["spr"], active)
+            def run_chunk(p, s, topo, active):
+                return model.chunk(p, s, k, plan["spf"], plan["spr"], topo, active)
 
-            self._chunk = jax.jit(run_chunk)
-        return self._chunk(self.params, state, active)
+            self._chunk, self._topology = jax.jit(run_chunk), model.topology()
+        return self._chunk(self.params, state, self._topology, active)
 
     def blown(self, state) -> np.ndarray:
         """[S]: the members whose state is not finite."""

@@ -59,11 +59,10 @@ class State:
     (B, N, 3)); ``contact_bond``, the bond of each slot (-1: none), where intact
     bonds are taken out of the contact list.
 
-    ``topology`` (:meth:`jaxdem.model.Model.topology`): the scene's per-particle and per-bond arrays
-    that the step reads and never changes (materials, radii, volumes, bond pairs, ...).
-    The state carries them so that a compiled run takes them as arguments (compiled in
-    as constants, they made the compile time and memory grow with N). None: the step
-    reads the model's arrays (as constants)."""
+    What the step reads and never changes (materials, radii, volumes, bond pairs, ...)
+    is not state: it is the topology (:meth:`jaxdem.model.Model.topology`), an
+    argument of its own of the compiled run (:meth:`jaxdem.model.Model.run`), shared
+    by the members of a batch."""
 
     x0: Any
     u: Any
@@ -82,7 +81,6 @@ class State:
     wall_tangential: Any = None
     wall_rolling: Any = None
     contact_bond: Any = None
-    topology: Any = None
 
     @property
     def x(self):

@@ -20,8 +20,9 @@ import jax.numpy as jnp
 
 def particle_stress(model, params, state, d=None):
     """sigma_i [Pa], shape (N, 3, 3), at the state's positions and bond status
-    (forces evaluated with v_{n-1/2}, as in the step)."""
-    d = model.derived(params, state) if d is None else d
+    (forces evaluated with v_{n-1/2}, as in the step). ``d``: ``model.derived(params,
+    topology)``; default the model's topology's (``Model.derived``: compiled, pass ``d``)."""
+    d = model.derived(params) if d is None else d
     nbrs = model.contact_list.update(state.x, state.nbrs) if model.features.contacts else None
     _, aux = model.forces(params, d, state.x0, state.v, state.t, state.intact, nbrs, stress=True, u=state.u)
     return aux.virial / d.volume[:, None, None]
@@ -29,6 +30,6 @@ def particle_stress(model, params, state, d=None):
 
 def mean_stress(model, params, state, d=None):
     """Volume-weighted mean of sigma_i over all particles: sum_i W_i / sum_i V_i [Pa]."""
-    d = model.derived(params, state) if d is None else d
+    d = model.derived(params) if d is None else d
     sig = particle_stress(model, params, state, d)
     return jnp.einsum("nij,n->ij", sig, d.volume) / jnp.sum(d.volume)

@@ -465,19 +465,21 @@ class Members:
             return
         model, plan, mesh, spec = self.model, self.plan, self.mesh, P("s")
         self.P_d = _to_device(_pad(_stack(self.params), self.S_pad), self.sharding)
+        # the members share one topology: an argument replicated on every device, not
+        # batched (one copy, not one per member) and not compiled in as constants
+        self.T_d = _to_device(model.topology(), NamedSharding(mesh, P()))
 
-        def init(p, v, nb):
-            # without the topology (State.topology): vmapped, the batch would hold one copy
-            # of the bond pairs per member; the chunk reads the model's arrays instead
-            one = lambda p1, v1, n1: dataclasses.replace(model.init_state(p1, n1, velocity=v1), topology=None)
+        def init(p, v, nb, topo):
+            one = lambda p1, v1, n1: model.init_state(p1, n1, velocity=v1, topology=topo)
             return jax.vmap(one)(p, v, nb)
 
-        self._init = jax.jit(jax.shard_map(init, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
+        self._init = jax.jit(jax.shard_map(init, mesh=mesh, in_specs=(spec, spec, spec, P()), out_specs=spec,
+                                           check_vma=False))
         # `active` of the k blocks step (the same for every member: a cond, not a select)
         k = plan["chunk_blocks"]
-        members = lambda p, s, active: jax.vmap(
-            lambda p1, s1: model.chunk(p1, s1, k, plan["spf"], plan["spr"], active))(p, s)
-        self._chunk = jax.jit(jax.shard_map(members, mesh=mesh, in_specs=(spec, spec, P()),
+        members = lambda p, s, topo, active: jax.vmap(
+            lambda p1, s1: model.chunk(p1, s1, k, plan["spf"], plan["spr"], topo, active))(p, s)
+        self._chunk = jax.jit(jax.shard_map(members, mesh=mesh, in_specs=(spec, spec, P(), P()),
                                             out_specs=spec, check_vma=False))
 
     # ---------------------------------------------------------------- device
@@ -490,10 +492,10 @@ class Members:
             nb0 = m.contact_list.allocate(jnp.asarray(m.a["position"], dtype), capacity=capacity)
             nb = _to_device(jax.tree_util.tree_map(
                 lambda a: np.repeat(np.asarray(a)[None], self.S_pad, axis=0), nb0), self.sharding)
-        return self._init(self.P_d, _to_device(vel, self.sharding), nb)
+        return self._init(self.P_d, _to_device(vel, self.sharding), nb, self.T_d)
 
     def chunk(self, state, active: int):
-        return self._chunk(self.P_d, state, jnp.asarray(active, jnp.int32))
+        return self._chunk(self.P_d, state, self.T_d, jnp.asarray(active, jnp.int32))
 
     def blown(self, state) -> np.ndarray:
         x, v = _to_host((state.x, state.v))
@@ -542,10 +544,9 @@ class Members:
         return _state_arrays(_to_host(state))
 
     def restore(self, arrays, meta):
-        """The checkpointed states of the members (stacked), without the topology."""
+        """The checkpointed states of the members (stacked)."""
         self._programs()
-        state = dataclasses.replace(_restore_state(self.model, arrays, meta), topology=None)
-        return _to_device(state, self.sharding)
+        return _to_device(_restore_state(self.model, arrays, meta), self.sharding)
 
     def writer(self):
         m = self.model

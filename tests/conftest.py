@@ -42,5 +42,5 @@ def two_spheres(R=0.01, v=0.05, gap=0.001, **mat):
 def run_frames(model, params, state, n_frames, spf=1, spr=1):
     """Frames of every ``spf`` steps through the jitted chunk function."""
     fn = jax.jit(model.chunk, static_argnums=(2, 3, 4))
-    st, frames, reac = fn(params, state, n_frames, spf, spr)
+    st, frames, reac = fn(params, state, n_frames, spf, spr, model.topology())
     return st, jax.tree_util.tree_map(np.asarray, frames), np.asarray(reac)

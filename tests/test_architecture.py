@@ -42,8 +42,8 @@ def test_a_term_of_ones_own_is_summed_like_gravity(x64):
     ref = jd.build(_scene(gravity=tuple(G)))
     assert own.terms[-1] is pull and pull in own.stress_terms
     p, q = own.params(), ref.params()
-    a = jax.jit(own.run, static_argnums=2)(p, own.init_state(p), 200)
-    b = jax.jit(ref.run, static_argnums=2)(q, ref.init_state(q), 200)
+    a = jax.jit(own.run, static_argnums=2)(p, own.init_state(p), 200, own.topology())
+    b = jax.jit(ref.run, static_argnums=2)(q, ref.init_state(q), 200, ref.topology())
     travel = float(jnp.max(jnp.abs(b.u)))
     assert travel > 1e-6
     assert float(jnp.max(jnp.abs(a.u - b.u))) <= 1e-12 * travel

@@ -37,7 +37,7 @@ def final_height(model, p0, nbrs):
     grain's height, whether the contact list overflowed))."""
     def f(E):
         p = dataclasses.replace(p0, e_prime=p0.e_prime.at[0].set(E))
-        st = model.run(p, model.init_state(p, nbrs=nbrs), N_STEPS)
+        st = model.run(p, model.init_state(p, nbrs=nbrs), N_STEPS, model.topology())
         return jnp.mean(st.x[:, 2]) + st.x[-1, 2], (st.x[-1, 2], st.nbrs.did_buffer_overflow)
     return f
 
@@ -72,5 +72,5 @@ def test_simulate_accepts_params_and_matches_run(x64):
     model = jd.build(sc)
     p = model.params()
     res = jd.simulate(sc, params=p)
-    st = model.run(p, model.init_state(p), res.n_steps)
+    st = model.run(p, model.init_state(p), res.n_steps, model.topology())
     np.testing.assert_allclose(res.frames["position"][-1], st.x, rtol=0, atol=1e-14)

@@ -26,7 +26,7 @@ def _stiffness_of_force(model, i):
     """k = -dF_i / dx_i along the line of centres (the x axis), by forward-mode AD."""
     p = model.params()
     st = model.init_state(p)
-    d = model.derived(p, st)
+    d = model.derived(p)
 
     def f(ux):
         u = jnp.zeros_like(st.x0).at[i, 0].set(ux)

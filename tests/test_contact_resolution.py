@@ -50,7 +50,7 @@ def restitutions(make, precision):
     dt_min = min(b.dt for b in builds)
     t_c = max(c["duration"] for b in builds for c in b.dt_info["contacts"])
     n = int((GAP / V + 1.3 * t_c) / dt_min) + 5
-    run = jax.jit(lambda p, st: model.run(p, st, n))
+    run = jax.jit(lambda p, st, topo: model.run(p, st, n, topo))
     out = []
     for z, b in zip(ZETAS, builds):
         info = b.dt_info
@@ -58,7 +58,7 @@ def restitutions(make, precision):
         (c,) = info["contacts"]
         assert c["steps"] == pytest.approx(8 + 400 * z, rel=1e-9)
         p = b.params()
-        st = run(p, model.init_state(p))
+        st = run(p, model.init_state(p), model.topology())
         x, v = np.asarray(st.x, np.float64), np.asarray(st.v, np.float64)
         if len(x) == 1:      # ball and plane: parted, rebounding along +z
             assert x[0, 2] > R

@@ -61,7 +61,7 @@ def final_speed(model, n=600):
 
     def f(ft):
         p = dataclasses.replace(p0, tensile_strength=jnp.atleast_1d(ft))
-        st = model.run(p, model.init_state(p, nbrs, velocity=V0), n)
+        st = model.run(p, model.init_state(p, nbrs, velocity=V0), n, model.topology())
         return st.v[1, 0] - st.v[0, 0]
     return f
 
@@ -102,5 +102,5 @@ def test_surrogate_compiled_only_when_on(x64):
         model = pair(band)
         p = model.params()
         st = model.init_state(p)
-        low = jax.jit(lambda p, s: model.run(p, s, 2)).lower(p, st).as_text(debug_info=True)
+        low = jax.jit(lambda p, s, t: model.run(p, s, 2, t)).lower(p, st, model.topology()).as_text(debug_info=True)
         assert ("/damage_surrogate/" in low) is present

@@ -47,7 +47,7 @@ def test_dt_just_under_the_limit_is_stable():
     v = np.array([[-1e-3, 0, 0], [1e-3, 0, 0]])
     model = jd.build(sc)
     p = model.params()
-    st = model.run(p, model.init_state(p, velocity=v), 600)
+    st = model.run(p, model.init_state(p, velocity=v), 600, model.topology())
     gap = float(np.linalg.norm(np.asarray(st.x[1] - st.x[0]))) - 2 * R
     # amplitude of the oscillation: v / omega ~ 1e-3 / (2 / limit) ~ 3e-8 m; bounded
     assert np.isfinite(gap) and abs(gap) < 1e-6

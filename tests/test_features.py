@@ -66,8 +66,9 @@ def constant_sizes(text):
 
 def test_compiled_run_takes_the_scene_arrays_as_arguments():
     """Compile cost must not grow with N: the scene's per-particle and per-bond arrays
-    (materials, radii, volumes, bond pairs, initial positions) reach the compiled run as
-    arguments (State.topology), not as constants folded into the program, where a
+    (materials, radii, volumes, bond pairs, initial positions: Model.topology()) reach
+    the compiled run as an argument (``Model.run(params, state, n, topology)``), not as
+    constants folded into the program, where a
     bonded block of 1e5 particles lowers to 64 MB of program text and compiles in 7 s
     (49 s at 1e6; docs/performance.md, "Topology as arguments of the compiled run").
     Checked: no constant of the lowered run has as many elements as the
@@ -80,7 +81,7 @@ def test_compiled_run_takes_the_scene_arrays_as_arguments():
         model = jd.build(bonded_block(k))
         p = model.params()
         st = model.init_state(p)
-        text = jax.jit(model.run, static_argnums=2).lower(p, st, 2).as_text()
+        text = jax.jit(model.run, static_argnums=2).lower(p, st, 2, model.topology()).as_text()
         assert model.n == k ** 3 and model.n_bonds > 2 * model.n
         biggest = max(constant_sizes(text), default=0)
         assert biggest < model.n, f"a constant of {biggest} elements in the compiled run (N = {model.n})"

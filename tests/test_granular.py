@@ -134,7 +134,7 @@ def test_block_on_incline_static_below_tan_mu_and_slides_above(x64):
             th = np.arctan(tan)
             p = model.params()
             p = dataclasses.replace(p, gravity=jnp.array([G * np.sin(th), 0.0, -G * np.cos(th)]))
-            _, fr, _ = fn(p, model.init_state(p), n, spf, spf)
+            _, fr, _ = fn(p, model.init_state(p), n, spf, spf, model.topology())
             out[name] = (np.asarray(fr["time"]), np.mean(np.asarray(fr["velocity"])[:, :, 0], axis=1))
     t, v = out["hold"]
     late = t > 0.15
@@ -253,7 +253,7 @@ def test_grad_through_history_rotations_and_rolling(x64):
 
     def f(mu):
         p = dataclasses.replace(p0, friction=jnp.atleast_1d(mu), wall_friction=jnp.stack([mu, mu]))
-        st = model.run(p, model.init_state(p, nbrs=nbrs), 250)
+        st = model.run(p, model.init_state(p, nbrs=nbrs), 250, model.topology())
         return jnp.sum(st.x[:, 0]) + R * jnp.sum(st.omega[:, 1])
     g = float(jax.jit(jax.grad(f))(0.5))
     h = 5e-7

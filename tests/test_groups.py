@@ -110,7 +110,7 @@ def test_gradient_through_a_group_load(x64):
     def z(fz):
         q = dataclasses.replace(p, group_force=jnp.array([[0.0, 0.0, fz]]))
         # the start v_{-1/2} = -dt F / 2m depends on the force too: made from q
-        return model.run(q, model.init_state(q, st.nbrs), n).u[0, 2]
+        return model.run(q, model.init_state(q, st.nbrs), n, model.topology()).u[0, 2]
 
     grad = jax.jit(jax.grad(z))(1.0)
     mass = float(model.mass(p)[0])

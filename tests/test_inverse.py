@@ -50,7 +50,7 @@ def test_reaction_history_gradient_matches_fd(x64):
         f = jnp.exp(theta)                    # log-factors
         p = inv.with_params(p0, model, e_prime={"block": 2e6 * f[0]}, damping_ratio={"grain": 0.2 * f[1]})
         v = jnp.asarray(model.a["velocity"]).at[-1, 2].set(-1.0 * f[2])
-        st, h = inv.rollout(model, p, model.init_state(p, nbrs=nbrs, velocity=v), N, record=rec,
+        st, h = inv.rollout(model, p, model.init_state(p, nbrs=nbrs, velocity=v), N, model.topology(), record=rec,
                             every=10, checkpoint=7)
         return jnp.mean((h["r"] / 10.0) ** 2) + h["e"]["dissipated"][-1] * 10.0, (h, st)
 
@@ -89,7 +89,7 @@ def test_fracture_gradient_checkpoint_truncation_jvp(x64):
 
     def objective(ft, checkpoint="sqrt", truncate=None):
         p = inv.with_params(p0, tensile_strength=ft)
-        st, h = inv.rollout(model, p, model.init_state(p, nbrs=nbrs, velocity=V0), 600, record=rec,
+        st, h = inv.rollout(model, p, model.init_state(p, nbrs=nbrs, velocity=V0), 600, model.topology(), record=rec,
                             every=20, checkpoint=checkpoint, truncate=truncate)
         return jnp.mean(h["nb"]) + jnp.mean(h["v"]), (h, st)
 
@@ -97,7 +97,7 @@ def test_fracture_gradient_checkpoint_truncation_jvp(x64):
     # checkpointed (24-step segments) with a traced truncation window W
     vg = jax.jit(jax.value_and_grad(lambda q, w: objective(q, truncate=w), has_aux=True))
     (val, (h, st)), g = vg(ft, 600)           # W = the horizon: nothing is cut
-    np.testing.assert_allclose(np.asarray(st.x), np.asarray(model.run(p0, st0, 600).x), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(st.x), np.asarray(model.run(p0, st0, 600, model.topology()).x), rtol=1e-12)
     assert float(h["nb"][0]) == 0.0 and float(h["nb"][-1]) == 1.0           # it breaks
     assert 0.0 < float(jnp.max(jnp.where((h["nb"] > 0) & (h["nb"] < 1), h["nb"], 0.0)))  # smoothly
     f = jax.jit(lambda q: objective(q, checkpoint=None)[0])
@@ -124,7 +124,7 @@ def test_checkpointing_memory_is_sublinear(x64):
     st0 = model.init_state(p0, velocity=V0)
 
     def mem(ck):
-        f = lambda p, s: inv.rollout(model, p, s, 1600, record=inv.velocities([1], axis=0),
+        f = lambda p, s: inv.rollout(model, p, s, 1600, model.topology(), record=inv.velocities([1], axis=0),
                                      checkpoint=ck)[1].sum()
         return inv.compiled_memory(jax.grad(f), p0, st0)["temp_bytes"]
     plain, ck = mem(None), mem("sqrt")
@@ -140,4 +140,4 @@ def test_with_params_names_and_broadcast(x64):
     np.testing.assert_array_equal(q.friction, [0.5, 0.5])
     assert float(q.wall_young[0]) == 2e7 and q.wall_young.dtype == p.wall_young.dtype
     with pytest.raises(ValueError):
-        inv.rollout(model, p, model.init_state(p), 15, every=10)
+        inv.rollout(model, p, model.init_state(p), 15, model.topology(), every=10)

@@ -136,7 +136,7 @@ def test_multibody_compiled_only_when_on(x64):
         model = jd.build(block(g=g, n=3))
         p = model.params()
         st = model.init_state(p)
-        low = jax.jit(lambda p, s: model.run(p, s, 2)).lower(p, st).as_text(debug_info=True)
+        low = jax.jit(lambda p, s, t: model.run(p, s, 2, t)).lower(p, st, model.topology()).as_text(debug_info=True)
         # the scope opens a location name ("multibody/...") or nests in one (".../multibody/...")
         assert bool(re.search(r'[/"]multibody/', low)) is present
         assert model.features.multibody is present

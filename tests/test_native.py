@@ -542,8 +542,8 @@ def test_run_with_kernels_equals_pure_jax(x64):
     fast, ref = _pair()
     p = fast.params()
     s0 = fast.init_state(p)
-    a = jax.jit(fast.run, static_argnums=2)(p, s0, 300)
-    b = jax.jit(ref.run, static_argnums=2)(p, ref.init_state(p), 300)
+    a = jax.jit(fast.run, static_argnums=2)(p, s0, 300, fast.topology())
+    b = jax.jit(ref.run, static_argnums=2)(p, ref.init_state(p), 300, ref.topology())
     assert int(jnp.sum(~a.intact)) > 0   # the impact broke bonds
     np.testing.assert_array_equal(np.asarray(a.intact), np.asarray(b.intact))
     assert float(jnp.max(jnp.abs(a.u - b.u))) < 1e-12
@@ -565,7 +565,7 @@ def test_gradient_and_vmap_through_kernels(x64):
 
     def loss(model, e):
         q = dataclasses.replace(p, e_prime=p.e_prime * e)
-        s = model.run(q, s0, 60)
+        s = model.run(q, s0, 60, model.topology())
         return jnp.sum(s.u[:, 2] ** 2)
     scales = jnp.array([0.9, 1.0, 1.1])
     v_ref, g_ref = jax.jit(jax.vmap(jax.value_and_grad(lambda e: loss(ref, e))))(scales)
@@ -604,12 +604,12 @@ def test_released_energy_from_the_broken_list(x64):
     fast, ref = _pair()
     p = fast.params()
     s0 = fast.init_state(p)
-    s = jax.jit(fast.run, static_argnums=2)(p, s0, 150)
+    s = jax.jit(fast.run, static_argnums=2)(p, s0, 150, fast.topology())
     s = dataclasses.replace(s, intact=jnp.ones_like(s.intact))   # all intact before
     nb, room = fast.n_bonds, released_room(fast.n_bonds)
     assert room < nb
     rng = np.random.default_rng(5)
-    d_fast, d_ref = fast.derived(p, s), ref.derived(p, s)
+    d_fast, d_ref = fast.derived(p), ref.derived(p)
     book = lambda m, d, after, k: jax.jit(lambda s, a: released(m, p, d, s, a, jnp.int32(k)))(s, after)
     for k in (0, 1, 7, room, room + 1):
         after = np.ones(nb, bool)
@@ -636,10 +636,10 @@ def test_bonded_lattice_at_rest_carries_no_force():
     p = model.params()
     st = model.init_state(p)
 
-    def rest(p, s):
-        d = model.run_constants(model.derived(p, s), s)
+    def rest(p, s, topo):
+        d = model.run_constants(model.derived(p, topo), s)
         return model.forces(p, d, s.x0, jnp.zeros_like(s.v), 0.0, s.intact, s.nbrs,
                             u=jnp.zeros_like(s.u), fracture_test=model.fused_fracture())
-    F, aux = jax.jit(rest)(p, st)
+    F, aux = jax.jit(rest)(p, st, model.topology())
     assert float(jnp.max(jnp.abs(F))) == 0.0
     assert float(aux.elastic) == 0.0

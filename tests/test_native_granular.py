@@ -87,7 +87,7 @@ def runs():
         out = {}
         for name, m in (("native", native), ("jax", pure)):
             p = m.params()
-            out[name] = jax.jit(m.run, static_argnums=2)(p, _start(m, p), 300)
+            out[name] = jax.jit(m.run, static_argnums=2)(p, _start(m, p), 300, m.topology())
         yield native, pure, out
 
 
@@ -118,7 +118,7 @@ def _inputs(model, p, st, scale_springs=None, rng=None):
     """The step's Inputs at state ``st`` (its springs scaled by a random factor
     10^U(-2, 2) per slot and particle when ``scale_springs``: some pushed past their
     Coulomb cap, some drawn back inside it)."""
-    d = model.derived(p, st)
+    d = model.derived(p)
     springs = T.Springs(contact_tangential=st.contact_tangential, contact_rolling=st.contact_rolling,
                         wall_tangential=st.wall_tangential, wall_rolling=st.wall_rolling)
     if scale_springs:
@@ -197,7 +197,7 @@ def test_gradient_through_the_fused_terms_is_the_jax_gradient(x64):
         def f(mu, mu_r):
             p = dataclasses.replace(p0, friction=p0.friction * mu, wall_friction=p0.wall_friction * mu,
                                     rolling_friction=p0.rolling_friction * mu_r)
-            st = m.run(p, st0, 100)
+            st = m.run(p, st0, 100, m.topology())
             return jnp.sum(st.x[:, 0] + st.x[:, 1]) + R * jnp.sum(st.omega)
         grads.append(np.asarray(jax.jit(jax.grad(f, argnums=(0, 1)))(1.0, 1.0)))
     g_native, g_jax = grads

@@ -292,17 +292,18 @@ def test_run_threaded_equals_one_thread(x64):
     assert model.native
     p = model.params()
     s0 = model.init_state(p)
-    step = jax.jit(model.run, static_argnums=2).lower(p, s0, 300).compile()
+    topo = model.topology()
+    step = jax.jit(model.run, static_argnums=2).lower(p, s0, 300, topo).compile()
     with NV.using_threads(1):
-        one = jax.device_get(step(p, s0))
+        one = jax.device_get(step(p, s0, topo))
     assert int(np.sum(~one.intact)) > 0 and model.n_bonds >= 3 * 4096   # the impact broke bonds
     with NV.using_threads(3):
         assert NV.parts(model.n_bonds) == 3
     for t in THREADS:
         with NV.using_threads(t):
-            got = jax.device_get(step(p, s0))
+            got = jax.device_get(step(p, s0, topo))
             if t == 2:
-                again = jax.device_get(step(p, s0))
+                again = jax.device_get(step(p, s0, topo))
                 for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(again)):
                     np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(got.intact, one.intact)

@@ -177,7 +177,7 @@ def test_native_allocation_equals_jax_md(x64):
     assert ref.idx.shape[1] == int(found * cl.capacity_multiplier)
     p = model.params()
     nb_jm = dataclasses.replace(ref, idx=jnp.asarray(ref_idx))
-    a = model.run(p, model.init_state(p, nbrs=nb_jm), 50)
-    b = model.run(p, model.init_state(p), 50)
+    a = model.run(p, model.init_state(p, nbrs=nb_jm), 50, model.topology())
+    b = model.run(p, model.init_state(p), 50, model.topology())
     assert float(jnp.max(jnp.abs(a.v))) > 0.0
     np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-12)

@@ -82,10 +82,11 @@ with jax.enable_x64(scene.run.precision == "float64"):
         cap = 2 * max(model.n, int(model.contact_list.count_pairs(model.a["position"])
                                    * model.contact_list.capacity_multiplier))
     s = model.init_state(p, neighbor_capacity=cap)
-    f = jax.jit(model.run, static_argnums=2).lower(p, s, n).compile()
-    jax.block_until_ready(f(p, s))
+    topo = model.topology()
+    f = jax.jit(model.run, static_argnums=2).lower(p, s, n, topo).compile()
+    jax.block_until_ready(f(p, s, topo))
     t0 = time.perf_counter()
-    out = jax.block_until_ready(f(p, s))
+    out = jax.block_until_ready(f(p, s, topo))
     el = time.perf_counter() - t0
     over = bool(out.nbrs.did_buffer_overflow) if model.features.contacts else False
 print("@@" + json.dumps(dict(steps=n, n=model.n, seconds=el, overflowed=over)))

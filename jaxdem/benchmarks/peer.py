@@ -164,11 +164,11 @@ def settled_bed(n: int, log=print) -> Path:
         params = model.params()
         cap = max(model.n, int(model.contact_list.count_pairs(pos) * model.contact_list.capacity_multiplier))
         st = model.init_state(params, velocity=vel, neighbor_capacity=cap)
-        run = jax.jit(model.run, static_argnums=2)
+        run, topo = jax.jit(model.run, static_argnums=2), model.topology()
         chunk = max(1, int(round(0.05 / model.dt)))
         t, vmax = 0.0, math.inf
         while True:
-            new = run(params, st, chunk)
+            new = run(params, st, chunk, topo)
             if bool(new.nbrs.did_buffer_overflow):
                 st = model.with_neighbors(st, model.contact_list.grow(st.nbrs))
                 continue
@@ -480,8 +480,8 @@ def jaxdem_case(case: str, n: int, precision: str, steps: int, repeats: int, bed
         x0 = np.asarray(model.a["position"], np.float64)
         cap = max(model.n, int(model.contact_list.count_pairs(x0) * model.contact_list.capacity_multiplier))
         state = model.init_state(params, velocity=vel, neighbor_capacity=cap)
-        fn = jax.jit(model.run, static_argnums=2)
-        compiled = fn.lower(params, state, steps).compile()
+        fn, topo = jax.jit(model.run, static_argnums=2), model.topology()
+        compiled = fn.lower(params, state, steps, topo).compile()
         grow = 0
 
         def grown(st):
@@ -490,19 +490,19 @@ def jaxdem_case(case: str, n: int, precision: str, steps: int, repeats: int, bed
             if grow > 5:
                 raise RuntimeError("neighbour list kept overflowing")
             st = model.with_neighbors(st, model.contact_list.grow(st.nbrs))
-            compiled = fn.lower(params, st, steps).compile()
+            compiled = fn.lower(params, st, steps, topo).compile()
             return st
 
         s = state
         while True:
-            warm = jax.block_until_ready(compiled(params, s))
+            warm = jax.block_until_ready(compiled(params, s, topo))
             if not bool(warm.nbrs.did_buffer_overflow):
                 break
             s = grown(s)
         times, cpu, done = [], [], 0
         while done < repeats:
             t0, c0 = time.perf_counter(), time.process_time()
-            new = jax.block_until_ready(compiled(params, warm))
+            new = jax.block_until_ready(compiled(params, warm, topo))
             el, c = time.perf_counter() - t0, time.process_time() - c0
             if bool(new.nbrs.did_buffer_overflow):
                 warm = grown(warm)
@@ -511,8 +511,8 @@ def jaxdem_case(case: str, n: int, precision: str, steps: int, repeats: int, bed
             cpu.append(c)
             done += 1
 
-        def counted(p, st):
-            d = model.run_constants(model.derived(p, st), st)
+        def counted(p, st, topo):
+            d = model.run_constants(model.derived(p, topo), st)
 
             def body(carry, _):
                 s0, k = carry
@@ -520,7 +520,7 @@ def jaxdem_case(case: str, n: int, precision: str, steps: int, repeats: int, bed
                 moved = jnp.any(s1.nbrs.reference_position != s0.nbrs.reference_position)
                 return (s1, k + moved.astype(jnp.int32)), None
             return lax.scan(body, (st, jnp.zeros((), jnp.int32)), None, length=steps)[0][1]
-        rebuilds = int(jax.jit(counted)(params, warm))
+        rebuilds = int(jax.jit(counted)(params, warm, topo))
         pairs = np.asarray(model.a["pairs"]) if model.n_bonds else None
         R = np.asarray(model.a["radius"], np.float64)
 

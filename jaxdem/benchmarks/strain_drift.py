@@ -74,13 +74,13 @@ def drift(precision: str, steps: int, frames: int, strain: float, native: bool |
     spf = steps // frames
     fn = jax.jit(model.chunk, static_argnums=(2, 3, 4))
     t0 = time.perf_counter()
-    end, fr, _ = fn(p, st, frames + 1, spf, spf)
+    end, fr, _ = fn(p, st, frames + 1, spf, spf, model.topology())
     fr = jax.tree_util.tree_map(np.asarray, fr)
     wall = time.perf_counter() - t0
     kin = fr["kinetic_leapfrog"].astype(np.float64)
     total = kin + fr["elastic"].astype(np.float64)
     from jaxdem.inverse import bond_strain
-    eps = np.abs(np.asarray(bond_strain(model, model.derived(p, end), end), np.float64))
+    eps = np.abs(np.asarray(bond_strain(model, model.derived(p), end), np.float64))
     return {"precision": precision, "native": bool(model.native), "particles": model.n,
             "bonds": model.n_bonds, "steps": spf * frames, "frames": frames, "dt": float(p.dt),
             "strain_rms_target": strain, "kinetic_0": float(kin[0]),

@@ -235,11 +235,12 @@ def run_case(suite: str, n: int, precision: str, steps: int, repeats: int) -> di
             cap = max(model.n, int(model.contact_list.count_pairs(model.a["position"])
                                    * model.contact_list.capacity_multiplier))
         state = model.init_state(params, velocity=vel, neighbor_capacity=cap)
+        topo = model.topology()
         jax.block_until_ready(state)
         t_build = time.perf_counter() - t0
         fn = jax.jit(model.run, static_argnums=2)
         t0 = time.perf_counter()
-        compiled = fn.lower(params, state, steps).compile()
+        compiled = fn.lower(params, state, steps, topo).compile()
         t_compile = time.perf_counter() - t0
         best, best_cpu, rebuilds, grow = math.inf, math.inf, 0, 0
 
@@ -249,21 +250,21 @@ def run_case(suite: str, n: int, precision: str, steps: int, repeats: int) -> di
             if grow > 5:
                 raise RuntimeError("neighbour list kept overflowing")
             st = model.with_neighbors(st, model.contact_list.grow(st.nbrs))   # slots follow
-            compiled = fn.lower(params, st, steps).compile()   # a new list shape
+            compiled = fn.lower(params, st, steps, topo).compile()   # a new list shape
             return st
 
         # a warm-up block (steps 0..S), then the next block (S..2S), the steps LAMMPS's
         # second run times (jaxdem.benchmarks.peer), run `repeats` times from the same state
         s = state
         while True:
-            warm = jax.block_until_ready(compiled(params, s))
+            warm = jax.block_until_ready(compiled(params, s, topo))
             if not (model.features.contacts and bool(warm.nbrs.did_buffer_overflow)):
                 break
             s = grown(s)
         s1, done = warm, 0
         while done < repeats:
             t0, c0 = time.perf_counter(), time.process_time()
-            new = jax.block_until_ready(compiled(params, s1))
+            new = jax.block_until_ready(compiled(params, s1, topo))
             el, cpu = time.perf_counter() - t0, time.process_time() - c0
             if model.features.contacts and bool(new.nbrs.did_buffer_overflow):
                 s1 = grown(s1)
