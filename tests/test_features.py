@@ -4,6 +4,7 @@ import dataclasses
 import re
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 import jaxdem as jd
@@ -87,3 +88,27 @@ def test_compiled_run_takes_the_scene_arrays_as_arguments():
         assert biggest < model.n, f"a constant of {biggest} elements in the compiled run (N = {model.n})"
         sizes[k] = len(text)
     assert sizes[8] < 1.25 * sizes[4], sizes
+
+
+def test_sweep_chunk_takes_the_scene_arrays_as_arguments():
+    """The sweep's chunk program (Model.chunk vmapped over the members and shard_mapped
+    over the devices) takes the one topology of its members as an argument, unbatched
+    and replicated, as the single run's does: no constant of its lowered program has
+    as many elements as the scene has particles (64; each array of the topology has
+    at least that many). Reference: the check of the single run above."""
+    from jaxdem.runner import _plan
+    from jaxdem.sweep import Members, batch_model, member_scenes
+    keys, combos, scenes = member_scenes(bonded_block(4), {"c.friction": [0.3, 0.4]})
+    models = [jd.build(s) for s in scenes]
+    model = batch_model(models, keys, combos)
+    params = [dataclasses.replace(m.params(), dt=jnp.asarray(model.dt, model.dtype)) for m in models]
+    members = Members(model, _plan(model), params, [m.a["velocity"] for m in models], keys, combos,
+                      scenes, None, None)
+    members._programs()
+    init = members._init
+    members._init = lambda *a: jax.eval_shape(init, *a)   # the state's shapes: nothing compiled
+    state = members.start(None)
+    text = members._chunk.lower(members.P_d, state, members.T_d, jnp.int32(1)).as_text()
+    assert model.n == 64 and "stablehlo.constant" in text
+    biggest = max(constant_sizes(text), default=0)
+    assert biggest < model.n, f"a constant of {biggest} elements in the sweep's chunk (N = {model.n})"
