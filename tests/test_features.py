@@ -4,6 +4,7 @@ import dataclasses
 import re
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 import jaxdem as jd
@@ -66,8 +67,9 @@ def constant_sizes(text):
 
 def test_compiled_run_takes_the_scene_arrays_as_arguments():
     """Compile cost must not grow with N: the scene's per-particle and per-bond arrays
-    (materials, radii, volumes, bond pairs, initial positions) reach the compiled run as
-    arguments (State.topology), not as constants folded into the program, where a
+    (materials, radii, volumes, bond pairs, initial positions: Model.topology()) reach
+    the compiled run as an argument (``Model.run(params, state, n, topology)``), not as
+    constants folded into the program, where a
     bonded block of 1e5 particles lowers to 64 MB of program text and compiles in 7 s
     (49 s at 1e6; docs/performance.md, "Topology as arguments of the compiled run").
     Checked: no constant of the lowered run has as many elements as the
@@ -80,9 +82,33 @@ def test_compiled_run_takes_the_scene_arrays_as_arguments():
         model = jd.build(bonded_block(k))
         p = model.params()
         st = model.init_state(p)
-        text = jax.jit(model.run, static_argnums=2).lower(p, st, 2).as_text()
+        text = jax.jit(model.run, static_argnums=2).lower(p, st, 2, model.topology()).as_text()
         assert model.n == k ** 3 and model.n_bonds > 2 * model.n
         biggest = max(constant_sizes(text), default=0)
         assert biggest < model.n, f"a constant of {biggest} elements in the compiled run (N = {model.n})"
         sizes[k] = len(text)
     assert sizes[8] < 1.25 * sizes[4], sizes
+
+
+def test_sweep_chunk_takes_the_scene_arrays_as_arguments():
+    """The sweep's chunk program (Model.chunk vmapped over the members and shard_mapped
+    over the devices) takes the one topology of its members as an argument, unbatched
+    and replicated, as the single run's does: no constant of its lowered program has
+    as many elements as the scene has particles (64; each array of the topology has
+    at least that many). Reference: the check of the single run above."""
+    from jaxdem.runner import _plan
+    from jaxdem.sweep import Members, batch_model, member_scenes
+    keys, combos, scenes = member_scenes(bonded_block(4), {"c.friction": [0.3, 0.4]})
+    models = [jd.build(s) for s in scenes]
+    model = batch_model(models, keys, combos)
+    params = [dataclasses.replace(m.params(), dt=jnp.asarray(model.dt, model.dtype)) for m in models]
+    members = Members(model, _plan(model), params, [m.a["velocity"] for m in models], keys, combos,
+                      scenes, None, None)
+    members._programs()
+    init = members._init
+    members._init = lambda *a: jax.eval_shape(init, *a)   # the state's shapes: nothing compiled
+    state = members.start(None)
+    text = members._chunk.lower(members.P_d, state, members.T_d, jnp.int32(1)).as_text()
+    assert model.n == 64 and "stablehlo.constant" in text
+    biggest = max(constant_sizes(text), default=0)
+    assert biggest < model.n, f"a constant of {biggest} elements in the sweep's chunk (N = {model.n})"
