@@ -3,7 +3,6 @@
 References: static equilibrium (reaction = m g); Coulomb sliding (deceleration mu g);
 the viscous branch of Eq. 5 (|u| decays as exp(-eta t / m), eta = 2 zeta_t sqrt(m k_w),
 and exactly by (1 - eta dt / m) per leapfrog step)."""
-import dataclasses
 
 import numpy as np
 import pytest

@@ -5,7 +5,6 @@ References: the distance to an axis-aligned box by hand; Coulomb sliding (a grai
 pushed at constant speed takes mu m g from the floor, so the pusher's reaction is
 -mu m g); the energy identity KE + elastic + gravity + dissipated - boundary work =
 const (booked so that the leapfrog kinetic energy balances exactly)."""
-import dataclasses
 
 import numpy as np
 import pytest

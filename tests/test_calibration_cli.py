@@ -2,8 +2,6 @@
 import tomllib
 from pathlib import Path
 
-import numpy as np
-import pytest
 
 import jax
 

@@ -14,7 +14,6 @@ import json
 import math
 import time
 
-import numpy as np
 import pytest
 import tomli_w
 from hypothesis import HealthCheck, given, settings

@@ -31,7 +31,6 @@ import jax
 import jax.numpy as jnp
 
 import jaxdem as jd
-from jaxdem import potential as P
 from jaxdem.io import total_energy
 from conftest import run_frames
 

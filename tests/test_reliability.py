@@ -1,7 +1,6 @@
 """Reliability and data safety: checkpoint and bit-for-bit resume, a run
 killed with SIGKILL, non-finite states, memory refusal, overwrite protection, a
 full disk and result-format versions."""
-import os
 import resource
 import signal
 import subprocess
@@ -308,7 +307,7 @@ def test_full_disk_stops_before_writing_keeps_frames_and_resumes(tmp_path, monke
     # the disk fills after the 4th chunk: the run stops before a write that would fail
     # half way, the file keeps 4 chunks of frames and its checkpoint, and once there is
     # room again the resumed run is the uninterrupted one
-    whole = jd.simulate(dropped(), tmp_path / "whole.h5")
+    jd.simulate(dropped(), tmp_path / "whole.h5")
     real, calls = jaxdem.runner.shutil.disk_usage, []
 
     def usage(path):

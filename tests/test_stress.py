@@ -6,7 +6,6 @@ particle owns one x-bond of length d (1 + u) per reference cell volume d^3, so t
 virial over the reference volume is F (1 + u) / d^2 exactly in the bulk (the
 Kirchhoff stress J sigma; the Cauchy stress F / d^2 to first order in u)."""
 import numpy as np
-import pytest
 
 import jax.numpy as jnp
 

@@ -6,7 +6,6 @@ meeting head-on about 1 ms in (touching for ~0.35 ms), frames every 0.25 ms."""
 import dataclasses
 
 import h5py
-import numpy as np
 import pytest
 
 import jaxdem as jd

@@ -3,7 +3,6 @@
 References: the exact stability limit of a single spring (2 / omega, omega^2 = 2k/m),
 and the largest eigenvalue of M^-1/2 K M^-1/2 of a bonded block with K the Hessian of
 the total potential energy by autodiff (brute force)."""
-import dataclasses
 
 import numpy as np
 import pytest
