@@ -151,6 +151,12 @@ def build(scene: Scene, native: bool | None = None, extra_terms=()) -> Model:
     jaxdem.terms.Contribution`` (docs/architecture.md), summed after the scene's; the
     stable-step estimate does not know them."""
     scene.validate()
+    return built(scene, native, extra_terms)
+
+
+def built(scene: Scene, native: bool | None = None, extra_terms=()) -> Model:
+    """:func:`build` of a scene already validated (:meth:`Scene.validate`), as
+    :func:`jaxdem.runner.simulate` has it: a scene is validated once per run."""
     native = NV.available() if native is None else bool(native) and NV.available()
     a = particles(scene)
     mt = {p.name: np.asarray([getattr(m, p.name) for m in scene.materials], np.float64)

@@ -68,7 +68,7 @@ class StopRequest:
         return self.signum is not None
 
 
-_COMMAND_LINE = [False]
+_COMMAND_LINE = False   # within command_line()
 
 
 @contextlib.contextmanager
@@ -77,11 +77,12 @@ def command_line():
     either kind ends the process at once (status 128 + its number), after one line on
     stderr saying what the file keeps: the command line's choice, where nothing is
     left to clean up that a later ``--resume`` needs."""
-    before, _COMMAND_LINE[0] = _COMMAND_LINE[0], True
+    global _COMMAND_LINE
+    before, _COMMAND_LINE = _COMMAND_LINE, True
     try:
         yield
     finally:
-        _COMMAND_LINE[0] = before
+        _COMMAND_LINE = before
 
 
 def _say(text: str) -> None:
@@ -105,14 +106,14 @@ def stop_on_interrupt():
     the system (see :func:`_taken`), nothing is changed."""
     stop = StopRequest()
     main = threading.current_thread() is threading.main_thread()
-    signums = (signal.SIGINT, signal.SIGTERM) if _COMMAND_LINE[0] else (signal.SIGINT,)
+    signums = (signal.SIGINT, signal.SIGTERM) if _COMMAND_LINE else (signal.SIGINT,)
     previous = {s: signal.getsignal(s) for s in signums} if main else {}
     taken = [s for s, h in previous.items() if _taken(s, h)]
 
     def handler(signum, frame):
         name = signal_name(signum)
         if stop.requested:
-            if _COMMAND_LINE[0] or not callable(previous[signum]):
+            if _COMMAND_LINE or not callable(previous[signum]):
                 first = signal_name(stop.signum)
                 what = f"second {name}" if first == name else f"{name} after {first}"
                 _say(f"jaxdem: interrupted at once ({what}); {stop.kept}\n")

@@ -27,7 +27,7 @@ from .config import scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
 from .io import (ENERGY_KEYS, H5_ERRORS, ResultWriter, damaged, holding, lock_holder, lock_path, read_checkpoint,
                  read_resumable)
-from .build import build
+from .build import built
 from .health import HealthMonitor, describe as describe_violation
 from .interrupt import Interrupted, signal_name, stop_on_interrupt
 from .model import Model, State
@@ -189,7 +189,7 @@ def simulate(scene: Scene, out: str | Path | None = None, *, precision: str | No
     elif resume:
         raise SceneError("resume", True, "a result file to resume (out)")
     with held(out), jax.enable_x64(scene.run.precision == "float64"), stop_on_interrupt() as stop:
-        model = build(scene)
+        model = built(scene)   # validated above
         clock.lap("build")
         if params is not None and float(params.dt) != model.dt:
             # model.dt sets the step count and the times of frames and reactions

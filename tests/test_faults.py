@@ -61,7 +61,7 @@ def cached():
     """One model per scene and one chunk program per model, across simulate calls
     (of this module's tests)."""
     models, programs = {}, {}
-    build, jit = runner.build, runner.jax.jit
+    build, jit = runner.built, runner.jax.jit
 
     def build_once(scene):
         key = jd.scene_to_toml(scene)
@@ -78,7 +78,7 @@ def cached():
             programs[key] = jit(fn, *a, **k)
         return programs[key]
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(runner, "build", build_once)
+        mp.setattr(runner, "built", build_once)
         mp.setattr(runner.jax, "jit", jit_once)
         yield programs
 

@@ -59,7 +59,7 @@ def no_compile(monkeypatch):
     count, is fuzzed by test_fuzz.py), the first compilation and the calibration fit."""
     def trap(*a, **k):
         raise ReachedCompile
-    monkeypatch.setattr(jaxdem.runner, "build", trap)
+    monkeypatch.setattr(jaxdem.runner, "built", trap)
     monkeypatch.setattr(sys.modules["jaxdem.sweep"], "build", trap)
     monkeypatch.setattr(jaxdem.runner.jax, "jit", trap)
     monkeypatch.setattr(jaxdem.model.Model, "init_state", trap)
