@@ -16,6 +16,9 @@ import functools
 import types
 import itertools
 import operator
+import re
+import shutil
+import subprocess
 
 import numpy as np
 import pytest
@@ -643,3 +646,22 @@ def test_bonded_lattice_at_rest_carries_no_force():
     F, aux = jax.jit(rest)(p, st, model.topology())
     assert float(jnp.max(jnp.abs(F))) == 0.0
     assert float(aux.elastic) == 0.0
+
+
+@pytest.mark.skipif(shutil.which("objdump") is None, reason="no objdump to read the built library")
+@pytest.mark.parametrize("tag", ["F32", "F64"])
+def test_bond_kernel_first_pass_is_vectorised(tag):
+    # The bond kernel's pass 1 is written branch free so that gcc vectorises it
+    # (docs/performance.md, "Data layout"); a conditional that gcc cannot if-convert
+    # (a product under a condition that might trap, a float-to-byte conversion under
+    # one) makes it fall back to scalar code in silence, about 2x slower at float32.
+    # Reference: the built library's machine code: each of the 8 flag variants of
+    # bonds_pass1_f uses 256-bit (ymm) registers.
+    lib = NV._compile("kernels", tag)
+    asm = subprocess.run(["objdump", "-d", "-C", "--no-show-raw-insn", str(lib)], capture_output=True,
+                         text=True, check=True).stdout
+    ctype = "float" if tag == "F32" else "double"
+    bodies = re.findall(rf"<[^\n]*bonds_pass1_f<{ctype}, (\d)>[^\n]*>:\n(.*?)\n\n", asm, flags=re.S)
+    assert sorted(int(f) for f, _ in bodies) == list(range(8))
+    scalar = [int(f) for f, body in bodies if "ymm" not in body]
+    assert scalar == [], f"bonds_pass1_f<{ctype}, F> not vectorised for flag sets {scalar}"
