@@ -1,9 +1,12 @@
 """The extension points of docs/architecture.md, exercised as a user would use them:
-a force term of one's own added to a scene, and the one declaration of the material
-parameters that Params, the build and the sweep derive from; and the size rule of the
-run path's functions."""
+a force term of one's own added to a scene, a kernel of one's own (a C++ source built
+by jaxdem.native.compile_source) as such a term, and the one declaration of the
+material parameters that Params, the build and the sweep derive from; and the size
+rule of the run path's functions."""
 import ast
+import ctypes
 import dataclasses
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +17,8 @@ import jax.numpy as jnp
 
 import jaxdem as jd
 from jaxdem import coefficients as K
+from jaxdem import native as NV
+from jaxdem import terms as T
 from jaxdem.model import Params
 from jaxdem.sweep import SWEEPABLE
 from jaxdem.terms import Contribution
@@ -47,6 +52,75 @@ def test_a_term_of_ones_own_is_summed_like_gravity(x64):
     travel = float(jnp.max(jnp.abs(b.u)))
     assert travel > 1e-6
     assert float(jnp.max(jnp.abs(a.u - b.u))) <= 1e-12 * travel
+
+
+DRAG_CC = r"""
+// Linear drag f = -c m v on every particle (docs/architecture.md, "Adding a kernel")
+#include "bindings.h"
+namespace ffi = xla::ffi;
+
+template <ffi::DataType DT>
+ffi::Error Drag(ffi::Buffer<DT> mb, ffi::Buffer<DT> vb, ffi::ResultBuffer<DT> fb, double c) {
+  using T = ffi::NativeType<DT>;
+  const T *m = mb.typed_data(), *v = vb.typed_data();
+  T* f = fb->typed_data();
+  for (int64_t i = 0; i < mb.element_count(); ++i)
+    for (int k = 0; k < 3; ++k) f[3 * i + k] = (T(-c) * m[i]) * v[3 * i + k];
+  return ffi::Error::Success();
+}
+
+#if JAXDEM_F64 && JAXDEM_PART0
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JaxdemDragF64, Drag<ffi::F64>,
+                              ffi::Ffi::Bind() ARG_T(ffi::F64) ARG_T(ffi::F64) RET_T(ffi::F64).Attr<double>("c"));
+#endif
+"""
+
+
+def drag(model, inp):
+    """Linear drag -c m v, c = 5 1/s, in JAX: all of it dissipative."""
+    f = -5.0 * inp.d.mass[:, None] * inp.v
+    return Contribution(force=f, dissipative=f)
+
+
+@T.with_derivatives_of(drag)
+def drag_kernel(model, inp):
+    """:func:`drag` by the kernel of ``DRAG_CC``; its derivatives are those of drag."""
+    f = jax.ffi.ffi_call("test_drag_F64", jax.ShapeDtypeStruct(inp.v.shape, inp.v.dtype))(
+        inp.d.mass, inp.v, c=np.float64(5.0))
+    return Contribution(force=f, dissipative=f)
+
+
+@pytest.mark.skipif(not NV.available() or shutil.which(NV.os.environ.get("CXX") or "g++") is None,
+                    reason="no C++ compiler: pure-JAX path only")
+def test_a_kernel_of_ones_own_runs_and_differentiates_as_its_jax_term(tmp_path, x64):
+    """A user's kernel: a C++ source built by ``native.compile_source``, registered
+    with ``jax.ffi``, and a term calling it whose derivatives are the JAX term's
+    (``terms.with_derivatives_of``). Reference: the same scene with the JAX ``drag``
+    term: the run equal to round-off (1e-12 of the travel; the kernel computes the same
+    products) and the gradient of the final kinetic energy with respect to the grains'
+    density (the bed's contacts with the floor and with each other depend on it) equal to
+    1e-9 (the JAX term's jvp in both; the primal sums differ at round-off)."""
+    cc = tmp_path / "drag.cc"
+    cc.write_text(DRAG_CC)
+    lib = ctypes.cdll.LoadLibrary(str(NV.compile_source(cc, "F64")))
+    jax.ffi.register_ffi_target("test_drag_F64", jax.ffi.pycapsule(lib.JaxdemDragF64), platform="cpu")
+    own = jd.build(_scene(gravity=tuple(G)), extra_terms=(drag_kernel,))
+    ref = jd.build(_scene(gravity=tuple(G)), extra_terms=(drag,))
+
+    def kinetic(model, state, topology, density):
+        p = model.params()
+        p = dataclasses.replace(p, density=p.density.at[0].set(density))
+        s = model.run(p, state, 100, topology)
+        return jnp.sum(s.v ** 2), s   # 2 / m of the kinetic energy (one material)
+
+    runs = [jax.jit(jax.value_and_grad(lambda r, st, tp, m=m: kinetic(m, st, tp, r), has_aux=True))(
+        2500.0, m.init_state(m.params()), m.topology()) for m in (own, ref)]
+    (_, a), ga = runs[0]
+    (_, b), gb = runs[1]
+    travel = float(jnp.max(jnp.abs(b.u)))
+    assert travel > 1e-7
+    assert float(jnp.max(jnp.abs(a.u - b.u))) <= 1e-12 * travel
+    assert abs(float(ga) - float(gb)) <= 1e-9 * abs(float(gb)) and float(gb) != 0.0
 
 
 def test_material_parameters_are_declared_once():

@@ -59,6 +59,9 @@ SOURCES = tuple(Path(__file__).with_name(f"{name}.cc") for name in LIBRARIES)
 HEADERS = tuple(sorted(Path(__file__).parent.glob("*.h")))
 #: the objects a source is compiled as, in parallel (the JAXDEM_PART of bindings.h)
 PARTS = 2
+# -fno-math-errno, -fno-trapping-math: sqrt inline, and selects if-converted so the
+# branch-free loops vectorise (gcc keeps a possibly trapping operation under its
+# condition otherwise)
 FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fopenmp-simd", "-std=c++17", "-shared", "-fPIC"]
 
 
@@ -121,14 +124,24 @@ def _cpu_tag() -> str:
 def _compile(source: str, tag: str) -> Path:
     """The library of ``source`` (a key of :data:`LIBRARIES`) for the float type
     ``tag`` ("F32", "F64"), built unless the cache holds it."""
+    return compile_source(Path(__file__).with_name(f"{source}.cc"), tag)
+
+
+def compile_source(cc: str | Path, tag: str) -> Path:
+    """The shared library of the C++ source ``cc`` for the float type ``tag`` ("F32",
+    "F64"; ``JAXDEM_PRECISION`` 32 or 64), built as jaxdem's own kernels are (the flags
+    :data:`FLAGS`, two objects at once, ``JAXDEM_PART`` 0 and 1; ``jaxdem/native`` on
+    the include path, so a source may include ``bindings.h``, ``law.h`` and
+    ``parallel.h``) and cached by the hash of the source, the headers, the compiler,
+    the flags, jax's version and the CPU (docs/architecture.md, "Adding a kernel")."""
     cxx = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++") or shutil.which("clang++")
     if cxx is None:
         raise RuntimeError("no C++ compiler (g++, c++, clang++ or $CXX) found")
-    cc = Path(__file__).with_name(f"{source}.cc")
+    cc = Path(cc)
     flags = [*FLAGS, f"-DJAXDEM_PRECISION={tag[1:]}"]
     src = b"".join(f.name.encode() + b"\0" + f.read_bytes() for f in (cc, *HEADERS))
     key = hashlib.sha256(src + " ".join([cxx, *flags, jax.__version__, _cpu_tag()]).encode()).hexdigest()[:16]
-    out = _cache_dir() / f"jaxdem_kernels_{source}_{tag}_{key}.so"
+    out = _cache_dir() / f"jaxdem_kernels_{cc.stem}_{tag}_{key}.so"
     if out.exists():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -138,7 +151,8 @@ def _compile(source: str, tag: str) -> Path:
     # two objects, then linked: the build takes about half the time on two cores
     objs = [f"{tmp}.{part}.o" for part in range(PARTS)]
     try:
-        jobs = [subprocess.Popen([cxx, *flags, f"-DJAXDEM_PART={part}", "-w", "-I", jax.ffi.include_dir(),
+        include = ["-I", str(Path(__file__).parent), "-I", jax.ffi.include_dir()]   # (headers hashed above)
+        jobs = [subprocess.Popen([cxx, *flags, f"-DJAXDEM_PART={part}", "-w", *include,
                                   "-c", str(cc), "-o", obj], stdout=subprocess.DEVNULL,
                                  stderr=subprocess.PIPE, text=True) for part, obj in enumerate(objs)]
         errors = [job.communicate()[1] for job in jobs]
