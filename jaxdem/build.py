@@ -380,8 +380,11 @@ def _check_impact_and_loads(scene: Scene, a: dict, mt: dict, mass, info: dict) -
 
 
 def _chosen_dt(run, info: dict) -> float:
-    """run.dt_safety x the stability limit, or the contacts' dt where that is smaller;
-    or run.dt, refused above the limit unless run.force_dt. Sets ``info["dt_rule"]``."""
+    """run.dt_safety x the stability limit, or the contacts' dt where that is smaller,
+    fitted (:func:`fit_dt`) to the reaction interval, or to the frame interval where
+    it is longer than a reaction interval (every frame, and the last at t_end, on a
+    step); or run.dt, refused above the limit unless run.force_dt. Sets
+    ``info["dt_rule"]`` and ``info["dt_fit"]`` (the estimate, the interval and the steps in it)."""
     limit = info["limit"]
     if run.dt is None:
         if not math.isfinite(limit):
@@ -390,13 +393,57 @@ def _chosen_dt(run, info: dict) -> float:
         info["dt_rule"] = "stability"
         if info["contact_dt"] < dt:
             dt, info["dt_rule"] = info["contact_dt"], "contacts"
-        return dt
+        (m, interval), of = reaction_samples(run), "reaction"
+        if dt > interval:   # reactions sampled every step (as spr = 1 does): whole frames
+            interval, of = interval * m, "frame"
+        fitted = fit_dt(dt, interval)
+        info["dt_fit"] = {"estimate": dt, "interval": interval, "of": of, "steps": round(interval / fitted)}
+        return fitted
     dt = float(run.dt)
     info["dt_rule"] = "given"
     if dt > limit and not run.force_dt:
         raise SceneError("run.dt", dt, f"at most the estimated stability limit {limit:.4g} s "
                          f"(limited by {info['limited_by']}); set run.force_dt = true to run anyway")
     return dt
+
+
+def frame_count(run) -> tuple[int, float]:
+    """(number of frame intervals, frame interval [s]) of a run: t_end must be a whole
+    number of ``run.frame_interval`` (default t_end / 50; one longer than t_end is
+    t_end), so that the last frame is at t_end. A t_end between two frames is refused
+    rather than run on to the next frame or given a shorter last block, which would
+    compile a second chunk program."""
+    fi = min(run.frame_interval or run.t_end / 50, run.t_end)
+    ratio = run.t_end / fi
+    if not math.isfinite(ratio):
+        raise SceneError("run.frame_interval", run.frame_interval,
+                         f"an interval that gives a finite number of frames in run.t_end = {run.t_end:g} s")
+    n = max(1, round(ratio))
+    if abs(ratio - n) > 1e-6 * n:
+        lo, hi = math.floor(ratio) * fi, math.ceil(ratio) * fi
+        raise SceneError("run.t_end", run.t_end,
+                         f"a whole number of run.frame_interval ({fi:g} s): {lo:g} or {hi:g}, "
+                         "or set run.frame_interval (the last frame is at t_end)")
+    return n, fi
+
+
+def reaction_samples(run) -> tuple[int, float]:
+    """(reaction samples per frame, reaction interval [s]): ``run.reaction_interval``
+    (default frame interval / 10; one longer than the frame interval is the frame
+    interval) rounded to the nearest interval that divides the frame interval into
+    whole samples (every built-in scene's divides it already)."""
+    fi = min(run.frame_interval or run.t_end / 50, run.t_end)
+    ri = min(run.reaction_interval or fi / 10, fi)
+    m = max(1, round(fi / ri))
+    return m, fi / m
+
+
+def fit_dt(dt: float, interval: float) -> float:
+    """The largest time step <= ``dt`` that divides ``interval`` into whole steps:
+    ``interval`` / ceil(``interval`` / ``dt``) (never larger than ``dt``, which the
+    stability and contact rules bound; a ratio within 1e-12 of a whole number is that
+    number, so a dt that divides the interval already is kept)."""
+    return interval / max(1, math.ceil(interval / dt * (1 - 1e-12)))
 
 
 def resolve_contacts(kinds: list[dict], setting) -> tuple[list[dict], float]:
@@ -420,6 +467,10 @@ def dt_report(info: dict, dt: float) -> str:
             "given": "run.dt"}[info["dt_rule"]]
     kinds = ", ".join(f"{c['kind']} {c['steps']:.3g}" + (f" (needs {c['needed']:.3g})" if c["needed"] > 0 else "")
                       for c in info["contacts"])
+    fit = info.get("dt_fit")
+    if fit is not None and info["dt_rule"] != "given":
+        rule += (f", fitted to {fit['steps']} steps per {fit['of']} interval ({fit['interval']:.4g} s) "
+                 f"from {fit['estimate']:.4g} s so that every frame and t_end fall on a step")
     return (f"dt {dt:.4g} s, set by {rule}; stability limit {info['limit']:.4g} s ({info['limited_by']}); "
             f"steps per contact: {kinds or 'no unbonded contact kinds (bonded-only: the stability rule)'}")
 

@@ -27,7 +27,7 @@ from .config import scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
 from .io import (ENERGY_KEYS, H5_ERRORS, ResultWriter, damaged, holding, lock_holder, lock_path, read_checkpoint,
                  read_resumable)
-from .build import build
+from .build import build, frame_count, reaction_samples
 from .health import HealthMonitor, describe as describe_violation
 from .interrupt import Interrupted, signal_name, stop_on_interrupt
 from .model import Model, State
@@ -96,44 +96,37 @@ class Result(RunRecord):
     health: dict | None = None    # jaxdem.health.HealthMonitor.attrs: the verdict, as in the file
 
 
-def frame_count(run) -> tuple[int, float]:
-    """(number of frame intervals, frame interval [s]) of a run: t_end must be a whole
-    number of ``run.frame_interval`` (default t_end / 50; one longer than t_end is
-    t_end), so that the last frame is at t_end. A t_end between two frames is refused
-    rather than run on to the next frame or given a shorter last block, which would
-    compile a second chunk program."""
-    fi = min(run.frame_interval or run.t_end / 50, run.t_end)
-    ratio = run.t_end / fi
-    if not math.isfinite(ratio):
-        raise SceneError("run.frame_interval", run.frame_interval,
-                         f"an interval that gives a finite number of frames in run.t_end = {run.t_end:g} s")
-    n = max(1, round(ratio))
-    if abs(ratio - n) > 1e-6 * n:
-        lo, hi = math.floor(ratio) * fi, math.ceil(ratio) * fi
-        raise SceneError("run.t_end", run.t_end,
-                         f"a whole number of run.frame_interval ({fi:g} s): {lo:g} or {hi:g}, "
-                         "or set run.frame_interval (the last frame is at t_end)")
-    return n, fi
-
-
 def _plan(model: Model) -> dict:
     """Steps of a run: ``n_blocks`` frame intervals (:func:`frame_count`) of ``spf``
-    steps, each of ``spf / spr`` reaction samples of ``spr`` steps. The last frame is
-    at n_blocks x spf x dt: t_end when the frame interval is a whole number of
-    reaction intervals of whole steps (a run.dt that divides them), else the nearest
-    such time (an estimated dt: within (spr + 1) / 2 steps per frame)."""
+    steps, each of ``spf / spr`` reaction samples of ``spr`` steps, so the last frame
+    is at n_blocks x spf x dt = t_end. An estimated dt divides the reaction interval
+    (:func:`jaxdem.build.fit_dt`, and that the frame interval:
+    :func:`jaxdem.build.reaction_samples`); a given run.dt must divide the frame
+    interval (refused by name otherwise), its reaction samples are the whole number of
+    steps nearest run.reaction_interval that divides a frame's."""
     run, dt = model.scene.run, model.dt
     n_blocks, frame_interval = frame_count(run)
-    spf = max(1, int(round(frame_interval / dt)))
-    reaction_interval = run.reaction_interval or frame_interval / 10
-    spr = max(1, min(spf, int(round(reaction_interval / dt))))
-    spf = max(1, int(round(spf / spr))) * spr   # nearest multiple of the reaction interval
+    per_frame = frame_interval / dt
+    spf = max(1, round(per_frame))
+    if abs(per_frame - spf) > 1e-6 * spf:
+        k = max(1, math.ceil(per_frame))
+        raise SceneError("run.dt", run.dt, f"a time step that divides run.frame_interval "
+                         f"({frame_interval:g} s) into whole steps, so that the last frame is at "
+                         f"run.t_end: e.g. {frame_interval / k:.6g} s ({k} steps), \"auto\" (fitted "
+                         "to the interval) or another run.frame_interval")
+    spr = _nearest_divisor(spf, reaction_samples(run)[1] / dt)
     per_chunk = max(1, run.chunk_steps // spf)
     # the blocks of the one chunk program (Model.chunk's n_frames); a short run: all
     # of them and its last frame in one call
     chunk_blocks = min(per_chunk, n_blocks + 1)
     return dict(n_steps=n_blocks * spf, spf=spf, spr=spr, n_blocks=n_blocks, per_chunk=per_chunk,
                 chunk_blocks=chunk_blocks)
+
+
+def _nearest_divisor(n: int, x: float) -> int:
+    """The divisor of ``n`` nearest ``x`` (the smaller of two as near)."""
+    ds = {d for i in range(1, math.isqrt(n) + 1) if n % i == 0 for d in (i, n // i)}
+    return min(ds, key=lambda d: (abs(d - x), d))
 
 
 def frames_kept(plan: dict, done: int, active: int) -> int:

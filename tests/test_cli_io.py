@@ -1,6 +1,7 @@
 """Scenes as TOML, --set overrides, the CLI and the HDF5 result layout."""
 import contextlib
 import io
+import re
 import tomllib
 
 import h5py
@@ -59,7 +60,12 @@ def test_cli_run_writes_the_result_layout(demo_run):
     out, text = demo_run
     assert "energy balance" in text
     # the time step's line: dt, the rule that set it, its limit and each contact kind's steps
-    assert "set by dt_safety x the stability limit; stability limit" in text
+    # (fitted to whole steps per reaction interval, the demo's 0.5 ms: the last frame at t_end)
+    m = re.search(r"dt (\S+) s, set by dt_safety x the stability limit, fitted to (\d+) steps per "
+                  r"reaction interval \(0.0005 s\) from (\S+) s so that every frame and t_end fall on a step; "
+                  r"stability limit", text)
+    assert m and float(m[1]) == pytest.approx(5e-4 / int(m[2]), rel=1e-3)
+    assert float(m[1]) <= float(m[3]) < 5e-4 / (int(m[2]) - 1)
     assert "steps per contact: grain-grain grain/grain" in text and "grain-wall brittle/floor" in text
     with h5py.File(out) as f:
         for k in ("jaxdem_version", "scene", "dt", "precision", "units", "format_version"):

@@ -19,6 +19,7 @@ import pytest
 import jax
 
 import jaxdem as jd
+from jaxdem.build import reaction_samples
 from jaxdem import coefficients as K
 from jaxdem.errors import AccuracyWarning
 from conftest import grain, two_spheres
@@ -27,6 +28,18 @@ R, V, E = 0.01, 0.01, 1.0e7
 ZETAS = (0.0, 0.05, 0.1, 0.2, 0.3)
 GAP = 3.7e-6      # [m]: the contact starts between two steps, at a phase set by dt
 
+
+
+def fitted(m, dt):
+    """``dt`` as the automatic rule fits it: the largest step <= dt that divides the
+    reaction interval into whole steps (interval / ceil(interval / dt)); checked
+    against the rule's own value, which it may shrink by one step in the interval
+    (the frame interval where dt is longer than a reaction interval)."""
+    m_, interval = reaction_samples(m.scene.run)
+    interval = interval if dt <= interval else interval * m_   # else: whole frames
+    out = interval / np.ceil(interval / dt * (1 - 1e-12))
+    assert dt * (1 - 1 / np.ceil(interval / dt)) <= out <= dt * (1 + 1e-12)
+    return out
 
 def ball_on_plane(zeta, precision):
     ball = jd.Body("ball", "grain", lattice="explicit", positions=[[0.0, 0.0, R + GAP]], radius=R,
@@ -56,7 +69,9 @@ def restitutions(make, precision):
         info = b.dt_info
         assert info["dt_rule"] == "contacts"
         (c,) = info["contacts"]
-        assert c["steps"] == pytest.approx(8 + 400 * z, rel=1e-9)
+        # the rule's 8 + 400 zeta steps, a few more where dt is fitted to the interval
+        assert c["steps"] == pytest.approx((8 + 400 * z) * info["dt_fit"]["estimate"] / b.dt, rel=1e-9)
+        assert b.dt == pytest.approx(fitted(b, info["dt_fit"]["estimate"]), rel=1e-12)
         p = b.params()
         st = run(p, model.init_state(p))
         x, v = np.asarray(st.x, np.float64), np.asarray(st.v, np.float64)
@@ -118,7 +133,7 @@ def test_warning_names_the_underresolved_kind():
         given(dt=c["duration"] / 40, contact_steps=0)
         m = given(contact_steps=100)
     assert m.dt_info["dt_rule"] == "contacts"
-    assert m.dt == pytest.approx(c["duration"] / 100, rel=1e-12)
+    assert m.dt == pytest.approx(fitted(m, c["duration"] / 100), rel=1e-12)
     with pytest.warns(AccuracyWarning, match="run.contact_steps = 100 needs 100"):
         given(dt=c["duration"] / 40, contact_steps=100)
 
@@ -161,8 +176,8 @@ def test_contact_kinds_shortest_collision_brute_force():
         k = K.stiffness(K.contact_ae(1.0, K.series_modulus(E_[g], 2.0e8), r[sel], r[sel]), r[sel])
         best = np.min(K.collision_duration(k, mass[sel], 0.3))
         assert kinds[f"grain-wall {names[g]}/floor"]["duration"] == pytest.approx(best, rel=1e-12)
-    assert m.dt == pytest.approx(min(c["duration"] / (8 + 400 * c["damping_ratio"])
-                                     for c in kinds.values()), rel=1e-12)
+    assert m.dt == pytest.approx(fitted(m, min(c["duration"] / (8 + 400 * c["damping_ratio"])
+                                               for c in kinds.values())), rel=1e-12)
 
 
 def test_bonded_only_keeps_the_stability_rule():
@@ -172,7 +187,7 @@ def test_bonded_only_keeps_the_stability_rule():
     m = jd.build(jd.Scene(materials=[mat], bodies=[body], run=jd.Run()))
     assert m.n_bonds > 0 and m.dt_info["contacts"] == []
     assert m.dt_info["dt_rule"] == "stability"
-    assert m.dt == pytest.approx(0.5 * m.dt_info["limit"], rel=1e-12)
+    assert m.dt == pytest.approx(fitted(m, 0.5 * m.dt_info["limit"]), rel=1e-12)
 
 
 @pytest.mark.parametrize("value", ["fast", -1, True, float("nan")])

@@ -70,7 +70,7 @@ def test_forced_blow_up_is_detected_and_the_good_frames_kept(tmp_path):
     limit = jd.build(sc).dt_info["limit"]
     # (health checks off: they would stop it earlier, tests/test_health.py)
     sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, dt=1.5 * limit, force_dt=True,
-                                                         t_end=2000 * limit, frame_interval=10 * limit,
+                                                         t_end=2100 * limit, frame_interval=10.5 * limit,
                                                          chunk_steps=100, health="off"))
     out = tmp_path / "blowup.h5"
     with pytest.raises(jd.SimulationError) as e:

@@ -59,7 +59,7 @@ def struck_pair(factor=1.1, **run):
     sc = jd.Scene([mat], [pair, striker], run=jd.Run(contact_coordination=1, surface_correction=False),
                   name="struck")
     limit = jd.build(sc).dt_info["limit"]
-    kw = dict(dt=factor * limit, force_dt=True, t_end=300 * limit, frame_interval=3 * limit,
+    kw = dict(dt=factor * limit, force_dt=True, t_end=300 * factor * limit, frame_interval=3 * factor * limit,
               chunk_steps=100)
     kw.update(run)
     return dataclasses.replace(sc, run=dataclasses.replace(sc.run, **kw))

@@ -53,7 +53,8 @@ def test_dt_above_the_limit(no_compile):
 
 
 def test_dt_above_the_limit_runs_when_forced():
-    sc = dataclasses.replace(grains(), run=jd.Run(dt=1e-3, force_dt=True, t_end=2e-3))
+    sc = dataclasses.replace(grains(), run=jd.Run(dt=1e-3, force_dt=True, t_end=2e-3,
+                                                  frame_interval=1e-3))
     assert jd.simulate(sc).model.dt == 1e-3
 
 
