@@ -172,12 +172,14 @@ def test_nonfinite_state_names_step_and_particle_and_keeps_good_frames(tmp_path)
     # a load of 3e38 N (close to the float32 limit) accelerates body 'rocket' until its
     # velocity and position overflow to inf; 'still' stays finite. The load is far past
     # what the barrier holds (forced) and the rocket leaves the scene at once: the
-    # health checks are off so that the run reaches the non-finite state
+    # health checks are off so that the run reaches the non-finite state. One chunk holds
+    # the whole run (100 steps of the 50 us dt fitted to the 0.1 ms frames): the frames go
+    # non-finite (step 30) before the state does, which the search of the chunk then finds
     mat = jd.Material("g", density=2500.0, young=1e6)
     still = jd.Body("still", "g", lattice="explicit", positions=[[0, 0, 0]], radius=0.005)
     rocket = jd.Body("rocket", "g", lattice="explicit", positions=[[0.1, 0, 0], [0.2, 0, 0]], radius=0.005)
     sc = jd.Scene([mat], [still, rocket], loads=[jd.Load("rocket", (3e38, 0, 0))],
-                  run=jd.Run(t_end=0.005, frame_interval=1e-4, chunk_steps=50, force_dt=True,
+                  run=jd.Run(t_end=0.005, frame_interval=1e-4, chunk_steps=200, force_dt=True,
                              health="off"))
     out = tmp_path / "nan.h5"
     with pytest.raises(jd.SimulationError) as e:
