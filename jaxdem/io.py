@@ -39,6 +39,7 @@ import h5py
 import numpy as np
 
 from .errors import SceneError
+from .thermo import no_rows
 from .xdmf import add_frame_views, write_xdmf
 
 FORMAT_VERSION = 2
@@ -267,11 +268,21 @@ class ResultWriter(Writer):
             if stop > start and self.xdmf:
                 write_xdmf(self.f, self.path, self.xdmf_grids)
 
+    def append_thermo(self, rows: dict) -> None:
+        """Append thermo rows (:mod:`jaxdem.thermo`: column -> array) under /thermo and flush."""
+        with self._writing():
+            self.f.require_group("thermo")
+            for k, v in rows.items():
+                self._append("thermo", k, v)
+            self.f.flush()
+
     @classmethod
-    def reopen(cls, path, n_frames: int, n_reactions: int, boundary_names, group_names=()) -> "ResultWriter":
+    def reopen(cls, path, n_frames: int, n_reactions: int, boundary_names, group_names=(),
+               n_thermo: int = 0) -> "ResultWriter":
         """Open an interrupted result that its writer closed cleanly (``writing`` is
         False) to append to, cut back to ``n_frames`` frames and ``n_reactions``
-        reaction samples (what its checkpoint had written). ``writing`` is set, and
+        reaction samples and ``n_thermo`` thermo rows (what its checkpoint had
+        written). ``writing`` is set, and
         flushed, before anything else is changed."""
         self = cls.__new__(cls)
         self._name(path, boundary_names, group_names)
@@ -279,8 +290,8 @@ class ResultWriter(Writer):
         with self._writing():
             self.f.attrs.modify("writing", True)
             self.f.flush()
-            for group, count in (("frames", n_frames), ("energy", n_frames)):
-                for name in list(self.f[group]):
+            for group, count in (("frames", n_frames), ("energy", n_frames), ("thermo", n_thermo)):
+                for name in list(self.f.get(group, ())):
                     if self.f[group][name].shape[0] > count:
                         self.f[group][name].resize(count, axis=0)
             for path in self.reaction_paths:
@@ -314,6 +325,8 @@ class ResultWriter(Writer):
         w.xdmf = False   # the XDMF names the final file: written by reopen
         try:
             w.append(saved["frames"], saved["reaction_time"], saved["reactions"])
+            if len(saved["thermo"]["step"]):
+                w.append_thermo(saved["thermo"])
             w.write_checkpoint(saved["checkpoint"]["arrays"], saved["checkpoint"]["meta"])
             w.close()
             os.replace(tmp, path)
@@ -333,7 +346,7 @@ class ResultWriter(Writer):
         fails) rebuilt from ``saved`` first."""
         meta = saved["checkpoint"]["meta"]
         args = (path, int(meta["n_frames"]), int(meta["n_reactions"]), saved["boundary_names"],
-                saved["group_names"])
+                saved["group_names"], len(saved["thermo"]["step"]))
         if saved["clean"]:
             try:
                 return cls.reopen(*args)
@@ -408,6 +421,19 @@ def read_frames(f: h5py.File, n_frames: int, n_reac: int, boundary_names, group_
     return frames, reac, reac_t
 
 
+def read_thermo(f: h5py.File, n: int | None = None) -> dict:
+    """The first ``n`` (default all) thermo rows of an open result (:mod:`jaxdem.thermo`;
+    none in a file of a run without ``run.log_interval``)."""
+    out = no_rows()
+    g = f.get("thermo")
+    for k in out if isinstance(g, h5py.Group) else ():
+        if k in g:
+            out[k] = g[k][:n]
+            if n is not None and len(out[k]) != n:
+                raise ValueError(f"/thermo/{k} holds {len(out[k])} rows, the checkpoint {n}")
+    return out
+
+
 def damaged(path, what: str, e: Exception) -> SceneError:
     return SceneError("--resume", str(path), f"a result HDF5 can read up to a checkpoint; {what} "
                       f"cannot be read ({oneline(e)}): the file was damaged (a failed "
@@ -446,12 +472,13 @@ def read_resumable(path, boundary_names, group_names=()) -> dict:
                 meta = ck["meta"]
                 frames, reac, reac_t = read_frames(f, int(meta["n_frames"]), int(meta["n_reactions"]),
                                                    boundary_names, group_names)
+                thermo = read_thermo(f, int(meta.get("n_thermo", 0)))
             except H5_ERRORS as e:
                 error = (f"checkpoint {slot} or the frames before it", e)
                 clean = False   # a slot that does not read back: never append to this file
                 continue
             return {"checkpoint": ck, "frames": frames, "reactions": reac, "reaction_time": reac_t,
-                    "attrs": attrs, "particles": particles, "bonds": bonds, "clean": clean,
+                    "thermo": thermo, "attrs": attrs, "particles": particles, "bonds": bonds, "clean": clean,
                     "boundary_names": list(boundary_names), "group_names": list(group_names)}
     if error is None:
         raise SceneError("--resume", str(path), "a result with a checkpoint (the run stopped "

@@ -10,7 +10,7 @@ import numpy as np
 
 from .errors import SceneError
 from .io import (ENERGY_KEYS, FORMAT_VERSION, H5_ERRORS, READABLE_FORMATS, lock_holder, oneline,
-                 read_checkpoint, total_energy)
+                 read_checkpoint, read_thermo, total_energy)
 
 #: what every result (run or sweep) holds, besides jaxdem_version and format_version
 REQUIRED = ("@scene", "@dt", "@dt_limit", "@precision", "@units", "particles/radius", "frames", "energy",
@@ -69,7 +69,7 @@ def _open(path, tries: int = 10) -> h5py.File:
 def load(path) -> dict:
     """The whole result as NumPy arrays: attrs, particles, bonds, frames, energy,
     boundaries (name -> {time, force}), groups (the constrained groups' support
-    reactions, alike). A file a run is writing (it holds the file's
+    reactions, alike), thermo (the rows of the thermo lines, :mod:`jaxdem.thermo`). A file a run is writing (it holds the file's
     lock, :func:`jaxdem.io.lock_holder`) is read as of its last checkpoint, a
     consistent snapshot: the frames and reactions written before it (``live`` True)."""
     live = lock_holder(path) is not None
@@ -94,6 +94,7 @@ def load(path) -> dict:
                                  for name in f["boundaries"]}
             out["groups"] = {name: {k: f["groups"][name][k][:nr] for k in f["groups"][name]}
                              for name in f.get("groups", {})}
+            out["thermo"] = read_thermo(f, int(ck["meta"].get("n_thermo", 0)) if ck else None)
             if "parameters" in f:   # a sweep file (jaxdem.sweep): the swept values [S] or [S, 3]
                 g = f["parameters"]
                 out["parameters"] = {str(n): g[str(n)][()] for n in g.attrs["names"]}

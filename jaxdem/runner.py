@@ -548,7 +548,7 @@ class _Loop:
         self.done = self.reallocs = self.resumed_from = self.chunks = 0
         self.first_chunk, self.overflows, self.redone = 0.0, [], -1
         self.complete = self.health_stop = False
-        self.writer = None
+        self.writer, self.thermo_kept = None, None
         if resume:
             self._reopen()
         else:
@@ -574,6 +574,7 @@ class _Loop:
         self.done, self.reallocs = int(meta["blocks_done"]), int(meta["reallocations"])
         self.frames, self.reac, self.reac_t = [saved["frames"]], [saved["reactions"]], [saved["reaction_time"]]
         self.resumed_from = int(meta["n_frames"])
+        self.thermo_kept = saved.get("thermo")
         self.writer = _open_writer(out, lambda: run.reopen(saved), "--resume")
 
     def _start(self, capacity):
@@ -589,6 +590,8 @@ class _Loop:
         plan, model = self.plan, self.model
         self.show = progress if progress is not None else (sys.stderr.isatty() and plan["n_steps"] >= 20000)
         self.thermo = Thermo(0 if self.run.batched else model.scene.run.log_interval, model.dt)
+        if self.thermo_kept is not None:
+            self.thermo.resume(self.thermo_kept)
         self.bar = None
         if self.show:
             from tqdm import tqdm
@@ -607,6 +610,12 @@ class _Loop:
         self.reac_t.append(reac_t)
         if self.writer is not None:
             _guard(self.writer, lambda: self.writer.append(fr, reac_t, re), self.run.resumable)
+
+    def store_thermo(self):
+        """Append the thermo rows just printed to the file (/thermo, :mod:`jaxdem.thermo`)."""
+        rows = self.thermo.take()
+        if rows is not None and self.writer is not None:
+            _guard(self.writer, lambda: self.writer.append_thermo(rows), self.run.resumable)
 
     def check_health(self, frames, reac, reac_t):
         """Stop (keeping the frames before the failing one) on a violation, if asked."""
@@ -705,13 +714,15 @@ class _Loop:
         self.store(frames, reac, reac_t)
         rate = active * plan["spf"] * self.model.n / max(chunk_time, 1e-12)
         self.thermo.log(run.stored(frames, reac)[0], self.monitors[0].energy_error, rate)
+        self.store_thermo()
         self.state = new_state
         self.done += active
         self.chunks += 1
         if writer is not None:
             n_fr, n_re = self.counts()
             meta.update(blocks_done=self.done, reallocations=self.reallocs, n_frames=n_fr,
-                        n_reactions=n_re, spf=plan["spf"], spr=plan["spr"], n_blocks=plan["n_blocks"])
+                        n_reactions=n_re, spf=plan["spf"], spr=plan["spr"], n_blocks=plan["n_blocks"],
+                        n_thermo=self.thermo.count)
             _guard(writer, lambda: writer.write_checkpoint(arrays, meta), run.resumable)
         self.clock.lap("output", particle_steps=active * plan["spf"] * self.model.n * len(self.monitors))
         if self.bar is not None:
@@ -725,6 +736,7 @@ class _Loop:
             none = self.run.no_reactions(len(self.model.reaction_names))
             self.store(last, none, np.zeros(0))
             self.thermo.log(self.run.stored(last, none)[0], self.monitors[0].energy_error)
+            self.store_thermo()
         self.complete = True
         self.clock.lap("output")
 
