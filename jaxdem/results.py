@@ -88,11 +88,14 @@ def load(path) -> dict:
             nr = int(ck["meta"]["n_reactions"]) if ck else None
             for g in ("particles", "bonds"):
                 out[g] = {k: f[g][k][()] for k in f[g]} if g in f else {}
+            # a sweep's arrays are [member, frame, ...] (time [frame]): cut along the frames
+            cut = (lambda k, ds, n: ds[:n] if k == "time" else ds[:, :n]) if f.attrs.get("kind") == "sweep" \
+                else (lambda k, ds, n: ds[:n])
             for g in ("frames", "energy"):
-                out[g] = {k: f[g][k][:nf] for k in f[g]}
-            out["boundaries"] = {name: {k: f["boundaries"][name][k][:nr] for k in f["boundaries"][name]}
+                out[g] = {k: cut(k, f[g][k], nf) for k in f[g]}
+            out["boundaries"] = {name: {k: cut(k, f["boundaries"][name][k], nr) for k in f["boundaries"][name]}
                                  for name in f["boundaries"]}
-            out["groups"] = {name: {k: f["groups"][name][k][:nr] for k in f["groups"][name]}
+            out["groups"] = {name: {k: cut(k, f["groups"][name][k], nr) for k in f["groups"][name]}
                              for name in f.get("groups", {})}
             out["thermo"] = read_thermo(f, int(ck["meta"].get("n_thermo", 0)) if ck else None)
             if "parameters" in f:   # a sweep file (jaxdem.sweep): the swept values [S] or [S, 3]
@@ -138,6 +141,18 @@ def _frames_line(res: dict) -> list[str]:
     return lines
 
 
+def _state_line(res: dict, command: str) -> list[str]:
+    """Whether the file is being written (read as of its last checkpoint) or was left
+    incomplete (and how to continue it)."""
+    holder = lock_holder(res["path"]) if res.get("live") else None
+    if holder is not None:
+        return [f"being written by process {holder['pid']} on {holder['host']}: "
+                "the frames up to its last checkpoint"]
+    if "complete" in res["attrs"] and not bool(res["attrs"]["complete"]):
+        return [f"incomplete run (stopped or killed): continue it with `{command} --resume {res['path']}`"]
+    return []
+
+
 def summary(res: dict) -> str:
     """Text summary of a loaded result (``jaxdem info``); a sweep file gets one line
     per scenario."""
@@ -145,14 +160,7 @@ def summary(res: dict) -> str:
         return _sweep_summary(res)
     a, fr, e = res["attrs"], res["frames"], res["energy"]
     nb = len(res["bonds"].get("pairs", []))
-    lines = _head(res, f"scene {res['scene'].get('name', '?')!r}")
-    holder = lock_holder(res["path"]) if res.get("live") else None
-    if holder is not None:
-        lines.append(f"being written by process {holder['pid']} on {holder['host']}: "
-                     "the frames up to its last checkpoint")
-    elif "complete" in a and not bool(a["complete"]):
-        lines.append(f"incomplete run (stopped or killed): continue it with "
-                     f"`jaxdem run --resume {res['path']}`")
+    lines = _head(res, f"scene {res['scene'].get('name', '?')!r}") + _state_line(res, "jaxdem run")
     lines += _frames_line(res)
     if len(e.get("time", [])) and all(k in e for k in ENERGY_KEYS):
         tot = total_energy(e)
@@ -191,7 +199,7 @@ def _sweep_summary(res: dict) -> str:
     nb = len(res["bonds"].get("pairs", []))
     lines = _head(res, f"sweep of scene {res['scene'].get('name', '?')!r} over "
                        f"{', '.join(params) or '?'} ({S} scenarios, {a.get('devices', '?')} device(s))")
-    lines += _frames_line(res)
+    lines += _state_line(res, "jaxdem sweep") + _frames_line(res)
     from .health import verdict_line
     lines.append(verdict_line(a) + (" (stored; the checks are not recomputed for a sweep)"
                                     if "health" in a else ""))

@@ -67,7 +67,7 @@ from .config import apply_override, scene_from_dict, scene_to_dict, scene_to_tom
 from .errors import SceneError
 from .interrupt import stop_on_interrupt
 from .io import (ENERGY_KEYS, FRAME_KEYS, H5_ERRORS, ResultWriter, damaged, reaction_paths,
-                 read_checkpoint)
+                 lock_holder, read_checkpoint)
 from .build import Features, build, model_of
 from .coefficients import MATERIAL_PARAMS
 from .model import Model
@@ -403,21 +403,29 @@ class SweepWriter(ResultWriter):
 def load_sweep(path) -> dict:
     """A sweep file as NumPy arrays: attrs, names, values (one tuple per scenario),
     parameters {key: [S] or [S, 3]}, scenes (TOML), particles, bonds, frames,
-    energy, boundaries (name -> {time [k], force [S, k, 3]})."""
+    energy, boundaries (name -> {time [k], force [S, k, 3]}). A file a sweep is writing
+    (it holds the file's lock, :func:`jaxdem.io.lock_holder`) is read as of its last
+    checkpoint, a consistent snapshot (``live`` True), as :func:`jaxdem.results.load`
+    reads a single run's."""
     from .results import open_result
 
+    live = lock_holder(path) is not None
     with open_result(path) as f:
         if f.attrs.get("kind") != "sweep":
             raise SceneError("result", str(path), "a sweep file (kind = 'sweep'), written by jaxdem sweep")
-        out = {"attrs": dict(f.attrs), "path": Path(path)}
+        out = {"attrs": dict(f.attrs), "path": Path(path), "live": live}
         g = f["parameters"]
         out["names"] = [str(n) for n in g.attrs["names"]]
         out["parameters"] = {n: g[n][()] for n in out["names"]}
         out["scenes"] = [s.decode() if isinstance(s, bytes) else str(s) for s in g["scenes"][()]]
-        for grp in ("particles", "bonds", "frames", "energy"):
+        ck = read_checkpoint(f, arrays=False) if live else None
+        nf, nr = (int(ck["meta"]["n_frames"]), int(ck["meta"]["n_reactions"])) if ck else (None, None)
+        for grp in ("particles", "bonds"):
             out[grp] = {k: f[grp][k][()] for k in f[grp]}
-        out["boundaries"] = {n: {k: f["boundaries"][n][k][()] for k in f["boundaries"][n]}
-                             for n in f["boundaries"]}
+        for grp in ("frames", "energy"):   # time along axis 0, the rest [S, frame, ...]
+            out[grp] = {k: (f[grp][k][:nf] if k == "time" else f[grp][k][:, :nf]) for k in f[grp]}
+        out["boundaries"] = {n: {k: (f["boundaries"][n][k][:nr] if k == "time" else f["boundaries"][n][k][:, :nr])
+                                 for k in f["boundaries"][n]} for n in f["boundaries"]}
     S = int(out["attrs"]["n_scenarios"])
     out["values"] = [tuple(out["parameters"][n][k].tolist() for n in out["names"]) for k in range(S)]
     import tomllib

@@ -92,3 +92,35 @@ def test_info_and_plot_read_a_file_a_run_is_writing(tmp_path, capsys):
     finally:
         w.kill()
         w.communicate()
+
+
+def test_load_sweep_reads_a_sweep_being_written_as_of_its_checkpoint(tmp_path):
+    """A sweep file whose writer holds its lock is read as of its last checkpoint, as
+    results.load reads a single run's: what the writer appended after it (here a
+    frame and a reaction sample of a chunk half written) is left out, with ``live``."""
+    import h5py
+    import numpy as np
+    out = tmp_path / "sweep.h5"
+    sc = dataclasses.replace(_scene(), run=dataclasses.replace(_scene().run, chunk_steps=100))
+    jd.sweep(sc, {"a.velocity": [0.05, 0.1]}, out, max_chunks=1)   # 1 of 2 frame intervals
+    kept = jd.load_sweep(out)
+    assert not kept.get("live", False)
+    with h5py.File(out, "r+") as f:   # the next chunk's writes, before its checkpoint
+        for grp in ("frames", "energy") + tuple(f"boundaries/{n}" for n in f["boundaries"]):
+            for k, ds in f[grp].items():
+                axis = 0 if k == "time" else 1
+                ds.resize(ds.shape[axis] + 1, axis=axis)
+    assert jd.load_sweep(out)["frames"]["position"].shape[1] == kept["frames"]["position"].shape[1] + 1
+    io.lock_path(out).write_text(f"{os.getppid()} {socket.gethostname()}\n")   # a live writer
+    live = jd.load_sweep(out)
+    for grp in ("frames", "energy"):
+        for k, v in kept[grp].items():
+            np.testing.assert_array_equal(live[grp][k], v, err_msg=f"{grp}/{k}")
+    for n, b in kept["boundaries"].items():
+        for k, v in b.items():
+            np.testing.assert_array_equal(live["boundaries"][n][k], v, err_msg=f"boundaries/{n}/{k}")
+    assert live["live"]
+    # `jaxdem info` reads it through results.load: cut along the frames, not the members
+    from jaxdem.results import describe, load
+    assert load(out)["frames"]["position"].shape == kept["frames"]["position"].shape
+    assert "being written by process" in describe(out)
