@@ -697,9 +697,11 @@ class Run:
 
     t_end: simulated time [s]. dt: time step [s], or None for the smaller of dt_safety x
     the estimated stability limit and the step that resolves every contact kind with
-    contact_steps steps per collision; a dt above the stability limit is refused unless
+    contact_steps steps per collision, shrunk to divide the reaction interval (the
+    frame interval where it is longer) into whole steps, so that the last frame is at
+    t_end (jaxdem.build.fit_dt); a dt above the stability limit is refused unless
     force_dt, one that under-resolves a contact kind is warned about
-    (jaxdem.errors.AccuracyWarning).
+    (jaxdem.errors.AccuracyWarning), one that does not divide frame_interval is refused.
     contact_steps: steps per binary collision (its duration over dt) the time step must
     give every unbonded contact kind (grain-grain per material pair, grain-wall per
     boundary): "auto" (default) 8 + 400 zeta for a kind of damping ratio zeta, which
@@ -707,7 +709,8 @@ class Run:
     (docs/speed-accuracy.md, "Steps per contact"); a number N >= 1: N for every kind; 0:
     no requirement (the stability rule alone: fastest, restitution errors of 10-50 %).
     frame_interval / reaction_interval: output spacing [s] of particle frames and of
-    boundary reactions (default: 50 frames per run, 10 reaction samples per frame).
+    boundary reactions (default: 50 frames per run, 10 reaction samples per frame; a
+    reaction interval is rounded to divide the frame interval, jaxdem.build.reaction_samples).
     global_damping: gamma [1/s] of an extra viscous force -gamma m v (quasi-static runs).
     contact_coordination: number of contacts per particle assumed by the time-step
     estimate. neighbor_skin: skin of the contact neighbour list [m] (default R_min);
