@@ -153,7 +153,7 @@ def test_oblique_impact_matches_linear_model(x64, psi_in):
     """Rebound slip psi_out against the analytic solution of the linear model with
     k_t / k_n = 2/7 (module docstring): -psi_in (stick) for psi_in <= 1/2, psi_in -
     (1 + e)/2 (slide) above, e the normal restitution measured in the same run
-    (0.999: the contact law of Eqs. 3-4 is nearly linear at 0.01 m/s). Tolerance
+    (1 to 1e-3: the contact law of Eqs. 3-4 is nearly linear at 0.01 m/s). Tolerance
     2e-3 on psi: the nonlinearity of the normal law at strain 1e-4 and the 30 steps
     of the contact. The spin takes 5/7 of the slip change (momentum about the
     contact point), to 1e-9."""
@@ -165,7 +165,10 @@ def test_oblique_impact_matches_linear_model(x64, psi_in):
     _, fr, _ = run_frames(model, p, model.init_state(p), 400, 1)
     v, w = fr["velocity"][-1, 0], fr["angular_velocity"][-1, 0]
     e = v[2] / vn
-    assert 0.99 < e < 1.0
+    # undamped: e = 1 but for the leapfrog's error over the ~40 steps of the contact,
+    # whose sign the phase of the first touch within a step sets (measured: 0.99899 at
+    # dt = 12.9 us, 1.00074 at 10 us where the touch falls on a step; 1e-3 bounds both)
+    assert abs(e - 1.0) < 1e-3
     vc = v[0] - R * w[1]
     scale = 3.5 * mu * (1 + e) * vn
     vc_in = vt                                   # no initial spin
