@@ -10,7 +10,7 @@ import numpy as np
 
 from .errors import SceneError
 from .io import (ENERGY_KEYS, FORMAT_VERSION, H5_ERRORS, READABLE_FORMATS, lock_holder, oneline,
-                 read_checkpoint, total_energy)
+                 read_checkpoint, read_thermo, total_energy)
 
 #: what every result (run or sweep) holds, besides jaxdem_version and format_version
 REQUIRED = ("@scene", "@dt", "@dt_limit", "@precision", "@units", "particles/radius", "frames", "energy",
@@ -69,7 +69,7 @@ def _open(path, tries: int = 10) -> h5py.File:
 def load(path) -> dict:
     """The whole result as NumPy arrays: attrs, particles, bonds, frames, energy,
     boundaries (name -> {time, force}), groups (the constrained groups' support
-    reactions, alike). A file a run is writing (it holds the file's
+    reactions, alike), thermo (the rows of the thermo lines, :mod:`jaxdem.thermo`). A file a run is writing (it holds the file's
     lock, :func:`jaxdem.io.lock_holder`) is read as of its last checkpoint, a
     consistent snapshot: the frames and reactions written before it (``live`` True)."""
     live = lock_holder(path) is not None
@@ -88,12 +88,16 @@ def load(path) -> dict:
             nr = int(ck["meta"]["n_reactions"]) if ck else None
             for g in ("particles", "bonds"):
                 out[g] = {k: f[g][k][()] for k in f[g]} if g in f else {}
+            # a sweep's arrays are [member, frame, ...] (time [frame]): cut along the frames
+            cut = (lambda k, ds, n: ds[:n] if k == "time" else ds[:, :n]) if f.attrs.get("kind") == "sweep" \
+                else (lambda k, ds, n: ds[:n])
             for g in ("frames", "energy"):
-                out[g] = {k: f[g][k][:nf] for k in f[g]}
-            out["boundaries"] = {name: {k: f["boundaries"][name][k][:nr] for k in f["boundaries"][name]}
+                out[g] = {k: cut(k, f[g][k], nf) for k in f[g]}
+            out["boundaries"] = {name: {k: cut(k, f["boundaries"][name][k], nr) for k in f["boundaries"][name]}
                                  for name in f["boundaries"]}
-            out["groups"] = {name: {k: f["groups"][name][k][:nr] for k in f["groups"][name]}
+            out["groups"] = {name: {k: cut(k, f["groups"][name][k], nr) for k in f["groups"][name]}
                              for name in f.get("groups", {})}
+            out["thermo"] = read_thermo(f, int(ck["meta"].get("n_thermo", 0)) if ck else None)
             if "parameters" in f:   # a sweep file (jaxdem.sweep): the swept values [S] or [S, 3]
                 g = f["parameters"]
                 out["parameters"] = {str(n): g[str(n)][()] for n in g.attrs["names"]}
@@ -137,21 +141,26 @@ def _frames_line(res: dict) -> list[str]:
     return lines
 
 
+def _state_line(res: dict, command: str) -> list[str]:
+    """Whether the file is being written (read as of its last checkpoint) or was left
+    incomplete (and how to continue it)."""
+    holder = lock_holder(res["path"]) if res.get("live") else None
+    if holder is not None:
+        return [f"being written by process {holder['pid']} on {holder['host']}: "
+                "the frames up to its last checkpoint"]
+    if "complete" in res["attrs"] and not bool(res["attrs"]["complete"]):
+        return [f"incomplete run (stopped or killed): continue it with `{command} --resume {res['path']}`"]
+    return []
+
+
 def summary(res: dict) -> str:
     """Text summary of a loaded result (``jaxdem info``); a sweep file gets one line
     per scenario."""
     if res["attrs"].get("kind") == "sweep":
         return _sweep_summary(res)
-    a, fr, e = res["attrs"], res["frames"], res["energy"]
+    fr, e = res["frames"], res["energy"]
     nb = len(res["bonds"].get("pairs", []))
-    lines = _head(res, f"scene {res['scene'].get('name', '?')!r}")
-    holder = lock_holder(res["path"]) if res.get("live") else None
-    if holder is not None:
-        lines.append(f"being written by process {holder['pid']} on {holder['host']}: "
-                     "the frames up to its last checkpoint")
-    elif "complete" in a and not bool(a["complete"]):
-        lines.append(f"incomplete run (stopped or killed): continue it with "
-                     f"`jaxdem run --resume {res['path']}`")
+    lines = _head(res, f"scene {res['scene'].get('name', '?')!r}") + _state_line(res, "jaxdem run")
     lines += _frames_line(res)
     if len(e.get("time", [])) and all(k in e for k in ENERGY_KEYS):
         tot = total_energy(e)
@@ -190,7 +199,7 @@ def _sweep_summary(res: dict) -> str:
     nb = len(res["bonds"].get("pairs", []))
     lines = _head(res, f"sweep of scene {res['scene'].get('name', '?')!r} over "
                        f"{', '.join(params) or '?'} ({S} scenarios, {a.get('devices', '?')} device(s))")
-    lines += _frames_line(res)
+    lines += _state_line(res, "jaxdem sweep") + _frames_line(res)
     from .health import verdict_line
     lines.append(verdict_line(a) + (" (stored; the checks are not recomputed for a sweep)"
                                     if "health" in a else ""))

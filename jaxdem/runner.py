@@ -27,7 +27,7 @@ from .config import scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
 from .io import (ENERGY_KEYS, H5_ERRORS, ResultWriter, damaged, holding, lock_holder, lock_path, read_checkpoint,
                  read_resumable)
-from .build import built
+from .build import built, frame_count, reaction_samples
 from .health import HealthMonitor, describe as describe_violation
 from .interrupt import Interrupted, signal_name, stop_on_interrupt
 from .model import Model, State
@@ -96,44 +96,37 @@ class Result(RunRecord):
     health: dict | None = None    # jaxdem.health.HealthMonitor.attrs: the verdict, as in the file
 
 
-def frame_count(run) -> tuple[int, float]:
-    """(number of frame intervals, frame interval [s]) of a run: t_end must be a whole
-    number of ``run.frame_interval`` (default t_end / 50; one longer than t_end is
-    t_end), so that the last frame is at t_end. A t_end between two frames is refused
-    rather than run on to the next frame or given a shorter last block, which would
-    compile a second chunk program."""
-    fi = min(run.frame_interval or run.t_end / 50, run.t_end)
-    ratio = run.t_end / fi
-    if not math.isfinite(ratio):
-        raise SceneError("run.frame_interval", run.frame_interval,
-                         f"an interval that gives a finite number of frames in run.t_end = {run.t_end:g} s")
-    n = max(1, round(ratio))
-    if abs(ratio - n) > 1e-6 * n:
-        lo, hi = math.floor(ratio) * fi, math.ceil(ratio) * fi
-        raise SceneError("run.t_end", run.t_end,
-                         f"a whole number of run.frame_interval ({fi:g} s): {lo:g} or {hi:g}, "
-                         "or set run.frame_interval (the last frame is at t_end)")
-    return n, fi
-
-
 def _plan(model: Model) -> dict:
     """Steps of a run: ``n_blocks`` frame intervals (:func:`frame_count`) of ``spf``
-    steps, each of ``spf / spr`` reaction samples of ``spr`` steps. The last frame is
-    at n_blocks x spf x dt: t_end when the frame interval is a whole number of
-    reaction intervals of whole steps (a run.dt that divides them), else the nearest
-    such time (an estimated dt: within (spr + 1) / 2 steps per frame)."""
+    steps, each of ``spf / spr`` reaction samples of ``spr`` steps, so the last frame
+    is at n_blocks x spf x dt = t_end. An estimated dt divides the reaction interval
+    (:func:`jaxdem.build.fit_dt`, and that the frame interval:
+    :func:`jaxdem.build.reaction_samples`); a given run.dt must divide the frame
+    interval (refused by name otherwise), its reaction samples are the whole number of
+    steps nearest run.reaction_interval that divides a frame's."""
     run, dt = model.scene.run, model.dt
     n_blocks, frame_interval = frame_count(run)
-    spf = max(1, int(round(frame_interval / dt)))
-    reaction_interval = run.reaction_interval or frame_interval / 10
-    spr = max(1, min(spf, int(round(reaction_interval / dt))))
-    spf = max(1, int(round(spf / spr))) * spr   # nearest multiple of the reaction interval
+    per_frame = frame_interval / dt
+    spf = max(1, round(per_frame))
+    if abs(per_frame - spf) > 1e-6 * spf:
+        k = max(1, math.ceil(per_frame))
+        raise SceneError("run.dt", run.dt, f"a time step that divides run.frame_interval "
+                         f"({frame_interval:g} s) into whole steps, so that the last frame is at "
+                         f"run.t_end: e.g. {frame_interval / k:.6g} s ({k} steps), \"auto\" (fitted "
+                         "to the interval) or another run.frame_interval")
+    spr = _nearest_divisor(spf, reaction_samples(run)[1] / dt)
     per_chunk = max(1, run.chunk_steps // spf)
     # the blocks of the one chunk program (Model.chunk's n_frames); a short run: all
     # of them and its last frame in one call
     chunk_blocks = min(per_chunk, n_blocks + 1)
     return dict(n_steps=n_blocks * spf, spf=spf, spr=spr, n_blocks=n_blocks, per_chunk=per_chunk,
                 chunk_blocks=chunk_blocks)
+
+
+def _nearest_divisor(n: int, x: float) -> int:
+    """The divisor of ``n`` nearest ``x`` (the smaller of two as near)."""
+    ds = {d for i in range(1, math.isqrt(n) + 1) if n % i == 0 for d in (i, n // i)}
+    return min(ds, key=lambda d: (abs(d - x), d))
 
 
 def frames_kept(plan: dict, done: int, active: int) -> int:
@@ -555,7 +548,7 @@ class _Loop:
         self.done = self.reallocs = self.resumed_from = self.chunks = 0
         self.first_chunk, self.overflows, self.redone = 0.0, [], -1
         self.complete = self.health_stop = False
-        self.writer = None
+        self.writer, self.thermo_kept = None, None
         if resume:
             self._reopen()
         else:
@@ -581,6 +574,7 @@ class _Loop:
         self.done, self.reallocs = int(meta["blocks_done"]), int(meta["reallocations"])
         self.frames, self.reac, self.reac_t = [saved["frames"]], [saved["reactions"]], [saved["reaction_time"]]
         self.resumed_from = int(meta["n_frames"])
+        self.thermo_kept = saved.get("thermo")
         self.writer = _open_writer(out, lambda: run.reopen(saved), "--resume")
 
     def _start(self, capacity):
@@ -596,6 +590,8 @@ class _Loop:
         plan, model = self.plan, self.model
         self.show = progress if progress is not None else (sys.stderr.isatty() and plan["n_steps"] >= 20000)
         self.thermo = Thermo(0 if self.run.batched else model.scene.run.log_interval, model.dt)
+        if self.thermo_kept is not None:
+            self.thermo.resume(self.thermo_kept)
         self.bar = None
         if self.show:
             from tqdm import tqdm
@@ -614,6 +610,12 @@ class _Loop:
         self.reac_t.append(reac_t)
         if self.writer is not None:
             _guard(self.writer, lambda: self.writer.append(fr, reac_t, re), self.run.resumable)
+
+    def store_thermo(self):
+        """Append the thermo rows just printed to the file (/thermo, :mod:`jaxdem.thermo`)."""
+        rows = self.thermo.take()
+        if rows is not None and self.writer is not None:
+            _guard(self.writer, lambda: self.writer.append_thermo(rows), self.run.resumable)
 
     def check_health(self, frames, reac, reac_t):
         """Stop (keeping the frames before the failing one) on a violation, if asked."""
@@ -712,13 +714,15 @@ class _Loop:
         self.store(frames, reac, reac_t)
         rate = active * plan["spf"] * self.model.n / max(chunk_time, 1e-12)
         self.thermo.log(run.stored(frames, reac)[0], self.monitors[0].energy_error, rate)
+        self.store_thermo()
         self.state = new_state
         self.done += active
         self.chunks += 1
         if writer is not None:
             n_fr, n_re = self.counts()
             meta.update(blocks_done=self.done, reallocations=self.reallocs, n_frames=n_fr,
-                        n_reactions=n_re, spf=plan["spf"], spr=plan["spr"], n_blocks=plan["n_blocks"])
+                        n_reactions=n_re, spf=plan["spf"], spr=plan["spr"], n_blocks=plan["n_blocks"],
+                        n_thermo=self.thermo.count)
             _guard(writer, lambda: writer.write_checkpoint(arrays, meta), run.resumable)
         self.clock.lap("output", particle_steps=active * plan["spf"] * self.model.n * len(self.monitors))
         if self.bar is not None:
@@ -732,6 +736,7 @@ class _Loop:
             none = self.run.no_reactions(len(self.model.reaction_names))
             self.store(last, none, np.zeros(0))
             self.thermo.log(self.run.stored(last, none)[0], self.monitors[0].energy_error)
+            self.store_thermo()
         self.complete = True
         self.clock.lap("output")
 
