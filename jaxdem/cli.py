@@ -229,9 +229,26 @@ def _plot(args) -> int:
     return 0
 
 
+def _bench_options(args) -> None:
+    """Refuse the bench options its mode would ignore: --rounds belongs to --cores (the
+    thread scaling), which runs no peer, no unused-terms cases and the default kernels."""
+    if not args.cores:
+        if args.rounds is not None:
+            raise SceneError("--rounds", args.rounds, "--cores with it (the rounds of the thread scaling; "
+                             "a suite case's timed blocks are --repeats)")
+        return
+    for flag, value, given in (("--peer", args.peer, args.peer is not None),
+                               ("--kernels", args.kernels, args.kernels != "auto"),
+                               ("--no-terms", True, args.no_terms)):
+        if given:
+            raise SceneError(flag, value, "no --cores with it (the thread scaling runs the suites' default "
+                             "kernels, no peer and no unused-terms cases)")
+
+
 def _bench(args) -> int:
     from .benchmarks.suite import bench, thread_scaling
 
+    _bench_options(args)
     ns = [int(float(v)) for v in args.n.split(",")] if args.n else \
         ([1000, 10000] if args.quick else [1000, 10000, 100000])
     precisions = ("float32", "float64") if args.precision == "both" else (args.precision,)
@@ -246,7 +263,7 @@ def _bench(args) -> int:
         ns = [int(float(v)) for v in args.n.split(",")] if args.n else [10000, 100000]
         for prec in precisions:
             thread_scaling(suites=suites, ns=ns, cores=cores, precision=prec, repeats=args.repeats,
-                           rounds=args.rounds, quick=args.quick, out=args.out, markdown_path=args.markdown,
+                           rounds=3 if args.rounds is None else args.rounds, quick=args.quick, out=args.out, markdown_path=args.markdown,
                            log=lambda s: print(s, flush=True))
         return 0
     suites = () if args.suite == "none" else tuple(args.suite.split(",")) if args.suite else \
@@ -404,8 +421,8 @@ def _add_bench(sub) -> None:
     bn.add_argument("--cores", metavar="C1,C2,...",
                     help="thread scaling instead of the suite: each case held to each of these CPU "
                          "counts (default suites granular,bonded, N 1e4,1e5; docs/performance.md, Threads)")
-    bn.add_argument("--rounds", type=int, default=3,
-                    help="with --cores: fresh processes per case and CPU count (the best is kept)")
+    bn.add_argument("--rounds", type=int, default=None,
+                    help="with --cores: fresh processes per case and CPU count (the best is kept; default 3)")
     bn.add_argument("--out", default="bench.json", help="JSON results (default bench.json)")
     bn.add_argument("--markdown", help="write the table into this markdown file (e.g. docs/performance.md)")
 

@@ -80,6 +80,11 @@ def test_threads_sets_the_kernels_count_and_refuses_a_bad_one(no_compile, tmp_pa
     assert "threads = -1" in capsys.readouterr().err
     assert main(["bench", "--cores", "0,2"]) == 2
     assert "--cores = '0,2': expected comma-separated CPU counts" in capsys.readouterr().err
+    # options the bench's mode would ignore, refused before anything runs
+    assert main(["bench", "--rounds", "2"]) == 2
+    assert "--rounds = 2: expected --cores with it" in capsys.readouterr().err
+    assert main(["bench", "--cores", "1,2", "--peer", "lammps"]) == 2
+    assert "--peer = 'lammps': expected no --cores with it" in capsys.readouterr().err
     assert not (tmp_path / "x.h5").exists()
 
 
