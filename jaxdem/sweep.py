@@ -477,13 +477,18 @@ class Members:
         # the members share one topology: an argument replicated on every device, not
         # batched (one copy, not one per member) and not compiled in as constants
         self.T_d = _to_device(model.topology(), NamedSharding(mesh, P()))
+        # and the initial positions and spins, which init_state would read from the model
+        start = {"position": model.a["position"]}
+        if model.features.rotations:
+            start["omega"] = model.a["angular_velocity"]
+        self.X_d = _to_device({k: jnp.asarray(a, model.dtype) for k, a in start.items()}, NamedSharding(mesh, P()))
 
-        def init(p, v, nb, topo):
-            one = lambda p1, v1, n1: model.init_state(p1, n1, velocity=v1, topology=topo)
+        def init(p, v, nb, topo, x):
+            one = lambda p1, v1, n1: model.init_state(p1, n1, velocity=v1, topology=topo, **x)
             return jax.vmap(one)(p, v, nb)
 
-        self._init = jax.jit(jax.shard_map(init, mesh=mesh, in_specs=(spec, spec, spec, P()), out_specs=spec,
-                                           check_vma=False))
+        self._init = jax.jit(jax.shard_map(init, mesh=mesh, in_specs=(spec, spec, spec, P(), P()),
+                                           out_specs=spec, check_vma=False))
         # `active` of the k blocks step (the same for every member: a cond, not a select)
         k = plan["chunk_blocks"]
         members = lambda p, s, topo, active: jax.vmap(
@@ -501,7 +506,7 @@ class Members:
             nb0 = m.contact_list.allocate(jnp.asarray(m.a["position"], dtype), capacity=capacity)
             nb = _to_device(jax.tree_util.tree_map(
                 lambda a: np.repeat(np.asarray(a)[None], self.S_pad, axis=0), nb0), self.sharding)
-        return self._init(self.P_d, _to_device(vel, self.sharding), nb, self.T_d)
+        return self._init(self.P_d, _to_device(vel, self.sharding), nb, self.T_d, self.X_d)
 
     def chunk(self, state, active: int):
         return self._chunk(self.P_d, state, self.T_d, jnp.asarray(active, jnp.int32))

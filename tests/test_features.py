@@ -91,11 +91,12 @@ def test_compiled_run_takes_the_scene_arrays_as_arguments():
 
 
 def test_sweep_chunk_takes_the_scene_arrays_as_arguments():
-    """The sweep's chunk program (Model.chunk vmapped over the members and shard_mapped
-    over the devices) takes the one topology of its members as an argument, unbatched
-    and replicated, as the single run's does: no constant of its lowered program has
-    as many elements as the scene has particles (64; each array of the topology has
-    at least that many). Reference: the check of the single run above."""
+    """The sweep's programs (its initial state and Model.chunk, vmapped over the members
+    and shard_mapped over the devices) take the one topology of its members, and the
+    initial state its initial positions, as arguments, unbatched and replicated, as the
+    single run's does: no constant of either lowered program has as many elements as
+    the scene has particles (64; each array of the topology has at least that many).
+    Reference: the check of the single run above."""
     from jaxdem.runner import _plan
     from jaxdem.sweep import Members, batch_model, member_scenes
     keys, combos, scenes = member_scenes(bonded_block(4), {"c.friction": [0.3, 0.4]})
@@ -105,10 +106,12 @@ def test_sweep_chunk_takes_the_scene_arrays_as_arguments():
     members = Members(model, _plan(model), params, [m.a["velocity"] for m in models], keys, combos,
                       scenes, None, None)
     members._programs()
-    init = members._init
-    members._init = lambda *a: jax.eval_shape(init, *a)   # the state's shapes: nothing compiled
+    init, args = members._init, []
+    members._init = lambda *a: args.append(a) or jax.eval_shape(init, *a)   # shapes: nothing compiled
     state = members.start(None)
-    text = members._chunk.lower(members.P_d, state, members.T_d, jnp.int32(1)).as_text()
-    assert model.n == 64 and "stablehlo.constant" in text
-    biggest = max(constant_sizes(text), default=0)
-    assert biggest < model.n, f"a constant of {biggest} elements in the sweep's chunk (N = {model.n})"
+    for name, program in (("initial state", init.lower(*args[0])),
+                          ("chunk", members._chunk.lower(members.P_d, state, members.T_d, jnp.int32(1)))):
+        text = program.as_text()
+        assert model.n == 64 and "stablehlo.constant" in text
+        biggest = max(constant_sizes(text), default=0)
+        assert biggest < model.n, f"a constant of {biggest} elements in the sweep's {name} (N = {model.n})"
