@@ -1,7 +1,7 @@
 """The snapshot figure of `jaxdem plot` (jaxdem.plot.snapshots_figure) fills its page
 for tall and wide domains alike: four frames of a domain three times taller than wide
-used to be stacked in an 8 x 12 in page, each panel 1 in wide (7.5 % of the page
-drawn); they now go side by side. Reference: the panels' drawn area (axes after the
+go side by side (stacked in an 8 x 12 in page, each panel would be 1 in wide, 7.5 % of
+the page drawn). Reference: the panels' drawn area (axes after the
 equal-aspect adjustment) as a fraction of the figure, measured 0.48-0.56 for tall,
 square and wide domains; the bound 0.35 leaves room for font and layout differences."""
 import numpy as np
