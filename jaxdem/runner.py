@@ -359,6 +359,19 @@ def _locate_nonfinite(model: Model, params, state, n_steps: int):
     return None
 
 
+def _frame_nonfinite(frames: dict, m: int, k: int, step: int):
+    """Member ``m``'s first particle whose frame ``k`` (at ``step``) is not finite, as
+    (step, particle, x, v, "frame"), or None: where the frames go non-finite before the
+    state does (a velocity past the float range in v_n = (v_{n-1/2} + v_{n+1/2}) / 2),
+    the state's search finds nothing in the chunk."""
+    x, v = np.asarray(frames["position"])[m, k], np.asarray(frames["velocity"])[m, k]
+    bad = _nonfinite(x, v)
+    if not bad.any():
+        return None
+    i = int(np.argmax(bad))
+    return step, i, x[i], v[i], "frame"
+
+
 def _health_error(v, frames_kept, out, member: str = "") -> HealthError:
     kept = f"{frames_kept} good frames kept" + (f" in {out}" if out is not None else "")
     return HealthError(f"health check failed{member} {describe_violation(v)}; {kept} (run.health = "
@@ -377,13 +390,14 @@ def _nonfinite_error(model, where, frames_kept, out, fallback_step, frame_step=N
         s = fallback_step
         return SimulationError(f"non-finite state{member} in the chunk from step {s} (t = {s * dt:.6g} s); "
                                f"{kept}", step=s, frames_kept=frames_kept)
-    s, i, x, v = where
+    s, i, x, v, *of = where
+    what = of[0] if of else "state"
     b = int(model.a["body"][i])
     name = model.scene.bodies[b].name
     local = int(model.a["source_index"][i])   # its row in the body's input (Body.order)
     vec = lambda a: "[" + ", ".join(f"{c:.4g}" for c in a) + "]"
     return SimulationError(
-        f"non-finite state{member} at step {s} (t = {s * dt:.6g} s): first bad particle {i} "
+        f"non-finite {what}{member} at step {s} (t = {s * dt:.6g} s): first bad particle {i} "
         f"(particle {local} of body {name!r}) has position {vec(x)} m and velocity {vec(v)} m/s; "
         f"{kept} (check run.dt, the materials and the loads)",
         step=s, particle=i, body=name, frames_kept=frames_kept)
@@ -701,6 +715,8 @@ class _Loop:
         self.store(good, r[:, :nr], reac_t[:nr])
         s0 = self.done * spf
         where = _locate_nonfinite(self.model, *self.run.member(self.state, m), active * spf)
+        if where is None and bad.any():   # the frames went non-finite first: name their particle
+            where = _frame_nonfinite(frames, m, keep, s0 + keep * spf)
         raise _nonfinite_error(self.model, where, self.counts()[0], self.out, s0,
                                s0 + keep * spf if bad.any() else None, member=self.run.where(m))
 

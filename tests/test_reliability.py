@@ -198,6 +198,14 @@ def test_nonfinite_state_names_step_and_particle_and_keeps_good_frames(tmp_path)
         return s, jax.numpy.isfinite(s.x).all() & jax.numpy.isfinite(s.v).all()
     finite = np.asarray(jax.lax.scan(one, model.init_state(p), None, length=err.step)[1])
     assert finite[:-1].all() and not finite[-1]
+    # in chunks of 50 steps the frames of the first chunk go non-finite (step 30) while
+    # its state is still finite: the error names the frame's first bad particle
+    sc.run.chunk_steps = 50
+    with pytest.raises(jd.SimulationError) as e:
+        jd.simulate(sc, tmp_path / "nan50.h5")
+    err = e.value
+    assert err.particle == 1 and err.body == "rocket" and 0 < err.step <= 50
+    assert f"non-finite frame at step {err.step}" in str(err) and "inf" in str(err)
     with open_result(out) as f:
         assert f["frames/time"].shape[0] == err.frames_kept > 0
         assert np.isfinite(f["frames/position"][()]).all() and np.isfinite(f["frames/velocity"][()]).all()
