@@ -413,13 +413,17 @@ def _chosen_dt(run, info: dict) -> float:
     return dt
 
 
+def frame_interval(run) -> float:
+    """``run.frame_interval`` [s] (default t_end / 50; one longer than t_end is t_end)."""
+    return min(run.frame_interval or run.t_end / 50, run.t_end)
+
+
 def frame_count(run) -> tuple[int, float]:
     """(number of frame intervals, frame interval [s]) of a run: t_end must be a whole
-    number of ``run.frame_interval`` (default t_end / 50; one longer than t_end is
-    t_end), so that the last frame is at t_end. A t_end between two frames is refused
-    rather than run on to the next frame or given a shorter last block, which would
-    compile a second chunk program."""
-    fi = min(run.frame_interval or run.t_end / 50, run.t_end)
+    number of :func:`frame_interval`, so that the last frame is at t_end. A t_end
+    between two frames is refused rather than run on to the next frame or given a
+    shorter last block, which would compile a second chunk program."""
+    fi = frame_interval(run)
     ratio = run.t_end / fi
     if not math.isfinite(ratio):
         raise SceneError("run.frame_interval", run.frame_interval,
@@ -435,10 +439,10 @@ def frame_count(run) -> tuple[int, float]:
 
 def reaction_samples(run) -> tuple[int, float]:
     """(reaction samples per frame, reaction interval [s]): ``run.reaction_interval``
-    (default frame interval / 10; one longer than the frame interval is the frame
-    interval) rounded to the nearest interval that divides the frame interval into
-    whole samples (every built-in scene's divides it already)."""
-    fi = min(run.frame_interval or run.t_end / 50, run.t_end)
+    (default :func:`frame_interval` / 10; one longer than it is the frame interval)
+    rounded to the nearest interval that divides the frame interval into whole samples
+    (every built-in scene's divides it already)."""
+    fi = frame_interval(run)
     ri = min(run.reaction_interval or fi / 10, fi)
     m = max(1, round(fi / ri))
     return m, fi / m

@@ -129,16 +129,24 @@ def resolve_includes(d: dict, base: str | Path | None = None) -> dict:
     for m, table in own.items():
         if m not in merged:
             merged[m] = table
-            continue
-        if not isinstance(table, dict):
-            raise SceneError(f"materials.{m}", table, "a table")
-        for key, v in table.items():
-            if key in merged[m]:
-                raise SceneError(f"materials.{m}.{key}", [merged[m][key], v], f"one value: it is "
-                                 f"given by {source[m, key]} and by the scene")
-            merged[m][key] = v
+        else:
+            _merge_fields(merged, source, m, table, "the scene", "a table")
     d["materials"] = merged
     return d
+
+
+def _merge_fields(merged: dict, source: dict, m: str, table, by: str, expected: str) -> None:
+    """Add material ``m``'s fields ``table`` (given by ``by``) to ``merged`` and book
+    where each came from in ``source``; a table that is not one (``expected`` says what
+    was), or a field given before, is refused by name (the latter with both values)."""
+    if not isinstance(table, dict):
+        raise SceneError(f"materials.{m}", table, expected)
+    into = merged.setdefault(m, {})
+    for key, v in table.items():
+        if key in into:
+            raise SceneError(f"materials.{m}.{key}", [into[key], v], f"one value: it is given "
+                             f"by {source[m, key]} and by {by}")
+        into[key], source[m, key] = v, by
 
 
 def _included_materials(names: list, base) -> tuple[dict, dict]:
@@ -165,14 +173,7 @@ def _included_materials(names: list, base) -> tuple[dict, dict]:
                              "not read), as jaxdem calibrate writes: "
                              + (f"it has {', '.join(map(repr, other))}" if other else "it has no materials"))
         for m, table in mats.items():
-            if not isinstance(table, dict):
-                raise SceneError(f"materials.{m}", table, f"a table (in {name})")
-            into = merged.setdefault(m, {})
-            for key, v in table.items():
-                if key in into:
-                    raise SceneError(f"materials.{m}.{key}", [into[key], v], f"one value: it is given "
-                                     f"by {source[m, key]} and by {name}")
-                into[key], source[m, key] = v, name
+            _merge_fields(merged, source, m, table, name, f"a table (in {name})")
     return merged, source
 
 

@@ -421,6 +421,23 @@ def read_frames(f: h5py.File, n_frames: int, n_reac: int, boundary_names, group_
     return frames, reac, reac_t
 
 
+def read_series(f: h5py.File, live: bool) -> dict:
+    """The time series of an open result: frames, energy, the boundaries' and the
+    groups' reactions and the thermo rows; whole, or for a file a run or a sweep is
+    writing (``live``) as of its last checkpoint, a consistent snapshot. A sweep's
+    arrays are [member, frame, ...] (``time`` [frame]): they are cut along the frames."""
+    ck = read_checkpoint(f, arrays=False) if live else None
+    nf = int(ck["meta"]["n_frames"]) if ck else None
+    nr = int(ck["meta"]["n_reactions"]) if ck else None
+    sweep = f.attrs.get("kind") == "sweep"
+    cut = lambda k, ds, n: ds[:, :n] if sweep and k != "time" else ds[:n]
+    out = {g: {k: cut(k, f[g][k], nf) for k in f[g]} for g in ("frames", "energy")}
+    for g in ("boundaries", "groups"):
+        out[g] = {name: {k: cut(k, f[g][name][k], nr) for k in f[g][name]} for name in f.get(g, {})}
+    out["thermo"] = read_thermo(f, int(ck["meta"].get("n_thermo", 0)) if ck else None)
+    return out
+
+
 def read_thermo(f: h5py.File, n: int | None = None) -> dict:
     """The first ``n`` (default all) thermo rows of an open result (:mod:`jaxdem.thermo`;
     none in a file of a run without ``run.log_interval``)."""

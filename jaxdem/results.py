@@ -10,7 +10,7 @@ import numpy as np
 
 from .errors import SceneError
 from .io import (ENERGY_KEYS, FORMAT_VERSION, H5_ERRORS, READABLE_FORMATS, lock_holder, oneline,
-                 read_checkpoint, read_thermo, total_energy)
+                 read_series, total_energy)
 
 #: what every result (run or sweep) holds, besides jaxdem_version and format_version
 REQUIRED = ("@scene", "@dt", "@dt_limit", "@precision", "@units", "particles/radius", "frames", "energy",
@@ -83,21 +83,9 @@ def load(path) -> dict:
                              + ", ".join(f"attribute {k[1:]!r}" if k[0] == "@" else f"/{k}" for k in missing))
         try:
             out = {"attrs": dict(f.attrs), "path": Path(path), "live": live}
-            ck = read_checkpoint(f, arrays=False) if live else None
-            nf = int(ck["meta"]["n_frames"]) if ck else None
-            nr = int(ck["meta"]["n_reactions"]) if ck else None
             for g in ("particles", "bonds"):
                 out[g] = {k: f[g][k][()] for k in f[g]} if g in f else {}
-            # a sweep's arrays are [member, frame, ...] (time [frame]): cut along the frames
-            cut = (lambda k, ds, n: ds[:n] if k == "time" else ds[:, :n]) if f.attrs.get("kind") == "sweep" \
-                else (lambda k, ds, n: ds[:n])
-            for g in ("frames", "energy"):
-                out[g] = {k: cut(k, f[g][k], nf) for k in f[g]}
-            out["boundaries"] = {name: {k: cut(k, f["boundaries"][name][k], nr) for k in f["boundaries"][name]}
-                                 for name in f["boundaries"]}
-            out["groups"] = {name: {k: cut(k, f["groups"][name][k], nr) for k in f["groups"][name]}
-                             for name in f.get("groups", {})}
-            out["thermo"] = read_thermo(f, int(ck["meta"].get("n_thermo", 0)) if ck else None)
+            out.update(read_series(f, live))
             if "parameters" in f:   # a sweep file (jaxdem.sweep): the swept values [S] or [S, 3]
                 g = f["parameters"]
                 out["parameters"] = {str(n): g[str(n)][()] for n in g.attrs["names"]}

@@ -343,11 +343,11 @@ def _nonfinite(x, v):
 
 def _locate_nonfinite(model: Model, params, state, n_steps: int):
     """Step from ``state`` one step at a time to find the first step whose state is
-    not finite and its first bad particle: (step, particle, x, v) or None."""
+    not finite and its first bad particle: (step, particle, x, v, "state") or None."""
     bad = _nonfinite(state.x, state.v)
     if bad.any():
         i = int(np.argmax(bad))
-        return int(state.step), i, np.asarray(state.x)[i], np.asarray(state.v)[i]
+        return int(state.step), i, np.asarray(state.x)[i], np.asarray(state.v)[i], "state"
     step = jax.jit(lambda p, s, topo: model.step(p, model.derived(p, topo), s)[0])
     s, topo = state, model.topology()
     for _ in range(n_steps):
@@ -355,7 +355,7 @@ def _locate_nonfinite(model: Model, params, state, n_steps: int):
         bad = _nonfinite(s.x, s.v)
         if bad.any():
             i = int(np.argmax(bad))
-            return int(s.step), i, np.asarray(s.x)[i], np.asarray(s.v)[i]
+            return int(s.step), i, np.asarray(s.x)[i], np.asarray(s.v)[i], "state"
     return None
 
 
@@ -390,8 +390,7 @@ def _nonfinite_error(model, where, frames_kept, out, fallback_step, frame_step=N
         s = fallback_step
         return SimulationError(f"non-finite state{member} in the chunk from step {s} (t = {s * dt:.6g} s); "
                                f"{kept}", step=s, frames_kept=frames_kept)
-    s, i, x, v, *of = where
-    what = of[0] if of else "state"
+    s, i, x, v, what = where   # what: "state" or "frame"
     b = int(model.a["body"][i])
     name = model.scene.bodies[b].name
     local = int(model.a["source_index"][i])   # its row in the body's input (Body.order)

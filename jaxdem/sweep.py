@@ -67,7 +67,7 @@ from .config import apply_override, scene_from_dict, scene_to_dict, scene_to_tom
 from .errors import SceneError
 from .interrupt import stop_on_interrupt
 from .io import (ENERGY_KEYS, FRAME_KEYS, H5_ERRORS, ResultWriter, damaged, reaction_paths,
-                 lock_holder, read_checkpoint)
+                 lock_holder, read_checkpoint, read_series)
 from .build import Features, build, model_of
 from .coefficients import MATERIAL_PARAMS
 from .model import Model
@@ -403,7 +403,8 @@ class SweepWriter(ResultWriter):
 def load_sweep(path) -> dict:
     """A sweep file as NumPy arrays: attrs, names, values (one tuple per scenario),
     parameters {key: [S] or [S, 3]}, scenes (TOML), particles, bonds, frames,
-    energy, boundaries (name -> {time [k], force [S, k, 3]}). A file a sweep is writing
+    energy, boundaries and groups (name -> {time [k], force [S, k, 3]}), thermo
+    (:func:`jaxdem.io.read_series`). A file a sweep is writing
     (it holds the file's lock, :func:`jaxdem.io.lock_holder`) is read as of its last
     checkpoint, a consistent snapshot (``live`` True), as :func:`jaxdem.results.load`
     reads a single run's."""
@@ -418,14 +419,9 @@ def load_sweep(path) -> dict:
         out["names"] = [str(n) for n in g.attrs["names"]]
         out["parameters"] = {n: g[n][()] for n in out["names"]}
         out["scenes"] = [s.decode() if isinstance(s, bytes) else str(s) for s in g["scenes"][()]]
-        ck = read_checkpoint(f, arrays=False) if live else None
-        nf, nr = (int(ck["meta"]["n_frames"]), int(ck["meta"]["n_reactions"])) if ck else (None, None)
         for grp in ("particles", "bonds"):
             out[grp] = {k: f[grp][k][()] for k in f[grp]}
-        for grp in ("frames", "energy"):   # time along axis 0, the rest [S, frame, ...]
-            out[grp] = {k: (f[grp][k][:nf] if k == "time" else f[grp][k][:, :nf]) for k in f[grp]}
-        out["boundaries"] = {n: {k: (f["boundaries"][n][k][:nr] if k == "time" else f["boundaries"][n][k][:, :nr])
-                                 for k in f["boundaries"][n]} for n in f["boundaries"]}
+        out.update(read_series(f, live))   # time along axis 0, the rest [S, frame, ...]
     S = int(out["attrs"]["n_scenarios"])
     out["values"] = [tuple(out["parameters"][n][k].tolist() for n in out["names"]) for k in range(S)]
     import tomllib
