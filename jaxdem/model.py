@@ -30,6 +30,7 @@ from jax import lax
 from . import fracture
 from . import granular as G
 from . import terms as T
+from .cache import StoredProgram, model_key
 from .contacts import relative_position
 from .derive import Derived, Topology, derive, topology_of
 from .errors import SceneError
@@ -66,6 +67,7 @@ class Model:
         mat, rad, vol = arrays["material"], arrays["radius"], arrays["volume"]
         same = self.n > 0 and np.all(mat == mat[0]) and np.all(rad == rad[0]) and np.all(vol == vol[0])
         self.uniform = int(mat[0]) if same else None
+        self._stored_start = None
 
     @property
     def reaction_names(self) -> tuple:
@@ -129,7 +131,18 @@ class Model:
         st = State(x0=x, u=jnp.zeros_like(x), v=v0, t=zero, step=jnp.zeros((), jnp.int32),
                    intact=jnp.ones(self.n_bonds, bool), dissipated=zero, boundary_work=zero,
                    external_work=zero, fracture=zero, nbrs=nbrs, **gran)
-        return _start_jit(self, params, st, topo)
+        return self._start_program()(params, st, topo)
+
+    def _start_program(self):
+        """:func:`_start` of this model, compiled (op-by-op dispatch of two force
+        evaluations costs seconds in a large scene) and stored
+        (:class:`jaxdem.cache.StoredProgram`)."""
+        if self._stored_start is None:
+            def _start_(params, st, topology):
+                return _start(self, params, st, topology)
+            _start_.__name__ = "_start"
+            self._stored_start = StoredProgram(_start_, lambda: model_key(self))
+        return self._stored_start
 
     def topology(self) -> Topology:
         """The scene's arrays that the step reads and never changes, as JAX arrays
@@ -485,8 +498,6 @@ def _start(model: Model, params: Params, st: State, topology: Topology) -> State
     return dataclasses.replace(st, dissipated=w[0], boundary_work=w[1], external_work=w[2])
 
 
-# compiled: op-by-op dispatch of two force evaluations costs seconds in a large scene
-_start_jit = jax.jit(_start, static_argnums=0)
 _slot_bonds_jit = jax.jit(lambda model, idx, pairs: model.slot_bonds(idx, pairs), static_argnums=0)
 _mass_jit = jax.jit(lambda model, params, topo: model.derived(params, topo).mass, static_argnums=0)
 _carry_jit = jax.jit(lambda model, old, new, slots, pairs: model._carry_slots(old, new, slots, pairs),

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from . import __version__
-from .cache import use_compilation_cache
+from .cache import StoredProgram, model_key, use_compilation_cache
 from .checks import check_memory
 from .config import scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
@@ -428,7 +428,8 @@ class OneRun:
             def run_chunk(p, s, topo, active):
                 return model.chunk(p, s, k, plan["spf"], plan["spr"], topo, active)
 
-            self._chunk, self._topology = jax.jit(run_chunk), model.topology()
+            key = lambda: model_key(model, k, plan["spf"], plan["spr"])
+            self._chunk, self._topology = StoredProgram(run_chunk, key), model.topology()
         return self._chunk(self.params, state, self._topology, active)
 
     def blown(self, state) -> np.ndarray:

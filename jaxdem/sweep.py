@@ -62,7 +62,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from .cache import use_compilation_cache
+from .cache import StoredProgram, model_key, use_compilation_cache
 from .config import apply_override, scene_from_dict, scene_to_dict, scene_to_toml
 from .errors import SceneError
 from .interrupt import stop_on_interrupt
@@ -483,14 +483,31 @@ class Members:
             one = lambda p1, v1, n1: model.init_state(p1, n1, velocity=v1, topology=topo, **x)
             return jax.vmap(one)(p, v, nb)
 
-        self._init = jax.jit(jax.shard_map(init, mesh=mesh, in_specs=(spec, spec, spec, P(), P()),
-                                           out_specs=spec, check_vma=False))
+        sweep_start = jax.shard_map(init, mesh=mesh, in_specs=(spec, spec, spec, P(), P()), out_specs=spec,
+                                    check_vma=False)
+        sweep_start.__name__ = "sweep_start"
+        self._init = StoredProgram(sweep_start, self._key)
         # `active` of the k blocks step (the same for every member: a cond, not a select)
         k = plan["chunk_blocks"]
         members = lambda p, s, topo, active: jax.vmap(
             lambda p1, s1: model.chunk(p1, s1, k, plan["spf"], plan["spr"], topo, active))(p, s)
-        self._chunk = jax.jit(jax.shard_map(members, mesh=mesh, in_specs=(spec, spec, P(), P()),
-                                            out_specs=spec, check_vma=False))
+        sweep_chunk = jax.shard_map(members, mesh=mesh, in_specs=(spec, spec, P(), P()), out_specs=spec,
+                                    check_vma=False)
+        sweep_chunk.__name__ = "sweep_chunk"
+        self._chunk = StoredProgram(sweep_chunk, self._key)
+
+    def _key(self) -> bytes:
+        """What the start and chunk programs are traced from
+        (:func:`jaxdem.cache.model_key`): the members' parameters and initial velocities
+        are their arguments, so neither the swept values nor the parameters and
+        velocities of member 0 (the model's) are in it; a second sweep of other values
+        runs the stored programs."""
+        d = scene_to_dict(self.model.scene)
+        for key in self.keys:
+            apply_override(d, f"{key}=0")
+        plan = self.plan
+        return model_key(self.model, plan["chunk_blocks"], plan["spf"], plan["spr"], self.keys, self.S_pad,
+                         self.D, scene=d, skip=("params", "velocity"))
 
     # ---------------------------------------------------------------- device
     def start(self, capacity):

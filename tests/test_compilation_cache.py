@@ -1,7 +1,9 @@
 """JAX's persistent compilation cache (jaxdem.cache), on by default for runs: a second
 process running the same scene compiles nothing (every program, the fused kernels'
-custom calls included, is loaded from $JAXDEM_CACHE_DIR/xla) and gives the same
-result, while with the cache switched off it compiles them all again. Compilations
+custom calls included, is loaded from $JAXDEM_CACHE_DIR/xla) and traces neither the
+chunk nor the start (their lowered modules are read from $JAXDEM_CACHE_DIR/programs),
+and gives the same result, while with the cache switched off it compiles them all
+again. Compilations
 are counted in each process with jax.monitoring: a backend compile event that is not
 a persistent-cache hit is a compilation. Also the run's timing line and attributes."""
 import json
@@ -40,9 +42,12 @@ young = 1.0e8
 COUNT = """
 import json, sys
 from jax import monitoring
-n = {"compiles": 0, "hits": 0}
+n = {"compiles": 0, "hits": 0, "traced": []}
 def on_duration(name, secs, **kw):
     n["compiles"] += name == "/jax/core/compile/backend_compile_duration"
+    if name == "/jax/core/compile/jaxpr_trace_duration" and kw.get("fun_name") in (
+            "run_chunk", "_start", "sweep_chunk", "sweep_start"):
+        n["traced"].append(kw["fun_name"])
 def on_event(name, **kw):
     n["hits"] += name == "/jax/compilation_cache/cache_hits"
 monitoring.register_event_duration_secs_listener(on_duration)
@@ -61,8 +66,8 @@ def _env(cache):
     return env
 
 
-def _run(tmp_path, cache, out, *extra):
-    r = subprocess.run([sys.executable, "-c", COUNT, "run", str(tmp_path / "tiny.toml"), "--out",
+def _run(tmp_path, cache, out, *extra, command="run"):
+    r = subprocess.run([sys.executable, "-c", COUNT, command, str(tmp_path / "tiny.toml"), "--out",
                         str(tmp_path / out), "--quiet", *extra],
                        capture_output=True, text=True, env=_env(cache), timeout=600)
     lines = r.stdout.splitlines()
@@ -78,34 +83,77 @@ def _frames(path):
 
 
 def test_a_second_process_compiles_nothing_and_none_without_the_cache(tmp_path):
-    from jaxdem import native
-    cache = tmp_path / "cache"
-    cache.mkdir()
-    for so in native._cache_dir().glob("jaxdem_kernels_*.so"):   # no C++ build in the test
-        shutil.copy(so, cache)
-    (tmp_path / "tiny.toml").write_text(SCENE)
+    cache = _tiny_cache(tmp_path)
 
     first, timing = _run(tmp_path, cache, "1.h5")
     listing = lambda: sorted(p.name for p in (cache / "xla").glob("*"))
-    entries = listing()
+    stored = lambda: sorted(p.name for p in (cache / "programs").glob("*"))
+    entries, programs = listing(), stored()
     assert first["compiles"] > first["hits"] and entries, first   # compiled, and written
+    assert sorted(first["traced"]) == ["_start", "run_chunk"], first
+    assert [p.split("-")[0] for p in programs] == ["_start", "run_chunk"], programs
 
+    # the same scene again: the chunk and the start are not even traced (stored programs)
     second, _ = _run(tmp_path, cache, "2.h5")
     assert second["hits"] == second["compiles"], second       # every program from the cache
-    assert listing() == entries
+    assert second["traced"] == [], second
+    assert listing() == entries and stored() == programs
 
     off, _ = _run(tmp_path, cache, "3.h5", "--no-compilation-cache")
     assert off["hits"] == 0 and off["compiles"] == first["compiles"], (off, first)
+    assert sorted(off["traced"]) == ["_start", "run_chunk"] and stored() == programs, off
 
     (f1, a1), (f2, _), (f3, _) = (_frames(tmp_path / p) for p in ("1.h5", "2.h5", "3.h5"))
     for k in f1:   # a program loaded from the cache runs as the one compiled
         assert np.array_equal(f1[k], f2[k]) and np.array_equal(f1[k], f3[k]), k
+
+    # another value of the scene is another program (its key holds the whole scene):
+    # traced again, stored beside the first, and its own result
+    stiffer, _ = _run(tmp_path, cache, "4.h5", "--set", "run.gravity=[0, 0, -9.81]")
+    assert sorted(stiffer["traced"]) == ["_start", "run_chunk"] and len(stored()) == 4, stiffer
+    assert not np.array_equal(_frames(tmp_path / "4.h5")[0]["position"], f1["position"])
+
+    # a damaged stored program is not used (a warning), the run traces it and stores it again
+    chunk = cache / "programs" / programs[1]
+    chunk.write_bytes(chunk.read_bytes()[:100])
+    again, _ = _run(tmp_path, cache, "5.h5")
+    assert again["traced"] == ["run_chunk"] and chunk.stat().st_size > 100, again
+    assert np.array_equal(_frames(tmp_path / "5.h5")[0]["position"], f1["position"])
 
     # jaxdem run ends with its phases and step rate, which the file records too
     assert timing.startswith("time: build ") and "particle-steps/s" in timing, timing
     phases = [a1[f"time_{k}"] for k in ("build", "compile", "stepping", "output", "other")]
     assert all(t >= 0 for t in phases) and a1["time_compile"] > 0 and a1["step_rate"] > 0
     assert abs(sum(phases) - a1["time_total"]) < 1e-6 * a1["time_total"] + 1e-9
+
+
+def _tiny_cache(tmp_path):
+    from jaxdem import native
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    for so in native._cache_dir().glob("jaxdem_kernels_*.so"):   # no C++ build in the test
+        shutil.copy(so, cache)
+    (tmp_path / "tiny.toml").write_text(SCENE)
+    return cache
+
+
+def test_a_second_sweep_of_other_values_traces_and_compiles_nothing(tmp_path):
+    """The members' values are arguments of the sweep's programs: a sweep of other
+    values of the same key runs the stored programs (nothing traced, every compile a
+    cache hit) and gives, bit for bit, what the same sweep gives with the cache off."""
+    cache = _tiny_cache(tmp_path)
+    sweep = lambda out, values, *extra: _run(tmp_path, cache, out, "--param", f"run.gravity={values}", *extra,
+                                             command="sweep")[0]
+    first = sweep("1.h5", "[0,0,-9.81],[0,0,-5]")
+    assert sorted(first["traced"]) == ["sweep_chunk", "sweep_start"], first
+    second = sweep("2.h5", "[0,0,-1],[0,0,-2]")
+    assert second["traced"] == [] and second["hits"] == second["compiles"], second
+    off = sweep("3.h5", "[0,0,-1],[0,0,-2]", "--no-compilation-cache")
+    assert off["hits"] == 0 and sorted(off["traced"]) == ["sweep_chunk", "sweep_start"], off
+    f2, f3 = _frames(tmp_path / "2.h5")[0], _frames(tmp_path / "3.h5")[0]
+    assert not np.array_equal(f2["position"][0], f2["position"][1])   # the members differ
+    for k in f2:
+        assert np.array_equal(f2[k], f3[k]), k
 
 
 def test_the_switch_and_a_folder_configured_in_jax(tmp_path):

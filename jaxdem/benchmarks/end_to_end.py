@@ -108,7 +108,7 @@ def end_to_end(log=print, timeout: float = 3600) -> dict:
             row = {"case": label, "command": "jaxdem " + " ".join(args)}
             row["cold"] = _command(args, tmp / "cold.h5", cache, timeout)
             for sub in cache.iterdir() if cache.exists() else ():
-                if sub.name == "xla":   # keep the built kernels, empty the XLA cache
+                if sub.name in ("xla", "programs"):   # keep the built kernels, empty the program caches
                     for f in sub.rglob("*"):
                         if f.is_file():
                             f.unlink()

@@ -170,6 +170,24 @@ def compile_source(cc: str | Path, tag: str) -> Path:
     return out
 
 
+def ffi_targets() -> list[str]:
+    """The names of every custom-call target the library's kernels register."""
+    return [f"jaxdem_{name}_{tag}" for names in LIBRARIES.values() for name in names for tag in ("F32", "F64")]
+
+
+def loaded() -> list[tuple[str, str]]:
+    """(source, tag) of every kernel library loaded and registered in this process."""
+    return sorted(_loaded)
+
+
+def load(libraries) -> None:
+    """Load and register the libraries ``libraries`` ((source, tag) pairs, as
+    :func:`loaded` gives them): what a program made in another process calls."""
+    _load()
+    for source, tag in libraries:
+        _library(source, tag)
+
+
 @functools.cache
 def _library(source: str, tag: str):
     """Compile (once), load and register the library of ``source`` for ``tag``."""
@@ -184,6 +202,7 @@ def _library(source: str, tag: str):
     lib.JaxdemPartsFor.restype = ctypes.c_int32
     lib.JaxdemSetThreads(threads())
     _lib.append(lib)
+    _loaded.add((source, tag))
     return lib
 
 
@@ -208,6 +227,7 @@ def _load() -> str | None:
     return "ok"
 
 
+_loaded: set = set()     # (source, tag) of the libraries loaded
 _lib: list = []          # the loaded libraries (kernels.cc first), each holding its kernels' thread count
 _threads: list[int] = []  # set_threads's count (none: default_threads())
 
