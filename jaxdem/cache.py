@@ -79,6 +79,14 @@ def use_compilation_cache(enabled: bool | None = None) -> Path | None:
     return path
 
 
+#: XLA options of the programs of runs and sweeps (and of the benchmarks' Model.run):
+#: no YNNPACK library fusions. XLA:CPU's default hands the energy books' reductions
+#: (sum f_d . v over the particles) to YNNPACK, whose fused call took 3-8x as long as
+#: XLA's own loop: 2.6 of the 5.2 ms of XLA work in a step of the bonded benchmark
+#: block at N = 1e5 (the kernels' 36-44 ms beside it), 140-390 against 45 us at 1e4.
+COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
 # ------------------------------------------------------------ stored programs
 #
 # The persistent compilation cache saves XLA's compile, but a later process still
@@ -212,15 +220,15 @@ class StoredProgram:
         import jax
         self.fn, self.key = fn, key
         self.name = fn.__name__
-        self._jit = jax.jit(fn)
+        self._jit = jax.jit(fn, compiler_options=COMPILER_OPTIONS)
         self._programs: dict = {}
 
     def __call__(self, *args):
         import jax
         folder = programs_dir()
         leaves, tdef = jax.tree.flatten(args)
-        if folder is None or any(isinstance(x, jax.core.Tracer) for x in leaves):
-            return self._jit(*args)
+        if folder is None or jax.process_count() > 1 or any(isinstance(x, jax.core.Tracer) for x in leaves):
+            return self._jit(*args)   # (several processes: each would lower a part of the program)
         sig = self._signature(leaves, tdef)
         if sig not in self._programs:
             self._programs[sig] = self._read(folder / sig) or self._export(folder / sig, leaves, tdef, args)
@@ -261,7 +269,7 @@ class StoredProgram:
         def run(*leaves):
             return exported.call(*leaves)
         run.__name__ = run.__qualname__ = f"stored_{self.name}"   # as jax.monitoring's events name it
-        return jax.jit(run)
+        return jax.jit(run, compiler_options=COMPILER_OPTIONS)
 
     def _read(self, path: Path):
         import pickle

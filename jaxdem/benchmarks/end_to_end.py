@@ -70,6 +70,7 @@ import json, time, jax, dataclasses
 import jaxdem as jd
 from jaxdem.config import load_scene
 from jaxdem.runner import _plan
+from jaxdem.cache import COMPILER_OPTIONS
 args = {args!r}
 sets = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
 scene = load_scene(args[1], sets)
@@ -83,7 +84,7 @@ with jax.enable_x64(scene.run.precision == "float64"):
                                    * model.contact_list.capacity_multiplier))
     s = model.init_state(p, neighbor_capacity=cap)
     topo = model.topology()
-    f = jax.jit(model.run, static_argnums=2).lower(p, s, n, topo).compile()
+    f = jax.jit(model.run, static_argnums=2, compiler_options=COMPILER_OPTIONS).lower(p, s, n, topo).compile()
     jax.block_until_ready(f(p, s, topo))
     t0 = time.perf_counter()
     out = jax.block_until_ready(f(p, s, topo))

@@ -464,7 +464,10 @@ def run_lammps(inp: Path, place: dict, timeout: float = 3600) -> dict:
 def jaxdem_case(case: str, n: int, precision: str, steps: int, repeats: int, bed: str | None = None,
                 out: str | None = None) -> dict:
     """Time one peer case in this process (call through :func:`jaxdem_in_subprocess`):
-    the warm-up block, then the timed block ``repeats`` times from the same state; the
+    the warm-up block, then the timed block ``repeats`` times from the same state, less
+    the set-up of the call (from the best of ``repeats`` calls of one step: the block
+    of S steps takes T_S, the call of one T_1, a step (T_S - T_1) / (S - 1)), as LAMMPS's
+    loop time is without its set-up (``block_particle_steps_per_s`` keeps it in); the
     neighbour-list rebuilds in it counted by a second program that steps the same block
     and compares the list's reference positions step by step (not timed). ``out``: the
     positions at the start and end of the timed block are written there (.npz)."""
@@ -480,7 +483,8 @@ def jaxdem_case(case: str, n: int, precision: str, steps: int, repeats: int, bed
         x0 = np.asarray(model.a["position"], np.float64)
         cap = max(model.n, int(model.contact_list.count_pairs(x0) * model.contact_list.capacity_multiplier))
         state = model.init_state(params, velocity=vel, neighbor_capacity=cap)
-        fn, topo = jax.jit(model.run, static_argnums=2), model.topology()
+        from jaxdem.cache import COMPILER_OPTIONS
+        fn, topo = jax.jit(model.run, static_argnums=2, compiler_options=COMPILER_OPTIONS), model.topology()
         compiled = fn.lower(params, state, steps, topo).compile()
         grow = 0
 
@@ -520,6 +524,16 @@ def jaxdem_case(case: str, n: int, precision: str, steps: int, repeats: int, bed
                 moved = jnp.any(s1.nbrs.reference_position != s0.nbrs.reference_position)
                 return (s1, k + moved.astype(jnp.int32)), None
             return lax.scan(body, (st, jnp.zeros((), jnp.int32)), None, length=steps)[0][1]
+        # the call's set-up (the run's constants: bond vectors, masses, the tables), timed
+        # as a call of one step less that step and taken off: LAMMPS's loop time leaves
+        # its set-up out (a call of no steps would not compute the constants at all)
+        one = fn.lower(params, warm, 1, topo).compile()
+        setup, setup_cpu = [], []
+        for _ in range(repeats):
+            t0, c0 = time.perf_counter(), time.process_time()
+            jax.block_until_ready(one(params, warm, topo))
+            setup.append(time.perf_counter() - t0)
+            setup_cpu.append(time.process_time() - c0)
         rebuilds = int(jax.jit(counted)(params, warm, topo))
         pairs = np.asarray(model.a["pairs"]) if model.n_bonds else None
         R = np.asarray(model.a["radius"], np.float64)
@@ -532,11 +546,13 @@ def jaxdem_case(case: str, n: int, precision: str, steps: int, repeats: int, bed
         xe, c_end, b_end = counts(new)
         if out:
             np.savez(out, start=xs, end=xe)
-        best = min(times)
+        best, per = min(times), (min(times) - min(setup)) / (steps - 1)   # s per step
+        stepping, stepping_cpu = per * steps, (min(cpu) - min(setup_cpu)) / (steps - 1) * steps
     return dict(case=case, n=model.n, precision=precision, steps=steps, repeats=repeats,
                 times_s=times, best_s=best, cpu_times_s=cpu, cpu_s=min(cpu),
-                particle_steps_per_s=model.n * steps / best,
-                particle_steps_per_cpu_s=model.n * steps / max(min(cpu), 1e-12),
+                setup_s=max(0.0, best - stepping), stepping_s=stepping, block_particle_steps_per_s=model.n * steps / best,
+                particle_steps_per_s=model.n * steps / stepping,
+                particle_steps_per_cpu_s=model.n * steps / max(stepping_cpu, 1e-12),
                 spread=max(times) / best - 1.0, bonds=model.n_bonds,
                 contacts_start=2 * c_start / model.n, contacts_end=2 * c_end / model.n,
                 bonds_start=2 * b_start / model.n, bonds_end=2 * b_end / model.n,

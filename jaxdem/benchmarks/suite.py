@@ -238,7 +238,8 @@ def run_case(suite: str, n: int, precision: str, steps: int, repeats: int) -> di
         topo = model.topology()
         jax.block_until_ready(state)
         t_build = time.perf_counter() - t0
-        fn = jax.jit(model.run, static_argnums=2)
+        from ..cache import COMPILER_OPTIONS
+        fn = jax.jit(model.run, static_argnums=2, compiler_options=COMPILER_OPTIONS)   # as runs compile
         t0 = time.perf_counter()
         compiled = fn.lower(params, state, steps, topo).compile()
         t_compile = time.perf_counter() - t0
