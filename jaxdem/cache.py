@@ -221,14 +221,17 @@ class StoredProgram:
         self.fn, self.key = fn, key
         self.name = fn.__name__
         self._jit = jax.jit(fn, compiler_options=COMPILER_OPTIONS)
+        self._nested = jax.jit(fn)   # inside a trace (compiler options are for top-level programs)
         self._programs: dict = {}
 
     def __call__(self, *args):
         import jax
         folder = programs_dir()
         leaves, tdef = jax.tree.flatten(args)
-        if folder is None or jax.process_count() > 1 or any(isinstance(x, jax.core.Tracer) for x in leaves):
-            return self._jit(*args)   # (several processes: each would lower a part of the program)
+        if any(isinstance(x, jax.core.Tracer) for x in leaves):
+            return self._nested(*args)
+        if folder is None or jax.process_count() > 1:   # (several processes: each lowers a part)
+            return self._jit(*args)
         sig = self._signature(leaves, tdef)
         if sig not in self._programs:
             self._programs[sig] = self._read(folder / sig) or self._export(folder / sig, leaves, tdef, args)

@@ -29,16 +29,12 @@ def add_frame_views(f: h5py.File, start: int, stop: int) -> None:
         shape = src.shape[1:]
         if name == "stress":
             shape = (shape[0], 9)
+        vs = h5py.VirtualSource(".", f"/frames/{name}", shape=src.shape)
         for k in range(start, stop):
             layout = h5py.VirtualLayout(shape=shape, dtype=src.dtype)
-            vs = h5py.VirtualSource(".", f"/frames/{name}", shape=src.shape)
-            if name == "stress":
-                # row k of (frames, N, 3, 3) viewed as (N, 9)
-                for a in range(3):
-                    for b in range(3):
-                        layout[:, 3 * a + b] = vs[k, :, a, b]
-            else:
-                layout[...] = vs[k]
+            # row k; for the stress, (N, 3, 3) viewed as (N, 9): a mapping needs as many
+            # elements on both sides, not the same shape, and both are taken row-major
+            layout[...] = vs[k]
             f.create_virtual_dataset(f"xdmf/{name}/{k:06d}", layout)
     if "xdmf/connectivity" not in f:
         n = f["frames/position"].shape[1]
