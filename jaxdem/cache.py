@@ -106,30 +106,43 @@ def programs_dir() -> Path | None:
 
 def _digest(obj, h) -> None:
     """Feed ``obj`` (dataclasses, dicts, sequences, arrays, scalars, functions) to the
-    hash ``h``, its types and order included."""
+    hash ``h``, its types and order included. Numbers are taken by value, whatever holds
+    them: a tuple, a list or an array of the same numbers (and a NumPy scalar and a
+    Python number) give the same digest, so that a scene read back from a result file
+    has the key of the scene it was written from."""
     import dataclasses
-    h.update(type(obj).__qualname__.encode())
+
+    import numpy as np
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, (list, tuple, np.ndarray)) or (hasattr(obj, "__array__") and not isinstance(obj, (str, bytes))):
+        try:
+            a = np.asarray(obj)
+        except ValueError:   # ragged: a sequence
+            a = None
+        if a is not None and a.dtype.kind in "biuf" and (a.size or isinstance(obj, np.ndarray)):
+            a = a.astype({"b": np.bool_, "i": np.int64, "u": np.int64, "f": np.float64}[a.dtype.kind])
+            h.update(f"array{a.shape}{a.dtype.str}".encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+            return
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        h.update(type(obj).__qualname__.encode())
         for f in dataclasses.fields(obj):
             h.update(f.name.encode())
             _digest(getattr(obj, f.name), h)
     elif isinstance(obj, dict):
+        h.update(b"dict")
         for k in sorted(obj, key=str):
             h.update(str(k).encode())
             _digest(obj[k], h)
     elif isinstance(obj, (list, tuple)):
-        h.update(str(len(obj)).encode())
+        h.update(f"seq{len(obj)}".encode())
         for v in obj:
             _digest(v, h)
-    elif hasattr(obj, "__array__") and not isinstance(obj, (str, bytes)):
-        import numpy as np
-        a = np.ascontiguousarray(np.asarray(obj))
-        h.update(f"{a.dtype.str}{a.shape}".encode())
-        h.update(a.tobytes() if a.dtype != object else repr(a.tolist()).encode())
     elif callable(obj):
         h.update(f"{getattr(obj, '__module__', '')}.{getattr(obj, '__qualname__', repr(obj))}".encode())
     else:
-        h.update(repr(obj).encode())
+        h.update(f"{type(obj).__qualname__}:{obj!r}".encode())
 
 
 _source_digest: bytes | None = None
@@ -308,8 +321,11 @@ class StoredProgram:
             return out
         flat.__name__ = self.name
         checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in native.ffi_targets()]
+        # the arguments' shapes and types alone: host or device arrays, committed or not,
+        # lower to the same module (which the persistent cache then finds)
+        specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type) for a in map(jax.typeof, leaves)]
         try:
-            exported = jax.export.export(jax.jit(flat), disabled_checks=checks)(*leaves)
+            exported = jax.export.export(jax.jit(flat), disabled_checks=checks)(*specs)
             blob = pickle.dumps({"program": bytes(exported.serialize()), "tree": box["tree"],
                                  "libraries": native.loaded()})
         except Exception as e:   # e.g. a custom call of one's own: not stored

@@ -99,22 +99,31 @@ def test_a_second_process_compiles_nothing_and_none_without_the_cache(tmp_path):
     assert second["traced"] == [], second
     assert listing() == entries and stored() == programs
 
+    # a run stopped after its first chunk and resumed from its file (whose scene is read
+    # back from the TOML it stored) runs the stored chunk too, to the same frames
+    _run(tmp_path, cache, "r.h5", "--set", "run.chunk_steps=1", "--max-chunks", "1")
+    kept = stored()
+    r = subprocess.run([sys.executable, "-c", COUNT, "run", "--resume", str(tmp_path / "r.h5"), "--quiet"],
+                       capture_output=True, text=True, env=_env(cache), timeout=600)
+    resumed = json.loads(r.stdout.splitlines()[-1][7:])
+    assert resumed["traced"] == [] and stored() == kept, (resumed, r.stderr)
+
     off, _ = _run(tmp_path, cache, "3.h5", "--no-compilation-cache")
     assert off["hits"] == 0 and off["compiles"] == first["compiles"], (off, first)
-    assert sorted(off["traced"]) == ["_start", "run_chunk"] and stored() == programs, off
+    assert sorted(off["traced"]) == ["_start", "run_chunk"] and stored() == kept, off
 
-    (f1, a1), (f2, _), (f3, _) = (_frames(tmp_path / p) for p in ("1.h5", "2.h5", "3.h5"))
+    (f1, a1), (f2, _), (f3, _), (fr, _) = (_frames(tmp_path / p) for p in ("1.h5", "2.h5", "3.h5", "r.h5"))
     for k in f1:   # a program loaded from the cache runs as the one compiled
-        assert np.array_equal(f1[k], f2[k]) and np.array_equal(f1[k], f3[k]), k
+        assert np.array_equal(f1[k], f2[k]) and np.array_equal(f1[k], f3[k]) and np.array_equal(f1[k], fr[k]), k
 
     # another value of the scene is another program (its key holds the whole scene):
     # traced again, stored beside the first, and its own result
     stiffer, _ = _run(tmp_path, cache, "4.h5", "--set", "run.gravity=[0, 0, -9.81]")
-    assert sorted(stiffer["traced"]) == ["_start", "run_chunk"] and len(stored()) == 4, stiffer
+    assert sorted(stiffer["traced"]) == ["_start", "run_chunk"] and len(stored()) == len(kept) + 2, stiffer
     assert not np.array_equal(_frames(tmp_path / "4.h5")[0]["position"], f1["position"])
 
     # a damaged stored program is not used (a warning), the run traces it and stores it again
-    chunk = cache / "programs" / programs[1]
+    chunk = cache / "programs" / programs[1]   # the first run's chunk
     chunk.write_bytes(chunk.read_bytes()[:100])
     again, _ = _run(tmp_path, cache, "5.h5")
     assert again["traced"] == ["run_chunk"] and chunk.stat().st_size > 100, again
