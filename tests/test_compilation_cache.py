@@ -177,3 +177,26 @@ def test_the_switch_and_a_folder_configured_in_jax(tmp_path):
     mine = str(tmp_path / "mine")   # the user's own folder and threshold are kept
     assert run(JAX_COMPILATION_CACHE_DIR=mine, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="2") == \
         [mine, mine, mine, "2.0"]
+
+
+def test_a_program_key_takes_numbers_by_value():
+    """The stored programs' key (jaxdem.cache._digest) of a scene read back from a
+    result file must be the key of the scene written: a tuple, a list and an array of
+    the same numbers, a NumPy scalar and a Python number, hash alike; another value,
+    another order, another integer/float kind or another field name does not."""
+    import hashlib
+
+    from jaxdem.cache import _digest
+
+    def key(obj):
+        h = hashlib.sha256()
+        _digest(obj, h)
+        return h.hexdigest()
+    base = {"g": (0.0, 0.0, -9.81), "e": 3.0e10, "n": [[1, 2], [3, 4]], "name": "beam", "none": None}
+    same = {"g": np.array([0.0, 0.0, -9.81]), "e": np.float64(3.0e10), "n": np.array([[1, 2], [3, 4]]),
+            "name": "beam", "none": None}
+    assert key(base) == key(same) == key({**base, "g": [0.0, 0.0, -9.81]})
+    for other in ({**base, "g": (0.0, 0.0, -9.8)}, {**base, "e": 3.0e10 + 1.0}, {**base, "n": [[1, 2], [4, 3]]},
+                  {**base, "n": [[1.0, 2.0], [3.0, 4.0]]}, {**base, "name": "bean"}, {**base, "none": 0},
+                  {"G": base["g"], **{k: v for k, v in base.items() if k != "g"}}):
+        assert key(other) != key(base), other
