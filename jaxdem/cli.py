@@ -232,6 +232,8 @@ def _plot(args) -> int:
 def _bench_options(args) -> None:
     """Refuse the bench options its mode would ignore: --rounds belongs to --cores (the
     thread scaling), which runs no peer, no unused-terms cases and the default kernels."""
+    if args.peer_cores is not None and (args.peer is None or args.peer_cores < 1):
+        raise SceneError("--peer-cores", args.peer_cores, "a CPU count >= 1, with --peer")
     if not args.cores:
         if args.rounds is not None:
             raise SceneError("--rounds", args.rounds, "--cores with it (the rounds of the thread scaling; "
@@ -270,7 +272,8 @@ def _bench(args) -> int:
         (("granular", "bonded") if args.quick else ("granular", "bonded", "cutting", "beam", "runs"))
     bench(suites=suites, ns=ns, precisions=precisions, quick=args.quick, repeats=args.repeats,
           peer=args.peer, out=args.out, markdown_path=args.markdown, terms=not args.no_terms and bool(suites),
-          log=lambda s: print(s, flush=True), kernels=args.kernels)
+          log=lambda s: print(s, flush=True), kernels=args.kernels,
+          peer_cores=1 if args.peer_cores is None else args.peer_cores)
     return 0
 
 
@@ -414,6 +417,9 @@ def _add_bench(sub) -> None:
     bn.add_argument("--peer", choices=("lammps",),
                     help="also run the peer cases (settled bed, squeezed bonded block) in jaxdem and LAMMPS "
                          "on one core each, at every --n")
+    bn.add_argument("--peer-cores", type=int, default=None, metavar="C",
+                    help="with --peer: give each code C CPUs (LAMMPS C MPI ranks, jaxdem C kernel threads; "
+                         "default 1)")
     bn.add_argument("--no-terms", action="store_true", help="skip the unused-terms cases of the beam scene")
     bn.add_argument("--kernels", choices=("auto", "jax", "both"), default="auto",
                     help="the fused CPU pair kernels where they apply (auto), pure JAX, or both "

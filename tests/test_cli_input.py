@@ -85,6 +85,10 @@ def test_threads_sets_the_kernels_count_and_refuses_a_bad_one(no_compile, tmp_pa
     assert "--rounds = 2: expected --cores with it" in capsys.readouterr().err
     assert main(["bench", "--cores", "1,2", "--peer", "lammps"]) == 2
     assert "--peer = 'lammps': expected no --cores with it" in capsys.readouterr().err
+    assert main(["bench", "--peer-cores", "2"]) == 2
+    assert "--peer-cores = 2: expected a CPU count >= 1, with --peer" in capsys.readouterr().err
+    assert main(["bench", "--peer", "lammps", "--peer-cores", "0"]) == 2
+    assert "--peer-cores = 0" in capsys.readouterr().err
     assert not (tmp_path / "x.h5").exists()
 
 

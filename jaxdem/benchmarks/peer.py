@@ -73,16 +73,21 @@ SETTLE_T_MIN, SETTLE_T_MAX = 1.0, 3.0
 
 
 def placement(procs: int = 1) -> dict:
-    """Where both codes run: the first ``procs`` CPUs this process may use and one
-    thread each (``OMP_NUM_THREADS``). The one place that sets what a peer process may
-    use; a thread switch of jaxdem's kernels would be set here too."""
+    """Where both codes run: the first ``procs`` CPUs this process may use, LAMMPS as
+    ``procs`` MPI ranks of one thread each (``OMP_NUM_THREADS``), jaxdem's kernels with
+    ``procs`` threads (``JAXDEM_THREADS``). The one place that sets what a peer process
+    may use."""
     cpus = sorted(os.sched_getaffinity(0))[:procs]
+    if len(cpus) < procs:
+        raise ValueError(f"peer run on {procs} CPUs: this process may use {len(cpus)}")
     env = dict(os.environ)
     lib = str(Path(sys.prefix) / "lib")
     env["LD_LIBRARY_PATH"] = lib + (":" + env["LD_LIBRARY_PATH"] if env.get("LD_LIBRARY_PATH") else "")
     env["OMP_NUM_THREADS"] = "1"
+    env["JAXDEM_THREADS"] = str(procs)   # jaxdem's kernels: one thread per CPU given
     return dict(cpus=cpus, env=env, threads=1,
-                how=f"sched_setaffinity to CPU {','.join(map(str, cpus))}, OMP_NUM_THREADS=1")
+                how=f"sched_setaffinity to CPU {','.join(map(str, cpus))}, OMP_NUM_THREADS=1, "
+                    f"LAMMPS {procs} MPI rank{'s' if procs > 1 else ''}, jaxdem JAXDEM_THREADS={procs}")
 
 
 def _pinned(cmd, cpus) -> list:
@@ -448,7 +453,8 @@ def run_lammps(inp: Path, place: dict, timeout: float = 3600) -> dict:
     head = last[0].split()
     rows = [r.split() for r in last[1:] if r.split() and r.split()[0].isdigit()]
     res = dict(loop_s=float(t), procs=int(procs), steps=int(steps), atoms=int(atoms),
-               cpu_s=float(t) * float(share[-1]) / 100.0 if share else float(t),
+               # "% CPU use with P MPI tasks" is the mean over the tasks: P of them ran
+               cpu_s=float(t) * float(share[-1]) / 100.0 * int(procs) if share else float(t) * int(procs),
                neighbor_builds=int(builds[-1]) if builds else None,
                dangerous_builds=int(dangerous[-1]) if dangerous else None,
                start=_read_dump(inp.parent / "start.dump"), end=_read_dump(inp.parent / "end.dump"))

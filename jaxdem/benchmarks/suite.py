@@ -413,9 +413,11 @@ def write_markdown(res: dict, path: Path, table_of=None, begin=BEGIN, end=END) -
 
 def bench(suites=("granular", "bonded", "cutting", "beam", "runs"), ns=(1000, 10000, 100000),
           precisions=("float32", "float64"), quick=False, repeats=5, peer=None,
-          out="bench.json", markdown_path=None, terms=True, log=print, kernels="auto") -> dict:
+          out="bench.json", markdown_path=None, terms=True, log=print, kernels="auto", peer_cores=1) -> dict:
     """Run the suite; returns the results (also written as JSON to ``out``). ``kernels``:
-    "auto" (the fused CPU kernels where they apply), "jax" (pure JAX) or "both"."""
+    "auto" (the fused CPU kernels where they apply), "jax" (pure JAX) or "both";
+    ``peer_cores``: the CPUs each code of the peer run is given (LAMMPS as MPI ranks,
+    jaxdem as its kernels' threads)."""
     from datetime import datetime, timezone
     rows = []
     for suite in [s for s in suites if s != "runs"]:
@@ -443,9 +445,10 @@ def bench(suites=("granular", "bonded", "cutting", "beam", "runs"), ns=(1000, 10
     if peer == "lammps":
         from .peer import peer_compare
         load0 = os.getloadavg()
-        res["peer"] = peer_compare(ns, quick=quick, repeats=repeats, log=log)
+        res["peer"] = peer_compare(ns, quick=quick, procs=peer_cores, repeats=repeats, log=log)
         res["peer_run"] = dict(date=datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                               load_before=load0, load_after=os.getloadavg(), ns=list(ns), repeats=repeats)
+                               load_before=load0, load_after=os.getloadavg(), ns=list(ns), repeats=repeats,
+                               cores=peer_cores)
     if out:
         Path(out).write_text(json.dumps(res, indent=1))
         log(f"wrote {out}")
