@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import os
 import warnings
+import weakref
 from pathlib import Path
 
 #: values of ``$JAXDEM_COMPILATION_CACHE`` that switch the cache off
@@ -174,10 +175,25 @@ def model_key(model, *extra, scene=None, skip=()) -> bytes:
     as arguments (a sweep's members' parameters) gives ``scene`` without them and the
     arrays to ``skip``."""
     import hashlib
+    if scene is None and not skip:   # a run's programs share the model's digest
+        if model not in _model_digests:
+            _model_digests[model] = _model_digest(model, model.scene, ())
+        base = _model_digests[model]
+    else:
+        base = _model_digest(model, scene, skip)
+    h = hashlib.sha256(base)
+    _digest(extra, h)
+    return h.digest()
+
+
+_model_digests: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _model_digest(model, scene, skip) -> bytes:
+    import hashlib
     h = hashlib.sha256()
     arrays = {k: v for k, v in model.a.items() if k not in skip}
-    _digest((model.scene if scene is None else scene, arrays, model.features, model.dt, model.terms,
-             model.stress_terms, model.native, extra), h)
+    _digest((scene, arrays, model.features, model.dt, model.terms, model.stress_terms, model.native), h)
     return h.digest()
 
 
@@ -245,10 +261,11 @@ class StoredProgram:
             return self._nested(*args)
         if folder is None or jax.process_count() > 1:   # (several processes: each lowers a part)
             return self._jit(*args)
-        sig = self._signature(leaves, tdef)
-        if sig not in self._programs:
-            self._programs[sig] = self._read(folder / sig) or self._export(folder / sig, leaves, tdef, args)
-        call, out_tree = self._programs[sig]
+        avals = tuple((a.shape, a.dtype, a.weak_type) for a in map(jax.typeof, leaves))
+        if (tdef, avals) not in self._programs:   # the file's key, once per argument structure
+            sig = self._signature(leaves, tdef)
+            self._programs[tdef, avals] = self._read(folder / sig) or self._export(folder / sig, leaves, tdef, args)
+        call, out_tree = self._programs[tdef, avals]
         if call is None:   # could not be exported: traced and compiled as usual
             return self._jit(*args)
         return _unplain(jax.tree.unflatten(out_tree, call(*leaves)), self._nbrs_tree(args))

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import itertools
 import time
 import tomllib
@@ -486,7 +487,8 @@ class Members:
         sweep_start = jax.shard_map(init, mesh=mesh, in_specs=(spec, spec, spec, P(), P()), out_specs=spec,
                                     check_vma=False)
         sweep_start.__name__ = "sweep_start"
-        self._init = StoredProgram(sweep_start, self._key)
+        key = functools.cache(self._key)   # one digest for both programs
+        self._init = StoredProgram(sweep_start, key)
         # `active` of the k blocks step (the same for every member: a cond, not a select)
         k = plan["chunk_blocks"]
         members = lambda p, s, topo, active: jax.vmap(
@@ -494,7 +496,7 @@ class Members:
         sweep_chunk = jax.shard_map(members, mesh=mesh, in_specs=(spec, spec, P(), P()), out_specs=spec,
                                     check_vma=False)
         sweep_chunk.__name__ = "sweep_chunk"
-        self._chunk = StoredProgram(sweep_chunk, self._key)
+        self._chunk = StoredProgram(sweep_chunk, key)
 
     def _key(self) -> bytes:
         """What the start and chunk programs are traced from

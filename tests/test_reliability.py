@@ -198,8 +198,9 @@ def test_nonfinite_state_names_step_and_particle_and_keeps_good_frames(tmp_path)
         return s, jax.numpy.isfinite(s.x).all() & jax.numpy.isfinite(s.v).all()
     finite = np.asarray(jax.lax.scan(one, model.init_state(p), None, length=err.step)[1])
     assert finite[:-1].all() and not finite[-1]
-    # in chunks of 50 steps the frames of the first chunk go non-finite (step 30) while
-    # its state is still finite: the error names the frame's first bad particle
+    # in chunks of 50 steps the frames of the first chunk go non-finite (at simulation
+    # step 30) while its state is still finite: the error names the frame's first bad
+    # particle
     sc.run.chunk_steps = 50
     with pytest.raises(jd.SimulationError) as e:
         jd.simulate(sc, tmp_path / "nan50.h5")

@@ -170,9 +170,18 @@ def compile_source(cc: str | Path, tag: str) -> Path:
     return out
 
 
+#: the float types' tags of the libraries (:func:`_tag`)
+TAGS = ("F32", "F64")
+
+
+def _target(name: str, tag: str) -> str:
+    """The custom-call target of kernel ``name`` for the float type ``tag``."""
+    return f"jaxdem_{name}_{tag}"
+
+
 def ffi_targets() -> list[str]:
     """The names of every custom-call target the library's kernels register."""
-    return [f"jaxdem_{name}_{tag}" for names in LIBRARIES.values() for name in names for tag in ("F32", "F64")]
+    return [_target(name, tag) for names in LIBRARIES.values() for name in names for tag in TAGS]
 
 
 def loaded() -> list[tuple[str, str]]:
@@ -193,7 +202,7 @@ def _library(source: str, tag: str):
     """Compile (once), load and register the library of ``source`` for ``tag``."""
     lib = ctypes.cdll.LoadLibrary(str(_compile(source, tag)))
     for name in LIBRARIES[source]:
-        jax.ffi.register_ffi_target(f"jaxdem_{name}_{tag}", jax.ffi.pycapsule(getattr(lib, f"Jaxdem{name}{tag}")),
+        jax.ffi.register_ffi_target(_target(name, tag), jax.ffi.pycapsule(getattr(lib, f"Jaxdem{name}{tag}")),
                                     platform="cpu")
     # the thread count, which each library holds for its own kernels
     lib.JaxdemSetThreads.argtypes = [ctypes.c_int32]
@@ -301,7 +310,7 @@ def available() -> bool:
 
 
 def _tag(dtype) -> str:
-    return "F64" if jnp.dtype(dtype) == jnp.float64 else "F32"
+    return TAGS[1] if jnp.dtype(dtype) == jnp.float64 else TAGS[0]
 
 
 def _call(name, outs, *args, **attrs):
@@ -310,7 +319,7 @@ def _call(name, outs, *args, **attrs):
     tag = _tag(args[0].dtype) if jnp.issubdtype(args[0].dtype, jnp.floating) else _run_tag()
     _library(_SOURCE_OF[name], tag)
     attrs = {k: np.int64(int(v)) for k, v in attrs.items()}   # IntFlag members as plain ints
-    return jax.ffi.ffi_call(f"jaxdem_{name}_{tag}", outs, vmap_method="sequential")(*args, **attrs)
+    return jax.ffi.ffi_call(_target(name, tag), outs, vmap_method="sequential")(*args, **attrs)
 
 
 @contextlib.contextmanager
